@@ -470,6 +470,29 @@ fn levenberg_marquardt(
     (q, its)
 }
 
+/// `n - V V^T` for the eigenvectors V of `j^T j` with non-negligible eigenvalues (`j`'s row space):
+/// the projector onto the part of `n`'s range that `j` does not see (`j`'s rows lie in it).
+fn null_projector<const K: usize>(n: &Matrix6<f64>, j: &SMatrix<f64, K, 6>) -> Matrix6<f64> {
+    let eig = nalgebra::linalg::SymmetricEigen::new(j.transpose() * j);
+    let mut p = *n;
+    for (k, &ev) in eig.eigenvalues.iter().enumerate() {
+        if ev > 1e-14 {
+            let v = eig.eigenvectors.column(k);
+            p -= v * v.transpose();
+        }
+    }
+    p
+}
+
+fn clip(dq: Vector6<f64>, max: f64) -> Vector6<f64> {
+    let m = dq.amax();
+    if m > max {
+        dq * (max / m)
+    } else {
+        dq
+    }
+}
+
 /// Damped pseudo-inverse `J^T (J J^T + lambda^2 I)^-1` of a K x 6 matrix.
 fn damped_pinv<const K: usize>(j: &SMatrix<f64, K, 6>, lambda2: f64) -> SMatrix<f64, 6, K> {
     let mut jjt = j * j.transpose();
@@ -596,29 +619,34 @@ fn task_priority(
             previous_lower = lower;
         }
         its += 1;
-        let lambda1 = adaptive_damping(&l.j1, 0.01, 0.05);
+        let lambda1 = adaptive_damping(&l.j1, 0.005, 0.05);
         let p1 = damped_pinv(&l.j1, lambda1);
         let mut dq = p1 * l.e1;
         if let Some((e2, j2, e3, j3)) = &l.oriented {
-            let n1 = selection - p1 * l.j1;
+            // Exact null-space projectors (from the SVD), so that lower levels cannot leak into
+            // higher ones; the damped inverses only shape the steps.
+            let n1 = null_projector(&selection, &l.j1);
             let j2n = j2 * n1;
-            let p2 = damped_pinv(&j2n, adaptive_damping(&j2n, 0.02, 0.05) + 1e-8);
-            dq += p2 * (e2 - j2 * dq);
-            let n2 = n1 - p2 * j2n;
+            let p2 = damped_pinv(&j2n, adaptive_damping(&j2n, 0.05, 0.1) + 1e-6);
+            dq += clip(p2 * (e2 - j2 * dq), 0.2);
+            let n2 = null_projector(&n1, &j2n);
             let j3n = j3 * n2;
-            let p3 = damped_pinv(&j3n, adaptive_damping(&j3n, 0.05, 0.05) + 1e-8);
-            dq += p3 * (SVector::<f64, 1>::new(*e3) - j3 * dq);
+            let p3 = damped_pinv(&j3n, adaptive_damping(&j3n, 0.1, 0.1) + 1e-6);
+            dq += clip(p3 * (SVector::<f64, 1>::new(*e3) - j3 * dq), 0.2);
         }
         let dq = limit_step(dq);
-        // Backtrack while the weighted position-and-axis error grows.
+        // Backtrack while the weighted position-and-axis error grows; progress on the position
+        // alone also counts (the axis may sit at a non-zero constrained minimum).
         let mut scale = 1.0;
         let mut accepted = false;
+        let e1 = l.e1.norm();
         for _ in 0..5 {
             let q_try = clamp_step(robot, &q, &dq, scale);
             let l_try = levels(robot, goal, locks, &q_try);
             let m_try = merit(&l_try);
-            if m_try <= m * (1.0 + 1e-9) || required_ok {
-                let improved = m_try < m * 0.999;
+            let e1_try = l_try.e1.norm();
+            if m_try <= m * (1.0 + 1e-9) || e1_try < e1 * 0.999 || required_ok {
+                let improved = m_try < m * 0.999 || e1_try < e1 * 0.999;
                 q = q_try;
                 l = l_try;
                 m = m_try;
@@ -812,6 +840,9 @@ mod tests {
                 Some((lo, hi)) => lo + u[i] * (hi - lo),
                 None => -PI + u[i] * 2.0 * PI,
             });
+            // Away from singularities, where "nearby" means something.
+            let (_, jac) = robot.jacobian(&q);
+            prop_assume!(jac.svd(false, false).singular_values.min() > 0.02);
             let target = robot.fk(&q);
             let seed: Joints = std::array::from_fn(|i| q[i] + d[i]);
             let s = solve(&robot, &Goal::pose(&target), &Locks::none(), &seed, &IkOptions::default())

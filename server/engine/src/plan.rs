@@ -1,0 +1,622 @@
+//! Cartesian planning: point-to-point and pick-and-place as straight tool segments with
+//! waypoints at most `step_m` apart, IK seeded along the path, timed within the limits, and
+//! validated. A fault gives three plans side by side (the paper's Fig. 6): the healthy arm, the
+//! arm with the joint stuck but the controller unaware, and the plan adapted to the lock.
+//!
+//! Pick-and-place: from the start to above the pick point (hover height), down, grip, up, over
+//! to above the place point, down, release, up. The grasp is top-down: the tool's approach axis
+//! points along base -z within `axis_tolerance_rad` while it descends, grips, rises and releases;
+//! in transit the axis is pursued but not required.
+
+use crate::ik::{self, Goal, IkOptions, Locks, Require};
+use crate::pose::top_down;
+use crate::robot::{Joints, Robot, RobotError};
+use crate::trajectory::{self, Limits};
+use crate::validate::{validate, ValidationReport};
+use nalgebra::{UnitQuaternion, Vector3};
+use std::time::Duration;
+
+/// What the arm is asked to do. Positions are the tool point in the base frame, m.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Task {
+    /// Pick at one point, place at another, both approached from above.
+    PickAndPlace {
+        /// Where to grip.
+        pick_m: Vector3<f64>,
+        /// Where to release.
+        place_m: Vector3<f64>,
+    },
+    /// Move the tool to a point, turning it to point down on the way.
+    PointToPoint {
+        /// Where to go.
+        target_m: Vector3<f64>,
+    },
+}
+
+/// Planning settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanOptions {
+    /// Height above the pick and place points to approach from, m.
+    pub hover_m: f64,
+    /// Largest distance between Cartesian waypoints, m.
+    pub step_m: f64,
+    /// Fraction of the joints' velocity and acceleration limits to use.
+    pub speed_scale: f64,
+    /// Tool speed cap, m/s (ISO 10218 reduced speed: 0.25).
+    pub max_tool_speed_m_s: f64,
+    /// How far the tool may be from its path and still pass, m.
+    pub position_tolerance_m: f64,
+    /// How far the approach axis may tilt from vertical during a grasp, rad.
+    pub axis_tolerance_rad: f64,
+    /// Table height in the base frame, m.
+    pub table_z_m: f64,
+    /// Clearance the tool and the arm's bodies keep above the table, m.
+    pub table_margin_m: f64,
+    /// Time to close or open the gripper, s.
+    pub gripper_secs: f64,
+    /// Largest joint change between neighbouring waypoints before it counts as a branch flip.
+    pub max_joint_step_rad: f64,
+}
+
+impl Default for PlanOptions {
+    fn default() -> Self {
+        Self {
+            hover_m: 0.10,
+            step_m: 0.005,
+            speed_scale: 0.10,
+            max_tool_speed_m_s: 0.25,
+            position_tolerance_m: 1e-3,
+            axis_tolerance_rad: 20f64.to_radians(),
+            table_z_m: 0.0,
+            table_margin_m: 0.005,
+            gripper_secs: 0.5,
+            max_joint_step_rad: 10f64.to_radians(),
+        }
+    }
+}
+
+/// The part of a task a waypoint belongs to (the interval that ends at it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Segment {
+    /// The start pose.
+    Start,
+    /// From the start to above the pick point.
+    Approach,
+    /// Down to the pick point.
+    DescendToPick,
+    /// Closing the gripper.
+    Grip,
+    /// Up from the pick point.
+    RiseFromPick,
+    /// Over to above the place point.
+    Transfer,
+    /// Down to the place point.
+    DescendToPlace,
+    /// Opening the gripper.
+    Release,
+    /// Up from the place point.
+    RiseFromPlace,
+    /// Point-to-point motion.
+    Move,
+}
+
+impl Segment {
+    /// The wire name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Segment::Start => "start",
+            Segment::Approach => "approach",
+            Segment::DescendToPick => "descend_to_pick",
+            Segment::Grip => "grip",
+            Segment::RiseFromPick => "rise_from_pick",
+            Segment::Transfer => "transfer",
+            Segment::DescendToPlace => "descend_to_place",
+            Segment::Release => "release",
+            Segment::RiseFromPlace => "rise_from_place",
+            Segment::Move => "move",
+        }
+    }
+
+    /// A verb phrase for reports: "the tool strays ... while it {label}".
+    pub fn label(self) -> &'static str {
+        match self {
+            Segment::Start => "starts",
+            Segment::Approach => "approaches the pick point",
+            Segment::DescendToPick => "descends to the pick point",
+            Segment::Grip => "grips",
+            Segment::RiseFromPick => "rises from the pick point",
+            Segment::Transfer => "carries to the place point",
+            Segment::DescendToPlace => "descends to the place point",
+            Segment::Release => "releases",
+            Segment::RiseFromPlace => "rises from the place point",
+            Segment::Move => "moves to the target",
+        }
+    }
+
+    /// Where the task's accuracy matters most: the grip and the release.
+    pub fn is_task_point(self) -> bool {
+        matches!(self, Segment::Grip | Segment::Release)
+    }
+}
+
+/// Gripper state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Gripper {
+    /// Open.
+    Open,
+    /// Closed on the part.
+    Closed,
+}
+
+/// One timed waypoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Waypoint {
+    /// Time from the plan's start, s.
+    pub t_secs: f64,
+    /// Commanded actuator angles, rad.
+    pub q: Joints,
+    /// What the arm actually does: the commands, with stuck joints where they are stuck.
+    pub q_actual: Joints,
+    /// Where the path wants the tool point, m.
+    pub target_position_m: Vector3<f64>,
+    /// The intended tool orientation.
+    pub target_rotation: UnitQuaternion<f64>,
+    /// Whether the approach axis is required here (grasp segments).
+    pub axis_required: bool,
+    /// Gripper state at this waypoint.
+    pub gripper: Gripper,
+    /// The segment that ends here.
+    pub segment: Segment,
+}
+
+/// A timed, validated plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// The waypoints (up to the first unreachable one, if planning failed).
+    pub waypoints: Vec<Waypoint>,
+    /// The validation report.
+    pub report: ValidationReport,
+    /// The locks the controller planned with.
+    pub planned_locks: Locks,
+    /// The locks the arm really has when this plan runs (the unadapted plan differs).
+    pub arm_locks: Locks,
+}
+
+/// The paper's Fig. 6: three plans for one task and one fault.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanComparison {
+    /// The arm without the fault.
+    pub healthy: Plan,
+    /// The healthy plan run on the faulty arm: the controller does not know.
+    pub unadapted: Plan,
+    /// The plan for the locked arm.
+    pub adapted: Plan,
+}
+
+/// Errors in a planning request (an unreachable task is not an error: its plan fails
+/// validation with reasons).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum PlanError {
+    /// A bad start or lock.
+    #[error(transparent)]
+    Robot(#[from] RobotError),
+    /// A task point or option is not a finite number or out of range.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+struct Move {
+    to: Vector3<f64>,
+    rotation: UnitQuaternion<f64>,
+    /// The approach axis is required along the move (grasp segments) ...
+    axis_required: bool,
+    /// ... or at least where it ends, because a grasp segment follows.
+    end_axis_required: bool,
+    gripper: Gripper,
+    segment: Segment,
+}
+
+fn check_options(opts: &PlanOptions) -> Result<(), PlanError> {
+    let positive = [
+        ("hover height", opts.hover_m),
+        ("waypoint step", opts.step_m),
+        ("speed scale", opts.speed_scale),
+        ("tool speed cap", opts.max_tool_speed_m_s),
+        ("position tolerance", opts.position_tolerance_m),
+        ("axis tolerance", opts.axis_tolerance_rad),
+        ("gripper time", opts.gripper_secs),
+    ];
+    for (name, v) in positive {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(PlanError::Invalid(format!("{name} must be a positive number, got {v}")));
+        }
+    }
+    if opts.speed_scale > 1.0 {
+        return Err(PlanError::Invalid(format!(
+            "speed scale must be at most 1 (100 %), got {}",
+            opts.speed_scale
+        )));
+    }
+    if opts.step_m > 0.05 {
+        return Err(PlanError::Invalid(format!("waypoint step must be at most 0.05 m, got {}", opts.step_m)));
+    }
+    Ok(())
+}
+
+fn check_point(name: &str, p: &Vector3<f64>) -> Result<(), PlanError> {
+    if p.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(PlanError::Invalid(format!("the {name} point is not finite")))
+    }
+}
+
+/// Plans `task` from `start` for an arm whose controller knows `locks`.
+pub fn plan(robot: &Robot, start: &Joints, task: &Task, locks: &Locks, opts: &PlanOptions) -> Result<Plan, PlanError> {
+    check_options(opts)?;
+    let start = locks.apply(*start);
+    robot.check_joints(&start)?;
+    let start_pose = robot.fk(&start);
+    let down = top_down(&(start_pose.rotation * Vector3::x()));
+    let up = Vector3::new(0.0, 0.0, opts.hover_m);
+    let mv = |to, rotation, axis_required, gripper, segment| Move {
+        to,
+        rotation,
+        axis_required,
+        end_axis_required: axis_required || matches!(segment, Segment::Approach | Segment::Transfer),
+        gripper,
+        segment,
+    };
+    let moves = match *task {
+        Task::PickAndPlace { pick_m, place_m } => {
+            check_point("pick", &pick_m)?;
+            check_point("place", &place_m)?;
+            vec![
+                mv(pick_m + up, down, false, Gripper::Open, Segment::Approach),
+                mv(pick_m, down, true, Gripper::Open, Segment::DescendToPick),
+                mv(pick_m, down, true, Gripper::Closed, Segment::Grip),
+                mv(pick_m + up, down, true, Gripper::Closed, Segment::RiseFromPick),
+                mv(place_m + up, down, false, Gripper::Closed, Segment::Transfer),
+                mv(place_m, down, true, Gripper::Closed, Segment::DescendToPlace),
+                mv(place_m, down, true, Gripper::Open, Segment::Release),
+                mv(place_m + up, down, true, Gripper::Open, Segment::RiseFromPlace),
+            ]
+        }
+        Task::PointToPoint { target_m } => {
+            check_point("target", &target_m)?;
+            vec![mv(target_m, down, false, Gripper::Open, Segment::Move)]
+        }
+    };
+
+    let mut wps = vec![Waypoint {
+        t_secs: 0.0,
+        q: start,
+        q_actual: start,
+        target_position_m: start_pose.translation.vector,
+        target_rotation: start_pose.rotation,
+        axis_required: false,
+        gripper: Gripper::Open,
+        segment: Segment::Start,
+    }];
+    let mut failure: Option<String> = None;
+    let mut notes: Vec<String> = Vec::new();
+    let limits = Limits { speed_scale: opts.speed_scale, max_tool_speed_m_s: opts.max_tool_speed_m_s };
+    for m in &moves {
+        let Some(&from) = wps.last() else { break };
+        let first = wps.len();
+        if m.segment.is_task_point() {
+            // A dwell: the arm holds still while the gripper works.
+            wps.push(Waypoint {
+                t_secs: from.t_secs + opts.gripper_secs,
+                gripper: m.gripper,
+                segment: m.segment,
+                axis_required: m.axis_required,
+                ..from
+            });
+            continue;
+        }
+        match straight_move(robot, &from, m, locks, opts) {
+            Ok(mut path) => wps.append(&mut path),
+            Err(reason) if m.axis_required => {
+                failure = Some(reason);
+            }
+            Err(reason) => {
+                // A transit need not be straight: go in joint space to where the straight line
+                // would end (the locked joint stays put, so the path is feasible by construction).
+                match joint_space_move(robot, &from, m, locks, opts) {
+                    Ok(mut path) => {
+                        notes.push(format!(
+                            "the arm {} along a joint-space path, not a straight line ({reason})",
+                            m.segment.label()
+                        ));
+                        wps.append(&mut path);
+                    }
+                    Err(end_reason) => failure = Some(end_reason),
+                }
+            }
+        }
+        // Time the move (it starts at the previous waypoint and ends at rest).
+        let qs: Vec<Joints> = std::iter::once(from.q).chain(wps[first..].iter().map(|w| w.q)).collect();
+        let tool: Vec<[f64; 3]> = std::iter::once(from.target_position_m)
+            .chain(wps[first..].iter().map(|w| w.target_position_m))
+            .map(Into::into)
+            .collect();
+        let dts = trajectory::parameterise(robot, &qs, &tool, &limits);
+        let mut t = from.t_secs;
+        for (w, dt) in wps[first..].iter_mut().zip(dts) {
+            t += dt;
+            w.t_secs = t;
+        }
+        if failure.is_some() {
+            break;
+        }
+    }
+    let mut report = validate(robot, &wps, opts);
+    report.notes = notes;
+    if let Some(f) = failure {
+        report.reasons.insert(0, f);
+        report.ok = false;
+    }
+    Ok(Plan { waypoints: wps, report, planned_locks: *locks, arm_locks: *locks })
+}
+
+fn goal_for(m: &Move, position: Vector3<f64>, rotation: UnitQuaternion<f64>, at_end: bool, opts: &PlanOptions) -> Goal {
+    let axis = m.axis_required || (at_end && m.end_axis_required);
+    Goal {
+        position,
+        rotation: Some(rotation),
+        require: if axis { Require::Axis } else { Require::Position },
+        axis_tolerance_rad: opts.axis_tolerance_rad,
+    }
+}
+
+fn waypoint(m: &Move, q: Joints, position: Vector3<f64>, rotation: UnitQuaternion<f64>) -> Waypoint {
+    Waypoint {
+        t_secs: 0.0,
+        q,
+        q_actual: q,
+        target_position_m: position,
+        target_rotation: rotation,
+        axis_required: m.axis_required,
+        gripper: m.gripper,
+        segment: m.segment,
+    }
+}
+
+/// Planning needs 0.01 mm, not the solver's default micrometre.
+fn planning_ik(max_attempts: usize, budget_ms: u64) -> IkOptions {
+    IkOptions {
+        max_attempts,
+        max_iterations: 80,
+        time_budget: Duration::from_millis(budget_ms),
+        tolerance_m: 1e-5,
+        tolerance_rad: 1e-5,
+        ..IkOptions::default()
+    }
+}
+
+/// The straight Cartesian segment, each waypoint seeded from the one before (never restarted,
+/// so the path cannot jump to another branch).
+fn straight_move(robot: &Robot, from: &Waypoint, m: &Move, locks: &Locks, opts: &PlanOptions) -> Result<Vec<Waypoint>, String> {
+    let length = (m.to - from.target_position_m).norm();
+    let n = ((length / opts.step_m).ceil() as usize).max(1);
+    let near = planning_ik(1, 5);
+    let mut seed = from.q;
+    let mut path = Vec::with_capacity(n);
+    for k in 1..=n {
+        let s = k as f64 / n as f64;
+        let position = from.target_position_m + (m.to - from.target_position_m) * s;
+        let rotation = from.target_rotation.try_slerp(&m.rotation, s, 1e-9).unwrap_or(m.rotation);
+        let goal = goal_for(m, position, rotation, k == n, opts);
+        match ik::solve(robot, &goal, locks, &seed, &near) {
+            Ok(Ok(sol)) => {
+                let (joint, jump) = (0..sol.q.len())
+                    .map(|i| (i, (sol.q[i] - seed[i]).abs()))
+                    .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+                if jump > opts.max_joint_step_rad {
+                    return Err(format!(
+                        "joint {} turns {:.1} deg within {:.0} mm near ({:.3}, {:.3}, {:.3}) m while the arm {} (a singularity or a branch flip)",
+                        joint + 1,
+                        jump.to_degrees(),
+                        opts.step_m * 1e3,
+                        position.x,
+                        position.y,
+                        position.z,
+                        m.segment.label()
+                    ));
+                }
+                seed = sol.q;
+                path.push(waypoint(m, sol.q, position, rotation));
+            }
+            Ok(Err(u)) => {
+                return Err(format!(
+                    "no configuration reaches ({:.3}, {:.3}, {:.3}) m on the straight line while the arm {}: {}",
+                    position.x,
+                    position.y,
+                    position.z,
+                    m.segment.label(),
+                    u.reason
+                ))
+            }
+            Err(e) => return Err(e.to_string()),
+        }
+    }
+    Ok(path)
+}
+
+/// A transit in joint space to the move's end pose, fine enough that the tool moves at most
+/// `step_m` between waypoints. The waypoints' target positions are where the tool then is.
+fn joint_space_move(robot: &Robot, from: &Waypoint, m: &Move, locks: &Locks, opts: &PlanOptions) -> Result<Vec<Waypoint>, String> {
+    let goal = goal_for(m, m.to, m.rotation, true, opts);
+    let end = match ik::solve(robot, &goal, locks, &from.q, &planning_ik(40, 40)) {
+        Ok(Ok(sol)) => sol.q,
+        Ok(Err(u)) => {
+            return Err(format!(
+                "no configuration reaches ({:.3}, {:.3}, {:.3}) m where the arm {}: {}",
+                m.to.x,
+                m.to.y,
+                m.to.z,
+                m.segment.label(),
+                u.reason
+            ))
+        }
+        Err(e) => return Err(e.to_string()),
+    };
+    let mut n = (((m.to - from.target_position_m).norm() / opts.step_m).ceil() as usize).max(1);
+    loop {
+        let qs: Vec<Joints> = (1..=n)
+            .map(|k| {
+                let s = k as f64 / n as f64;
+                std::array::from_fn(|i| from.q[i] + (end[i] - from.q[i]) * s)
+            })
+            .collect();
+        let tool: Vec<Vector3<f64>> = qs.iter().map(|q| robot.fk(q).translation.vector).collect();
+        let mut previous = robot.fk(&from.q).translation.vector;
+        let mut longest = 0.0f64;
+        for p in &tool {
+            longest = longest.max((p - previous).norm());
+            previous = *p;
+        }
+        if longest <= opts.step_m || n >= 1 << 14 {
+            return Ok(qs
+                .iter()
+                .zip(&tool)
+                .enumerate()
+                .map(|(k, (q, p))| {
+                    let s = (k + 1) as f64 / n as f64;
+                    let rotation = from.target_rotation.try_slerp(&m.rotation, s, 1e-9).unwrap_or(m.rotation);
+                    waypoint(m, *q, *p, rotation)
+                })
+                .collect());
+        }
+        n *= 2;
+    }
+}
+
+impl Plan {
+    /// This plan's commands run on an arm whose joints are stuck as in `arm_locks`, validated
+    /// against what the arm then does.
+    pub fn run_on(&self, robot: &Robot, arm_locks: &Locks, opts: &PlanOptions) -> Plan {
+        let waypoints: Vec<Waypoint> = self
+            .waypoints
+            .iter()
+            .map(|w| Waypoint { q_actual: arm_locks.apply(w.q), ..*w })
+            .collect();
+        let report = validate(robot, &waypoints, opts);
+        Plan { waypoints, report, planned_locks: self.planned_locks, arm_locks: *arm_locks }
+    }
+}
+
+/// The three plans of the paper's Fig. 6 for `task` with the arm's joints stuck as in `fault`.
+/// The start has the stuck joints at their angles, as the arm really is.
+pub fn compare(robot: &Robot, start: &Joints, task: &Task, fault: &Locks, opts: &PlanOptions) -> Result<PlanComparison, PlanError> {
+    let start = fault.apply(*start);
+    let healthy = plan(robot, &start, task, &Locks::none(), opts)?;
+    let unadapted = healthy.run_on(robot, fault, opts);
+    let adapted = plan(robot, &start, task, fault, opts)?;
+    Ok(PlanComparison { healthy, unadapted, adapted })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arms;
+    use crate::scenario;
+
+    fn paper_task() -> Task {
+        Task::PickAndPlace { pick_m: scenario::POINT_A, place_m: scenario::POINT_C }
+    }
+
+    #[test]
+    fn healthy_pick_and_place_passes_and_follows_the_path() {
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        let p = plan(&robot, &robot.home, &paper_task(), &Locks::none(), &opts).expect("valid");
+        assert!(p.report.ok, "{:?}", p.report.reasons);
+        assert!(p.report.max_position_error_m < 1e-4);
+        assert!(p.report.max_axis_error_rad < 1e-3, "the healthy arm holds the axis within 0.06 deg");
+        assert!(p.report.notes.is_empty(), "{:?}", p.report.notes);
+        // Waypoints at most 5 mm apart along the path, time strictly increasing.
+        for w in p.waypoints.windows(2) {
+            assert!((w[1].target_position_m - w[0].target_position_m).norm() <= opts.step_m + 1e-12);
+            assert!(w[1].t_secs > w[0].t_secs);
+        }
+        assert!(p.report.max_velocity_ratio <= 1.0 + 1e-6 && p.report.max_acceleration_ratio <= 1.0 + 1e-6);
+        let grips: Vec<_> = p.waypoints.iter().filter(|w| w.segment == Segment::Grip).collect();
+        assert_eq!(grips.len(), 1);
+        assert!((grips[0].target_position_m - scenario::POINT_A).norm() < 1e-12);
+    }
+
+    #[test]
+    fn paper_fig6_fault_is_planned_honestly() {
+        // Fig. 6: joint 3 stuck at 50 deg, pick at A, place at C. The unaware controller misses
+        // by centimetres. With the elbow fixed at 50 deg the point above C lies just outside the
+        // arm's reach in this model, so the adapted plan fails closed and says where.
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        let fault = Locks::one(&robot, 3, 50f64.to_radians()).expect("lock");
+        let c = compare(&robot, &robot.home, &paper_task(), &fault, &opts).expect("valid");
+        assert!(c.healthy.report.ok, "{:?}", c.healthy.report.reasons);
+        assert!(!c.unadapted.report.ok);
+        assert!(c.unadapted.report.task_position_error_m > 0.02, "the unaware controller misses by centimetres");
+        assert!(c.unadapted.report.reasons.iter().any(|r| r.contains("misses")));
+        assert!(!c.adapted.report.ok);
+        assert!(c.adapted.report.reasons[0].contains("(-0.160, -0.500, 0.130)"), "{:?}", c.adapted.report.reasons);
+        assert!(c.adapted.waypoints.iter().all(|w| w.q[2] == 50f64.to_radians()));
+    }
+
+    #[test]
+    fn a_wrist_fault_is_adapted_and_the_unaware_plan_misses() {
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        let fault = Locks::one(&robot, 4, 30f64.to_radians()).expect("lock");
+        let c = compare(&robot, &robot.home, &paper_task(), &fault, &opts).expect("valid");
+        assert!(!c.unadapted.report.ok);
+        assert!(c.unadapted.report.task_position_error_m > 0.02);
+        assert!(c.adapted.report.ok, "{:?}", c.adapted.report.reasons);
+        assert!(c.adapted.report.task_position_error_m < 1e-4);
+        assert!(c.adapted.report.max_axis_error_rad <= opts.axis_tolerance_rad);
+        assert!(c.adapted.waypoints.iter().all(|w| w.q[3] == 30f64.to_radians()));
+        for w in c.adapted.waypoints.windows(2) {
+            assert!((w[1].target_position_m - w[0].target_position_m).norm() <= opts.step_m + 1e-9);
+        }
+        // With five joints left the roll drifts; it is measured, not hidden.
+        assert!(c.adapted.report.max_rpy_deviation_rad.iter().any(|&d| d > 1e-3));
+    }
+
+    #[test]
+    fn unreachable_task_fails_with_a_reason() {
+        let robot = arms::jaco2();
+        let task = Task::PickAndPlace { pick_m: Vector3::new(1.5, 0.0, 0.02), place_m: scenario::POINT_C };
+        let p = plan(&robot, &robot.home, &task, &Locks::none(), &PlanOptions::default()).expect("valid");
+        assert!(!p.report.ok);
+        assert!(p.report.reasons[0].contains("no configuration reaches"), "{:?}", p.report.reasons);
+    }
+
+    #[test]
+    fn table_clearance_is_checked() {
+        let robot = arms::jaco2();
+        let task = Task::PickAndPlace { pick_m: Vector3::new(0.16, -0.25, 0.002), place_m: scenario::POINT_C };
+        let p = plan(&robot, &robot.home, &task, &Locks::none(), &PlanOptions::default()).expect("valid");
+        assert!(!p.report.ok);
+        assert!(p.report.reasons.iter().any(|r| r.contains("of the table")), "{:?}", p.report.reasons);
+    }
+
+    #[test]
+    fn bad_requests_are_errors() {
+        let robot = arms::jaco2();
+        let nan = Task::PointToPoint { target_m: Vector3::new(f64::NAN, 0.0, 0.0) };
+        assert!(plan(&robot, &robot.home, &nan, &Locks::none(), &PlanOptions::default()).is_err());
+        let opts = PlanOptions { speed_scale: 2.0, ..PlanOptions::default() };
+        assert!(plan(&robot, &robot.home, &paper_task(), &Locks::none(), &opts).is_err());
+    }
+
+    #[test]
+    fn ur5e_plans_too() {
+        let robot = arms::ur5e();
+        let task = Task::PickAndPlace { pick_m: Vector3::new(0.4, -0.2, 0.05), place_m: Vector3::new(0.3, 0.3, 0.05) };
+        let p = plan(&robot, &robot.home, &task, &Locks::none(), &PlanOptions::default()).expect("valid");
+        assert!(p.report.ok, "{:?}", p.report.reasons);
+    }
+}
