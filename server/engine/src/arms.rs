@@ -25,16 +25,19 @@ pub fn jaco2_dh() -> DhTable {
     let d6b = k * d5 + d6;
     let slow = 36f64.to_radians();
     let fast = 48f64.to_radians();
-    let row = |alpha: f64, a: f64, d: f64, sign: f64, offset: f64, limits: Option<(f64, f64)>, v: f64| DhRow {
-        alpha,
-        a,
-        d,
-        sign,
-        offset,
-        limits: limits.map(|(lo, hi): (f64, f64)| (lo.to_radians(), hi.to_radians())),
-        max_velocity: v,
-        max_acceleration: 2.0 * v,
-    };
+    let row =
+        |alpha: f64, a: f64, d: f64, sign: f64, offset: f64, limits: Option<(f64, f64)>, v: f64| {
+            DhRow {
+                alpha,
+                a,
+                d,
+                sign,
+                offset,
+                limits: limits.map(|(lo, hi): (f64, f64)| (lo.to_radians(), hi.to_radians())),
+                max_velocity: v,
+                max_acceleration: 2.0 * v,
+            }
+        };
     DhTable {
         rows: [
             row(PI / 2.0, 0.0, d1, -1.0, 0.0, None, slow),
@@ -129,7 +132,8 @@ mod tests {
     fn chain_equals_dh_product() {
         for (table, robot) in [(jaco2_dh(), jaco2()), (ur5e_dh(), ur5e())] {
             for k in 0..50 {
-                let q: [f64; 6] = std::array::from_fn(|i| (k as f64 * 0.37 + i as f64 * 1.1).sin() * 3.0);
+                let q: [f64; 6] =
+                    std::array::from_fn(|i| (k as f64 * 0.37 + i as f64 * 1.1).sin() * 3.0);
                 let a = table.fk(&q);
                 let b = robot.fk(&q);
                 assert!((a.translation.vector - b.translation.vector).norm() < 1e-12);

@@ -39,7 +39,9 @@ impl Locks {
     /// These locks plus joint `joint` (1-based) locked at `angle`.
     pub fn with(mut self, robot: &Robot, joint: usize, angle: f64) -> Result<Self, RobotError> {
         if joint == 0 || joint > N_JOINTS {
-            return Err(RobotError::UnknownJoint { joint: joint as i64 });
+            return Err(RobotError::UnknownJoint {
+                joint: joint as i64,
+            });
         }
         if !angle.is_finite() {
             return Err(RobotError::NotFinite {
@@ -87,7 +89,9 @@ impl Locks {
             .0
             .iter()
             .enumerate()
-            .filter_map(|(i, l)| l.map(|a| format!("joint {} locked at {:.1} deg", i + 1, a.to_degrees())))
+            .filter_map(|(i, l)| {
+                l.map(|a| format!("joint {} locked at {:.1} deg", i + 1, a.to_degrees()))
+            })
             .collect();
         parts.join(" and ")
     }
@@ -221,7 +225,7 @@ pub struct Unreachable {
     /// Why, in words an operator can act on.
     pub reason: String,
     /// The closest configuration found.
-    pub best: IkSolution,
+    pub best: Box<IkSolution>,
 }
 
 /// Errors in the request itself (as opposed to an unreachable goal).
@@ -329,7 +333,7 @@ pub fn solve(
     best.iterations = iterations;
     Ok(Err(Unreachable {
         reason: explain(robot, goal, locks, &best),
-        best,
+        best: Box::new(best),
     }))
 }
 
@@ -423,7 +427,9 @@ fn levenberg_marquardt(
     let mut lambda = 1e-3;
     let mut its = 0;
     while its < opts.max_iterations {
-        if e.fixed_rows::<3>(0).amax() < opts.tolerance_m && e.fixed_rows::<3>(3).amax() < opts.tolerance_rad {
+        if e.fixed_rows::<3>(0).amax() < opts.tolerance_m
+            && e.fixed_rows::<3>(3).amax() < opts.tolerance_rad
+        {
             break;
         }
         its += 1;
@@ -530,11 +536,14 @@ fn adaptive_damping<const K: usize>(j: &SMatrix<f64, K, 6>, w0: f64, lambda_max:
     }
 }
 
+/// Axis error (2), axis Jacobian (2 x 6), roll error, roll Jacobian (1 x 6).
+type Oriented = (SVector<f64, 2>, SMatrix<f64, 2, 6>, f64, SMatrix<f64, 1, 6>);
+
 struct Levels {
     e1: Vector3<f64>,
     j1: SMatrix<f64, 3, 6>,
     /// Approach axis (2 rows perpendicular to the current axis) and roll, when oriented.
-    oriented: Option<(SVector<f64, 2>, SMatrix<f64, 2, 6>, f64, SMatrix<f64, 1, 6>)>,
+    oriented: Option<Oriented>,
 }
 
 fn levels(robot: &Robot, goal: &Goal, locks: &Locks, q: &Joints) -> Levels {
@@ -547,7 +556,11 @@ fn levels(robot: &Robot, goal: &Goal, locks: &Locks, q: &Joints) -> Levels {
         let a = approach_axis(&t).into_inner();
         let target = r * Vector3::z();
         // Orthonormal basis (u, v) perpendicular to the current axis.
-        let helper = if a.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        let helper = if a.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
         let u = a.cross(&helper).normalize();
         let v = a.cross(&u);
         let c = a.cross(&target);
@@ -572,7 +585,10 @@ fn levels(robot: &Robot, goal: &Goal, locks: &Locks, q: &Joints) -> Levels {
 
 fn merit(l: &Levels) -> f64 {
     // Position in metres; the axis weighted as if 0.1 m away.
-    l.e1.norm_squared() + l.oriented.as_ref().map_or(0.0, |o| 0.01 * o.0.norm_squared())
+    l.e1.norm_squared()
+        + l.oriented
+            .as_ref()
+            .map_or(0.0, |o| 0.01 * o.0.norm_squared())
 }
 
 /// Task-priority iterations: position, then approach axis, then roll.
@@ -599,7 +615,10 @@ fn task_priority(
         let pos_ok = l.e1.amax() < opts.tolerance_m;
         let (axis_ok, roll_ok) = match &l.oriented {
             None => (true, true),
-            Some((e2, _, e3, _)) => (e2.amax() < opts.tolerance_rad, e3.abs() < opts.tolerance_rad),
+            Some((e2, _, e3, _)) => (
+                e2.amax() < opts.tolerance_rad,
+                e3.abs() < opts.tolerance_rad,
+            ),
         };
         let axis_within = l
             .oriented
@@ -651,7 +670,11 @@ fn task_priority(
                 l = l_try;
                 m = m_try;
                 accepted = true;
-                stalled = if improved || required_ok { 0 } else { stalled + 1 };
+                stalled = if improved || required_ok {
+                    0
+                } else {
+                    stalled + 1
+                };
                 break;
             }
             scale *= 0.5;
@@ -741,8 +764,12 @@ mod tests {
                 let q = sample(&robot, &mut rng);
                 let target = robot.fk(&q);
                 let seed = robot.mid_limits();
-                let opts = IkOptions { time_budget: Duration::from_secs(1), ..Default::default() };
-                if let Ok(Ok(s)) = solve(&robot, &Goal::pose(&target), &Locks::none(), &seed, &opts) {
+                let opts = IkOptions {
+                    time_budget: Duration::from_secs(1),
+                    ..Default::default()
+                };
+                if let Ok(Ok(s)) = solve(&robot, &Goal::pose(&target), &Locks::none(), &seed, &opts)
+                {
                     check_pose(&robot, &s.q, &target);
                     solved += 1;
                 }
@@ -762,9 +789,18 @@ mod tests {
                 let q = sample(&robot, &mut rng);
                 let target = robot.fk(&q);
                 let locks = Locks::one(&robot, joint, q[joint - 1]).expect("valid lock");
-                let opts = IkOptions { time_budget: Duration::from_secs(1), ..Default::default() };
-                let r = solve(&robot, &Goal::pose(&target), &locks, &robot.mid_limits(), &opts)
-                    .expect("valid request");
+                let opts = IkOptions {
+                    time_budget: Duration::from_secs(1),
+                    ..Default::default()
+                };
+                let r = solve(
+                    &robot,
+                    &Goal::pose(&target),
+                    &locks,
+                    &robot.mid_limits(),
+                    &opts,
+                )
+                .expect("valid request");
                 if let Ok(s) = r {
                     check_pose(&robot, &s.q, &target);
                     assert_eq!(s.q[joint - 1], q[joint - 1], "the locked joint never moves");
@@ -788,20 +824,35 @@ mod tests {
             require: Require::Axis,
             axis_tolerance_rad: 0.0,
         };
-        let exact = solve(&robot, &goal, &locks, &locks.apply(robot.home), &IkOptions::default())
-            .expect("valid")
-            .expect_err("exactly vertical is out of reach");
+        let exact = solve(
+            &robot,
+            &goal,
+            &locks,
+            &locks.apply(robot.home),
+            &IkOptions::default(),
+        )
+        .expect("valid")
+        .expect_err("exactly vertical is out of reach");
         assert!(exact.reason.contains("approach axis"), "{}", exact.reason);
         let best_deg = exact.best.axis_error_rad.expect("oriented").to_degrees();
         assert!((1.0..4.0).contains(&best_deg), "{best_deg}");
         goal.axis_tolerance_rad = 5f64.to_radians();
-        let s = solve(&robot, &goal, &locks, &locks.apply(robot.home), &IkOptions::default())
-            .expect("valid")
-            .expect("reachable within 5 deg");
+        let s = solve(
+            &robot,
+            &goal,
+            &locks,
+            &locks.apply(robot.home),
+            &IkOptions::default(),
+        )
+        .expect("valid")
+        .expect("reachable within 5 deg");
         assert!(s.position_error_m < 1e-5);
         let tilt_deg = s.axis_error_rad.expect("oriented").to_degrees();
         // A local minimum near home: within the tolerance and no better than the global best.
-        assert!(tilt_deg < 5.0 && tilt_deg > best_deg - 0.01, "{tilt_deg} vs best {best_deg}");
+        assert!(
+            tilt_deg < 5.0 && tilt_deg > best_deg - 0.01,
+            "{tilt_deg} vs best {best_deg}"
+        );
         assert!((s.q[2] - 50f64.to_radians()).abs() < 1e-15);
     }
 
@@ -809,11 +860,18 @@ mod tests {
     fn far_targets_are_unreachable_with_a_reason() {
         let robot = arms::jaco2();
         let goal = Goal::position(Vector3::new(2.0, 0.0, 0.5));
-        let opts = IkOptions { max_attempts: 5, ..Default::default() };
+        let opts = IkOptions {
+            max_attempts: 5,
+            ..Default::default()
+        };
         let err = solve(&robot, &goal, &Locks::none(), &robot.home, &opts)
             .expect("valid")
             .expect_err("unreachable");
-        assert!(err.reason.contains("beyond the arm's reach"), "{}", err.reason);
+        assert!(
+            err.reason.contains("beyond the arm's reach"),
+            "{}",
+            err.reason
+        );
         assert!(err.best.position_error_m > 1.0);
     }
 
@@ -821,10 +879,26 @@ mod tests {
     fn bad_requests_are_errors() {
         let robot = arms::jaco2();
         let nan = Goal::position(Vector3::new(f64::NAN, 0.0, 0.0));
-        assert!(solve(&robot, &nan, &Locks::none(), &robot.home, &IkOptions::default()).is_err());
-        let missing = Goal { require: Require::Axis, ..Goal::position(Vector3::zeros()) };
+        assert!(solve(
+            &robot,
+            &nan,
+            &Locks::none(),
+            &robot.home,
+            &IkOptions::default()
+        )
+        .is_err());
+        let missing = Goal {
+            require: Require::Axis,
+            ..Goal::position(Vector3::zeros())
+        };
         assert_eq!(
-            solve(&robot, &missing, &Locks::none(), &robot.home, &IkOptions::default()),
+            solve(
+                &robot,
+                &missing,
+                &Locks::none(),
+                &robot.home,
+                &IkOptions::default()
+            ),
             Err(IkError::MissingOrientation)
         );
         assert!(Locks::one(&robot, 7, 0.0).is_err());

@@ -13,6 +13,8 @@
 //! - Roll, pitch, yaw are the URDF convention: `R = Rz(yaw) * Ry(pitch) * Rx(roll)`.
 //! - The tool's approach axis is its z axis; a top-down grasp has it pointing along -z of the base.
 
+#![cfg_attr(test, allow(clippy::unwrap_used))]
+
 pub mod arms;
 pub mod dh;
 pub mod ik;

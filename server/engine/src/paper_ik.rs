@@ -59,7 +59,11 @@ pub fn solve(
             }
         }
         let Some(inv) = (j12.transpose() * j12).try_inverse() else {
-            return PaperResult { q, iterations: it, converged: false };
+            return PaperResult {
+                q,
+                iterations: it,
+                converged: false,
+            };
         };
         let step = inv * j12.transpose() * f;
         for i in 0..N_JOINTS {
@@ -67,16 +71,32 @@ pub fn solve(
         }
         q = locks.apply(q);
         if !step.iter().all(|s| s.is_finite()) {
-            return PaperResult { q, iterations: it, converged: false };
+            return PaperResult {
+                q,
+                iterations: it,
+                converged: false,
+            };
         }
         if step.norm() < 1e-6 {
-            return PaperResult { q, iterations: it, converged: true };
+            return PaperResult {
+                q,
+                iterations: it,
+                converged: true,
+            };
         }
         if start.elapsed() > time_budget {
-            return PaperResult { q, iterations: it, converged: false };
+            return PaperResult {
+                q,
+                iterations: it,
+                converged: false,
+            };
         }
     }
-    PaperResult { q, iterations: max_iterations, converged: false }
+    PaperResult {
+        q,
+        iterations: max_iterations,
+        converged: false,
+    }
 }
 
 #[cfg(test)]
@@ -91,7 +111,14 @@ mod tests {
         let q = robot.home;
         let aim = robot.fk(&q);
         let seed: Joints = std::array::from_fn(|i| q[i] + 0.05 * (i as f64 - 2.5));
-        let r = solve(&robot, &aim, &Locks::none(), &seed, 100, Duration::from_secs(1));
+        let r = solve(
+            &robot,
+            &aim,
+            &Locks::none(),
+            &seed,
+            100,
+            Duration::from_secs(1),
+        );
         assert!(r.converged);
         let e = pose_error(&robot.fk(&r.q), &aim.translation.vector, &aim.rotation);
         assert!(e.iter().all(|c| c.abs() < 1e-6), "{e:?}");
@@ -104,7 +131,14 @@ mod tests {
         q[2] = 70f64.to_radians();
         let aim = robot.fk(&q);
         let locks = Locks::one(&robot, 3, q[2]).expect("lock");
-        let r = solve(&robot, &aim, &locks, &robot.home, 100, Duration::from_secs(1));
+        let r = solve(
+            &robot,
+            &aim,
+            &locks,
+            &robot.home,
+            100,
+            Duration::from_secs(1),
+        );
         assert_eq!(r.q[2], q[2]);
     }
 }

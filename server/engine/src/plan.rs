@@ -229,7 +229,9 @@ fn check_options(opts: &PlanOptions) -> Result<(), PlanError> {
     ];
     for (name, v) in positive {
         if !(v.is_finite() && v > 0.0) {
-            return Err(PlanError::Invalid(format!("{name} must be a positive number, got {v}")));
+            return Err(PlanError::Invalid(format!(
+                "{name} must be a positive number, got {v}"
+            )));
         }
     }
     if opts.speed_scale > 1.0 {
@@ -239,7 +241,10 @@ fn check_options(opts: &PlanOptions) -> Result<(), PlanError> {
         )));
     }
     if opts.step_m > 0.05 {
-        return Err(PlanError::Invalid(format!("waypoint step must be at most 0.05 m, got {}", opts.step_m)));
+        return Err(PlanError::Invalid(format!(
+            "waypoint step must be at most 0.05 m, got {}",
+            opts.step_m
+        )));
     }
     Ok(())
 }
@@ -248,12 +253,20 @@ fn check_point(name: &str, p: &Vector3<f64>) -> Result<(), PlanError> {
     if p.iter().all(|v| v.is_finite()) {
         Ok(())
     } else {
-        Err(PlanError::Invalid(format!("the {name} point is not finite")))
+        Err(PlanError::Invalid(format!(
+            "the {name} point is not finite"
+        )))
     }
 }
 
 /// Plans `task` from `start` for an arm whose controller knows `locks`.
-pub fn plan(robot: &Robot, start: &Joints, task: &Task, locks: &Locks, opts: &PlanOptions) -> Result<Plan, PlanError> {
+pub fn plan(
+    robot: &Robot,
+    start: &Joints,
+    task: &Task,
+    locks: &Locks,
+    opts: &PlanOptions,
+) -> Result<Plan, PlanError> {
     check_options(opts)?;
     let start = locks.apply(*start);
     robot.check_joints(&start)?;
@@ -264,7 +277,8 @@ pub fn plan(robot: &Robot, start: &Joints, task: &Task, locks: &Locks, opts: &Pl
         to,
         rotation,
         axis_required,
-        end_axis_required: axis_required || matches!(segment, Segment::Approach | Segment::Transfer),
+        end_axis_required: axis_required
+            || matches!(segment, Segment::Approach | Segment::Transfer),
         gripper,
         segment,
     };
@@ -276,11 +290,35 @@ pub fn plan(robot: &Robot, start: &Joints, task: &Task, locks: &Locks, opts: &Pl
                 mv(pick_m + up, down, false, Gripper::Open, Segment::Approach),
                 mv(pick_m, down, true, Gripper::Open, Segment::DescendToPick),
                 mv(pick_m, down, true, Gripper::Closed, Segment::Grip),
-                mv(pick_m + up, down, true, Gripper::Closed, Segment::RiseFromPick),
-                mv(place_m + up, down, false, Gripper::Closed, Segment::Transfer),
-                mv(place_m, down, true, Gripper::Closed, Segment::DescendToPlace),
+                mv(
+                    pick_m + up,
+                    down,
+                    true,
+                    Gripper::Closed,
+                    Segment::RiseFromPick,
+                ),
+                mv(
+                    place_m + up,
+                    down,
+                    false,
+                    Gripper::Closed,
+                    Segment::Transfer,
+                ),
+                mv(
+                    place_m,
+                    down,
+                    true,
+                    Gripper::Closed,
+                    Segment::DescendToPlace,
+                ),
                 mv(place_m, down, true, Gripper::Open, Segment::Release),
-                mv(place_m + up, down, true, Gripper::Open, Segment::RiseFromPlace),
+                mv(
+                    place_m + up,
+                    down,
+                    true,
+                    Gripper::Open,
+                    Segment::RiseFromPlace,
+                ),
             ]
         }
         Task::PointToPoint { target_m } => {
@@ -301,7 +339,10 @@ pub fn plan(robot: &Robot, start: &Joints, task: &Task, locks: &Locks, opts: &Pl
     }];
     let mut failure: Option<String> = None;
     let mut notes: Vec<String> = Vec::new();
-    let limits = Limits { speed_scale: opts.speed_scale, max_tool_speed_m_s: opts.max_tool_speed_m_s };
+    let limits = Limits {
+        speed_scale: opts.speed_scale,
+        max_tool_speed_m_s: opts.max_tool_speed_m_s,
+    };
     for m in &moves {
         let Some(&from) = wps.last() else { break };
         let first = wps.len();
@@ -337,7 +378,9 @@ pub fn plan(robot: &Robot, start: &Joints, task: &Task, locks: &Locks, opts: &Pl
             }
         }
         // Time the move (it starts at the previous waypoint and ends at rest).
-        let qs: Vec<Joints> = std::iter::once(from.q).chain(wps[first..].iter().map(|w| w.q)).collect();
+        let qs: Vec<Joints> = std::iter::once(from.q)
+            .chain(wps[first..].iter().map(|w| w.q))
+            .collect();
         let tool: Vec<[f64; 3]> = std::iter::once(from.target_position_m)
             .chain(wps[first..].iter().map(|w| w.target_position_m))
             .map(Into::into)
@@ -358,20 +401,40 @@ pub fn plan(robot: &Robot, start: &Joints, task: &Task, locks: &Locks, opts: &Pl
         report.reasons.insert(0, f);
         report.ok = false;
     }
-    Ok(Plan { waypoints: wps, report, planned_locks: *locks, arm_locks: *locks })
+    Ok(Plan {
+        waypoints: wps,
+        report,
+        planned_locks: *locks,
+        arm_locks: *locks,
+    })
 }
 
-fn goal_for(m: &Move, position: Vector3<f64>, rotation: UnitQuaternion<f64>, at_end: bool, opts: &PlanOptions) -> Goal {
+fn goal_for(
+    m: &Move,
+    position: Vector3<f64>,
+    rotation: UnitQuaternion<f64>,
+    at_end: bool,
+    opts: &PlanOptions,
+) -> Goal {
     let axis = m.axis_required || (at_end && m.end_axis_required);
     Goal {
         position,
         rotation: Some(rotation),
-        require: if axis { Require::Axis } else { Require::Position },
+        require: if axis {
+            Require::Axis
+        } else {
+            Require::Position
+        },
         axis_tolerance_rad: opts.axis_tolerance_rad,
     }
 }
 
-fn waypoint(m: &Move, q: Joints, position: Vector3<f64>, rotation: UnitQuaternion<f64>) -> Waypoint {
+fn waypoint(
+    m: &Move,
+    q: Joints,
+    position: Vector3<f64>,
+    rotation: UnitQuaternion<f64>,
+) -> Waypoint {
     Waypoint {
         t_secs: 0.0,
         q,
@@ -381,6 +444,25 @@ fn waypoint(m: &Move, q: Joints, position: Vector3<f64>, rotation: UnitQuaternio
         axis_required: m.axis_required,
         gripper: m.gripper,
         segment: m.segment,
+    }
+}
+
+/// An IK answer that misses by a tenth of the plan's position tolerance or less (and meets the
+/// axis tolerance where required) is as good as met: the validation still checks the whole path.
+fn accept_close(
+    r: Result<ik::IkSolution, ik::Unreachable>,
+    goal: &Goal,
+    opts: &PlanOptions,
+) -> Result<ik::IkSolution, ik::Unreachable> {
+    match r {
+        Err(u)
+            if u.best.position_error_m <= 0.1 * opts.position_tolerance_m
+                && (goal.require < Require::Axis
+                    || u.best.axis_error_rad.unwrap_or(0.0) <= opts.axis_tolerance_rad) =>
+        {
+            Ok(*u.best)
+        }
+        other => other,
     }
 }
 
@@ -398,7 +480,13 @@ fn planning_ik(max_attempts: usize, budget_ms: u64) -> IkOptions {
 
 /// The straight Cartesian segment, each waypoint seeded from the one before (never restarted,
 /// so the path cannot jump to another branch).
-fn straight_move(robot: &Robot, from: &Waypoint, m: &Move, locks: &Locks, opts: &PlanOptions) -> Result<Vec<Waypoint>, String> {
+fn straight_move(
+    robot: &Robot,
+    from: &Waypoint,
+    m: &Move,
+    locks: &Locks,
+    opts: &PlanOptions,
+) -> Result<Vec<Waypoint>, String> {
     let length = (m.to - from.target_position_m).norm();
     let n = ((length / opts.step_m).ceil() as usize).max(1);
     let near = planning_ik(1, 5);
@@ -407,9 +495,12 @@ fn straight_move(robot: &Robot, from: &Waypoint, m: &Move, locks: &Locks, opts: 
     for k in 1..=n {
         let s = k as f64 / n as f64;
         let position = from.target_position_m + (m.to - from.target_position_m) * s;
-        let rotation = from.target_rotation.try_slerp(&m.rotation, s, 1e-9).unwrap_or(m.rotation);
+        let rotation = from
+            .target_rotation
+            .try_slerp(&m.rotation, s, 1e-9)
+            .unwrap_or(m.rotation);
         let goal = goal_for(m, position, rotation, k == n, opts);
-        match ik::solve(robot, &goal, locks, &seed, &near) {
+        match ik::solve(robot, &goal, locks, &seed, &near).map(|r| accept_close(r, &goal, opts)) {
             Ok(Ok(sol)) => {
                 let (joint, jump) = (0..sol.q.len())
                     .map(|i| (i, (sol.q[i] - seed[i]).abs()))
@@ -447,9 +538,17 @@ fn straight_move(robot: &Robot, from: &Waypoint, m: &Move, locks: &Locks, opts: 
 
 /// A transit in joint space to the move's end pose, fine enough that the tool moves at most
 /// `step_m` between waypoints. The waypoints' target positions are where the tool then is.
-fn joint_space_move(robot: &Robot, from: &Waypoint, m: &Move, locks: &Locks, opts: &PlanOptions) -> Result<Vec<Waypoint>, String> {
+fn joint_space_move(
+    robot: &Robot,
+    from: &Waypoint,
+    m: &Move,
+    locks: &Locks,
+    opts: &PlanOptions,
+) -> Result<Vec<Waypoint>, String> {
     let goal = goal_for(m, m.to, m.rotation, true, opts);
-    let end = match ik::solve(robot, &goal, locks, &from.q, &planning_ik(40, 40)) {
+    let end = match ik::solve(robot, &goal, locks, &from.q, &planning_ik(40, 40))
+        .map(|r| accept_close(r, &goal, opts))
+    {
         Ok(Ok(sol)) => sol.q,
         Ok(Err(u)) => {
             return Err(format!(
@@ -485,7 +584,10 @@ fn joint_space_move(robot: &Robot, from: &Waypoint, m: &Move, locks: &Locks, opt
                 .enumerate()
                 .map(|(k, (q, p))| {
                     let s = (k + 1) as f64 / n as f64;
-                    let rotation = from.target_rotation.try_slerp(&m.rotation, s, 1e-9).unwrap_or(m.rotation);
+                    let rotation = from
+                        .target_rotation
+                        .try_slerp(&m.rotation, s, 1e-9)
+                        .unwrap_or(m.rotation);
                     waypoint(m, *q, *p, rotation)
                 })
                 .collect());
@@ -501,21 +603,39 @@ impl Plan {
         let waypoints: Vec<Waypoint> = self
             .waypoints
             .iter()
-            .map(|w| Waypoint { q_actual: arm_locks.apply(w.q), ..*w })
+            .map(|w| Waypoint {
+                q_actual: arm_locks.apply(w.q),
+                ..*w
+            })
             .collect();
         let report = validate(robot, &waypoints, opts);
-        Plan { waypoints, report, planned_locks: self.planned_locks, arm_locks: *arm_locks }
+        Plan {
+            waypoints,
+            report,
+            planned_locks: self.planned_locks,
+            arm_locks: *arm_locks,
+        }
     }
 }
 
 /// The three plans of the paper's Fig. 6 for `task` with the arm's joints stuck as in `fault`.
 /// The start has the stuck joints at their angles, as the arm really is.
-pub fn compare(robot: &Robot, start: &Joints, task: &Task, fault: &Locks, opts: &PlanOptions) -> Result<PlanComparison, PlanError> {
+pub fn compare(
+    robot: &Robot,
+    start: &Joints,
+    task: &Task,
+    fault: &Locks,
+    opts: &PlanOptions,
+) -> Result<PlanComparison, PlanError> {
     let start = fault.apply(*start);
     let healthy = plan(robot, &start, task, &Locks::none(), opts)?;
     let unadapted = healthy.run_on(robot, fault, opts);
     let adapted = plan(robot, &start, task, fault, opts)?;
-    Ok(PlanComparison { healthy, unadapted, adapted })
+    Ok(PlanComparison {
+        healthy,
+        unadapted,
+        adapted,
+    })
 }
 
 #[cfg(test)]
@@ -525,7 +645,10 @@ mod tests {
     use crate::scenario;
 
     fn paper_task() -> Task {
-        Task::PickAndPlace { pick_m: scenario::POINT_A, place_m: scenario::POINT_C }
+        Task::PickAndPlace {
+            pick_m: scenario::POINT_A,
+            place_m: scenario::POINT_C,
+        }
     }
 
     #[test]
@@ -535,15 +658,27 @@ mod tests {
         let p = plan(&robot, &robot.home, &paper_task(), &Locks::none(), &opts).expect("valid");
         assert!(p.report.ok, "{:?}", p.report.reasons);
         assert!(p.report.max_position_error_m < 1e-4);
-        assert!(p.report.max_axis_error_rad < 1e-3, "the healthy arm holds the axis within 0.06 deg");
+        assert!(
+            p.report.max_axis_error_rad < 1e-3,
+            "the healthy arm holds the axis within 0.06 deg"
+        );
         assert!(p.report.notes.is_empty(), "{:?}", p.report.notes);
         // Waypoints at most 5 mm apart along the path, time strictly increasing.
         for w in p.waypoints.windows(2) {
-            assert!((w[1].target_position_m - w[0].target_position_m).norm() <= opts.step_m + 1e-12);
+            assert!(
+                (w[1].target_position_m - w[0].target_position_m).norm() <= opts.step_m + 1e-12
+            );
             assert!(w[1].t_secs > w[0].t_secs);
         }
-        assert!(p.report.max_velocity_ratio <= 1.0 + 1e-6 && p.report.max_acceleration_ratio <= 1.0 + 1e-6);
-        let grips: Vec<_> = p.waypoints.iter().filter(|w| w.segment == Segment::Grip).collect();
+        assert!(
+            p.report.max_velocity_ratio <= 1.0 + 1e-6
+                && p.report.max_acceleration_ratio <= 1.0 + 1e-6
+        );
+        let grips: Vec<_> = p
+            .waypoints
+            .iter()
+            .filter(|w| w.segment == Segment::Grip)
+            .collect();
         assert_eq!(grips.len(), 1);
         assert!((grips[0].target_position_m - scenario::POINT_A).norm() < 1e-12);
     }
@@ -559,11 +694,27 @@ mod tests {
         let c = compare(&robot, &robot.home, &paper_task(), &fault, &opts).expect("valid");
         assert!(c.healthy.report.ok, "{:?}", c.healthy.report.reasons);
         assert!(!c.unadapted.report.ok);
-        assert!(c.unadapted.report.task_position_error_m > 0.02, "the unaware controller misses by centimetres");
-        assert!(c.unadapted.report.reasons.iter().any(|r| r.contains("misses")));
+        assert!(
+            c.unadapted.report.task_position_error_m > 0.02,
+            "the unaware controller misses by centimetres"
+        );
+        assert!(c
+            .unadapted
+            .report
+            .reasons
+            .iter()
+            .any(|r| r.contains("misses")));
         assert!(!c.adapted.report.ok);
-        assert!(c.adapted.report.reasons[0].contains("(-0.160, -0.500, 0.130)"), "{:?}", c.adapted.report.reasons);
-        assert!(c.adapted.waypoints.iter().all(|w| w.q[2] == 50f64.to_radians()));
+        assert!(
+            c.adapted.report.reasons[0].contains("(-0.160, -0.500, 0.130)"),
+            "{:?}",
+            c.adapted.report.reasons
+        );
+        assert!(c
+            .adapted
+            .waypoints
+            .iter()
+            .all(|w| w.q[2] == 50f64.to_radians()));
     }
 
     #[test]
@@ -577,46 +728,105 @@ mod tests {
         assert!(c.adapted.report.ok, "{:?}", c.adapted.report.reasons);
         assert!(c.adapted.report.task_position_error_m < 1e-4);
         assert!(c.adapted.report.max_axis_error_rad <= opts.axis_tolerance_rad);
-        assert!(c.adapted.waypoints.iter().all(|w| w.q[3] == 30f64.to_radians()));
+        assert!(c
+            .adapted
+            .waypoints
+            .iter()
+            .all(|w| w.q[3] == 30f64.to_radians()));
         for w in c.adapted.waypoints.windows(2) {
             assert!((w[1].target_position_m - w[0].target_position_m).norm() <= opts.step_m + 1e-9);
         }
         // With five joints left the roll drifts; it is measured, not hidden.
-        assert!(c.adapted.report.max_rpy_deviation_rad.iter().any(|&d| d > 1e-3));
+        assert!(c
+            .adapted
+            .report
+            .max_rpy_deviation_rad
+            .iter()
+            .any(|&d| d > 1e-3));
     }
 
     #[test]
     fn unreachable_task_fails_with_a_reason() {
         let robot = arms::jaco2();
-        let task = Task::PickAndPlace { pick_m: Vector3::new(1.5, 0.0, 0.02), place_m: scenario::POINT_C };
-        let p = plan(&robot, &robot.home, &task, &Locks::none(), &PlanOptions::default()).expect("valid");
+        let task = Task::PickAndPlace {
+            pick_m: Vector3::new(1.5, 0.0, 0.02),
+            place_m: scenario::POINT_C,
+        };
+        let p = plan(
+            &robot,
+            &robot.home,
+            &task,
+            &Locks::none(),
+            &PlanOptions::default(),
+        )
+        .expect("valid");
         assert!(!p.report.ok);
-        assert!(p.report.reasons[0].contains("no configuration reaches"), "{:?}", p.report.reasons);
+        assert!(
+            p.report.reasons[0].contains("no configuration reaches"),
+            "{:?}",
+            p.report.reasons
+        );
     }
 
     #[test]
     fn table_clearance_is_checked() {
         let robot = arms::jaco2();
-        let task = Task::PickAndPlace { pick_m: Vector3::new(0.16, -0.25, 0.002), place_m: scenario::POINT_C };
-        let p = plan(&robot, &robot.home, &task, &Locks::none(), &PlanOptions::default()).expect("valid");
+        let task = Task::PickAndPlace {
+            pick_m: Vector3::new(0.16, -0.25, 0.002),
+            place_m: scenario::POINT_C,
+        };
+        let p = plan(
+            &robot,
+            &robot.home,
+            &task,
+            &Locks::none(),
+            &PlanOptions::default(),
+        )
+        .expect("valid");
         assert!(!p.report.ok);
-        assert!(p.report.reasons.iter().any(|r| r.contains("of the table")), "{:?}", p.report.reasons);
+        assert!(
+            p.report.reasons.iter().any(|r| r.contains("of the table")),
+            "{:?}",
+            p.report.reasons
+        );
     }
 
     #[test]
     fn bad_requests_are_errors() {
         let robot = arms::jaco2();
-        let nan = Task::PointToPoint { target_m: Vector3::new(f64::NAN, 0.0, 0.0) };
-        assert!(plan(&robot, &robot.home, &nan, &Locks::none(), &PlanOptions::default()).is_err());
-        let opts = PlanOptions { speed_scale: 2.0, ..PlanOptions::default() };
+        let nan = Task::PointToPoint {
+            target_m: Vector3::new(f64::NAN, 0.0, 0.0),
+        };
+        assert!(plan(
+            &robot,
+            &robot.home,
+            &nan,
+            &Locks::none(),
+            &PlanOptions::default()
+        )
+        .is_err());
+        let opts = PlanOptions {
+            speed_scale: 2.0,
+            ..PlanOptions::default()
+        };
         assert!(plan(&robot, &robot.home, &paper_task(), &Locks::none(), &opts).is_err());
     }
 
     #[test]
     fn ur5e_plans_too() {
         let robot = arms::ur5e();
-        let task = Task::PickAndPlace { pick_m: Vector3::new(0.4, -0.2, 0.05), place_m: Vector3::new(0.3, 0.3, 0.05) };
-        let p = plan(&robot, &robot.home, &task, &Locks::none(), &PlanOptions::default()).expect("valid");
+        let task = Task::PickAndPlace {
+            pick_m: Vector3::new(0.4, -0.2, 0.05),
+            place_m: Vector3::new(0.3, 0.3, 0.05),
+        };
+        let p = plan(
+            &robot,
+            &robot.home,
+            &task,
+            &Locks::none(),
+            &PlanOptions::default(),
+        )
+        .expect("valid");
         assert!(p.report.ok, "{:?}", p.report.reasons);
     }
 }

@@ -297,6 +297,9 @@ mod tests {
         let err = robot.check_joints(&q).unwrap_err();
         assert!(err.to_string().contains("joint 2"), "{err}");
         q[1] = f64::NAN;
-        assert!(matches!(robot.check_joints(&q), Err(RobotError::NotFinite { .. })));
+        assert!(matches!(
+            robot.check_joints(&q),
+            Err(RobotError::NotFinite { .. })
+        ));
     }
 }

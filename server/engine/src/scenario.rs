@@ -46,8 +46,16 @@ pub struct SweepCell {
 /// The Table II sweep: for each joint and angle, the arm starts at home with that joint stuck at
 /// that angle and plans the pick at A and place at C. Angles outside a joint's limits fail with
 /// that reason without planning.
-pub fn sweep(robot: &Robot, joints: &[usize], angles: &[f64], opts: &PlanOptions) -> Vec<SweepCell> {
-    let task = Task::PickAndPlace { pick_m: POINT_A, place_m: POINT_C };
+pub fn sweep(
+    robot: &Robot,
+    joints: &[usize],
+    angles: &[f64],
+    opts: &PlanOptions,
+) -> Vec<SweepCell> {
+    let task = Task::PickAndPlace {
+        pick_m: POINT_A,
+        place_m: POINT_C,
+    };
     let mut cells = Vec::new();
     for &joint in joints {
         for &angle in angles {
@@ -75,7 +83,12 @@ pub fn sweep(robot: &Robot, joints: &[usize], angles: &[f64], opts: &PlanOptions
                         joint,
                         angle,
                         success: p.report.ok,
-                        reason: p.report.reasons.first().cloned().unwrap_or_else(|| "ok".into()),
+                        reason: p
+                            .report
+                            .reasons
+                            .first()
+                            .cloned()
+                            .unwrap_or_else(|| "ok".into()),
                         task_position_error_m: p.report.task_position_error_m,
                         max_axis_error_rad: p.report.max_axis_error_rad,
                         duration_secs: p.report.duration_secs,
@@ -100,9 +113,17 @@ mod tests {
         let cells = sweep(&robot, &[2, 3, 6], &angles, &PlanOptions::default());
         assert_eq!(cells.len(), 6);
         // Joint 2's limits start at 47 deg: 30 deg is refused with that reason.
-        assert!(!cells[0].success && cells[0].reason.contains("outside its limits"), "{:?}", cells[0]);
+        assert!(
+            !cells[0].success && cells[0].reason.contains("outside its limits"),
+            "{:?}",
+            cells[0]
+        );
         // Joint 3 at 50 deg: the place point leaves the reach (see plan.rs).
-        assert!(!cells[3].success && cells[3].reason.contains("place point"), "{:?}", cells[3]);
+        assert!(
+            !cells[3].success && cells[3].reason.contains("place point"),
+            "{:?}",
+            cells[3]
+        );
         // Joint 6 only turns the tool about its axis: the task survives it.
         for c in &cells[4..] {
             assert!(c.success, "{c:?}");

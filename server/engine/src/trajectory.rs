@@ -21,14 +21,23 @@ pub struct Limits {
 
 /// Interval durations (s) for a move through `qs` (joints) and `ps` (tool positions, m), at
 /// rest at both ends. `qs.len() - 1` intervals.
-pub fn parameterise(robot: &Robot, qs: &[Joints], tool_m: &[[f64; 3]], limits: &Limits) -> Vec<f64> {
+pub fn parameterise(
+    robot: &Robot,
+    qs: &[Joints],
+    tool_m: &[[f64; 3]],
+    limits: &Limits,
+) -> Vec<f64> {
     let m = qs.len().saturating_sub(1);
     if m == 0 {
         return Vec::new();
     }
-    let v_max: [f64; N_JOINTS] = std::array::from_fn(|i| robot.joints[i].max_velocity * limits.speed_scale);
-    let a_max: [f64; N_JOINTS] = std::array::from_fn(|i| robot.joints[i].max_acceleration * limits.speed_scale);
-    let dq: Vec<Joints> = (0..m).map(|k| std::array::from_fn(|i| qs[k + 1][i] - qs[k][i])).collect();
+    let v_max: [f64; N_JOINTS] =
+        std::array::from_fn(|i| robot.joints[i].max_velocity * limits.speed_scale);
+    let a_max: [f64; N_JOINTS] =
+        std::array::from_fn(|i| robot.joints[i].max_acceleration * limits.speed_scale);
+    let dq: Vec<Joints> = (0..m)
+        .map(|k| std::array::from_fn(|i| qs[k + 1][i] - qs[k][i]))
+        .collect();
     let ds: Vec<f64> = (0..m)
         .map(|k| {
             let (a, b) = (tool_m[k], tool_m[k + 1]);
@@ -99,7 +108,9 @@ pub fn parameterise(robot: &Robot, qs: &[Joints], tool_m: &[[f64; 3]], limits: &
         let mut worst = 1.0f64;
         let mut fixed = false;
         for (w, a) in acc.iter().enumerate() {
-            let ratio = (0..N_JOINTS).map(|i| a[i].abs() / a_max[i]).fold(0.0, f64::max);
+            let ratio = (0..N_JOINTS)
+                .map(|i| a[i].abs() / a_max[i])
+                .fold(0.0, f64::max);
             if ratio > 1.0 + 1e-9 {
                 fixed = true;
                 worst = worst.max(ratio);
@@ -128,10 +139,24 @@ pub fn joint_kinematics(qs: &[Joints], dts: &[f64]) -> (Vec<Joints>, Vec<Joints>
         .collect();
     let mut acc = Vec::with_capacity(m + 1);
     for w in 0..=m {
-        let (v0, t0) = if w == 0 { ([0.0; N_JOINTS], 0.0) } else { (vel[w - 1], dts[w - 1]) };
-        let (v1, t1) = if w == m { ([0.0; N_JOINTS], 0.0) } else { (vel[w], dts[w]) };
+        let (v0, t0) = if w == 0 {
+            ([0.0; N_JOINTS], 0.0)
+        } else {
+            (vel[w - 1], dts[w - 1])
+        };
+        let (v1, t1) = if w == m {
+            ([0.0; N_JOINTS], 0.0)
+        } else {
+            (vel[w], dts[w])
+        };
         let span = 0.5 * (t0 + t1);
-        acc.push(std::array::from_fn(|i| if span > 0.0 { (v1[i] - v0[i]) / span } else { 0.0 }));
+        acc.push(std::array::from_fn(|i| {
+            if span > 0.0 {
+                (v1[i] - v0[i]) / span
+            } else {
+                0.0
+            }
+        }));
     }
     (vel, acc)
 }
@@ -151,18 +176,29 @@ mod tests {
                 std::array::from_fn(|i| robot.home[i] + s * 0.5 * (i as f64 + 1.0) / 6.0)
             })
             .collect();
-        let tool: Vec<[f64; 3]> = qs.iter().map(|q| robot.fk(q).translation.vector.into()).collect();
-        let limits = Limits { speed_scale: 0.5, max_tool_speed_m_s: 10.0 };
+        let tool: Vec<[f64; 3]> = qs
+            .iter()
+            .map(|q| robot.fk(q).translation.vector.into())
+            .collect();
+        let limits = Limits {
+            speed_scale: 0.5,
+            max_tool_speed_m_s: 10.0,
+        };
         let dts = parameterise(&robot, &qs, &tool, &limits);
         let (vel, acc) = joint_kinematics(&qs, &dts);
+        #[allow(clippy::needless_range_loop)]
         for v in &vel {
             for i in 0..6 {
                 assert!(v[i].abs() <= robot.joints[i].max_velocity * 0.5 * (1.0 + 1e-9));
             }
         }
+        #[allow(clippy::needless_range_loop)]
         for a in &acc {
             for i in 0..6 {
-                assert!(a[i].abs() <= robot.joints[i].max_acceleration * 0.5 * (1.0 + 1e-6), "{a:?}");
+                assert!(
+                    a[i].abs() <= robot.joints[i].max_acceleration * 0.5 * (1.0 + 1e-6),
+                    "{a:?}"
+                );
             }
         }
         // Joint 6 moves 0.5 rad at 24 deg/s and 48 deg/s^2: a trapezoid takes d/v + v/a.
@@ -170,6 +206,9 @@ mod tests {
         let a6 = robot.joints[5].max_acceleration * 0.5;
         let ideal = 0.5 / v6 + v6 / a6;
         let total: f64 = dts.iter().sum();
-        assert!(total >= ideal * 0.98 && total <= ideal * 1.10, "{total} vs {ideal}");
+        assert!(
+            total >= ideal * 0.98 && total <= ideal * 1.10,
+            "{total} vs {ideal}"
+        );
     }
 }

@@ -41,8 +41,9 @@ fn cylinder_between(out: &mut String, to: &Vector3<f64>, radius: f64, material: 
     if len < 1e-6 {
         return;
     }
-    let rot = UnitQuaternion::rotation_between(&Vector3::z(), to)
-        .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    let rot = UnitQuaternion::rotation_between(&Vector3::z(), to).unwrap_or_else(|| {
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+    });
     let origin = Isometry3::from_parts((to * 0.5).into(), rot);
     let _ = writeln!(
         out,
@@ -62,9 +63,18 @@ pub fn to_urdf(robot: &Robot) -> String {
         robot.name
     );
     let _ = writeln!(out, "<robot name=\"{}\">", robot.name);
-    let _ = writeln!(out, "  <material name=\"body\"><color rgba=\"0.22 0.25 0.30 1\"/></material>");
-    let _ = writeln!(out, "  <material name=\"joint\"><color rgba=\"0.85 0.55 0.10 1\"/></material>");
-    let _ = writeln!(out, "  <material name=\"tool\"><color rgba=\"0.75 0.78 0.80 1\"/></material>");
+    let _ = writeln!(
+        out,
+        "  <material name=\"body\"><color rgba=\"0.22 0.25 0.30 1\"/></material>"
+    );
+    let _ = writeln!(
+        out,
+        "  <material name=\"joint\"><color rgba=\"0.85 0.55 0.10 1\"/></material>"
+    );
+    let _ = writeln!(
+        out,
+        "  <material name=\"tool\"><color rgba=\"0.75 0.78 0.80 1\"/></material>"
+    );
     let r = robot.body_radius_m;
     // Each link draws a cylinder to the next joint's origin and a sphere at its own.
     let next_offset = |i: usize| -> Vector3<f64> {
@@ -80,7 +90,12 @@ pub fn to_urdf(robot: &Robot) -> String {
         "    <visual>\n      <origin xyz=\"0 0 0.01\" rpy=\"0 0 0\"/>\n      <geometry><cylinder radius=\"{}\" length=\"0.02\"/></geometry>\n      <material name=\"body\"/>\n    </visual>",
         clean(2.0 * r)
     );
-    cylinder_between(&mut out, &robot.joints[0].parent_from_joint.translation.vector, r, "body");
+    cylinder_between(
+        &mut out,
+        &robot.joints[0].parent_from_joint.translation.vector,
+        r,
+        "body",
+    );
     let _ = writeln!(out, "  </link>");
     for i in 0..N_JOINTS {
         let _ = writeln!(out, "  <link name=\"link_{}\">", i + 1);
@@ -99,13 +114,31 @@ pub fn to_urdf(robot: &Robot) -> String {
     );
     let _ = writeln!(out, "  </link>");
     for (i, j) in robot.joints.iter().enumerate() {
-        let parent = if i == 0 { "base_link".to_string() } else { format!("link_{i}") };
-        let kind = if j.is_continuous() { "continuous" } else { "revolute" };
+        let parent = if i == 0 {
+            "base_link".to_string()
+        } else {
+            format!("link_{i}")
+        };
+        let kind = if j.is_continuous() {
+            "continuous"
+        } else {
+            "revolute"
+        };
         let a = j.axis;
         let _ = writeln!(out, "  <joint name=\"{}\" type=\"{kind}\">", j.name);
-        let _ = writeln!(out, "    <parent link=\"{parent}\"/>\n    <child link=\"link_{}\"/>", i + 1);
+        let _ = writeln!(
+            out,
+            "    <parent link=\"{parent}\"/>\n    <child link=\"link_{}\"/>",
+            i + 1
+        );
         let _ = writeln!(out, "    <origin {}/>", xyz_rpy(&j.parent_from_joint));
-        let _ = writeln!(out, "    <axis xyz=\"{} {} {}\"/>", clean(a.x), clean(a.y), clean(a.z));
+        let _ = writeln!(
+            out,
+            "    <axis xyz=\"{} {} {}\"/>",
+            clean(a.x),
+            clean(a.y),
+            clean(a.z)
+        );
         let (lo, hi) = j.limits.unwrap_or((0.0, 0.0));
         let _ = writeln!(
             out,
@@ -117,7 +150,10 @@ pub fn to_urdf(robot: &Robot) -> String {
         let _ = writeln!(out, "  </joint>");
     }
     let _ = writeln!(out, "  <joint name=\"tool_joint\" type=\"fixed\">");
-    let _ = writeln!(out, "    <parent link=\"link_{N_JOINTS}\"/>\n    <child link=\"{TOOL_LINK}\"/>");
+    let _ = writeln!(
+        out,
+        "    <parent link=\"link_{N_JOINTS}\"/>\n    <child link=\"{TOOL_LINK}\"/>"
+    );
     let _ = writeln!(out, "    <origin {}/>", xyz_rpy(&robot.flange_from_tool));
     let _ = writeln!(out, "  </joint>");
     let _ = writeln!(out, "</robot>");
@@ -129,7 +165,9 @@ fn pose(p: &urdf_rs::Pose) -> Isometry3<f64> {
 }
 
 fn bad(detail: impl Into<String>) -> RobotError {
-    RobotError::Description { detail: detail.into() }
+    RobotError::Description {
+        detail: detail.into(),
+    }
 }
 
 /// Reads a serial six-joint chain from URDF text. The chain runs from the root link to the
@@ -147,27 +185,39 @@ pub fn from_urdf(text: &str) -> Result<Robot, RobotError> {
         .filter(|n| !children.contains(n))
         .collect();
     let [root] = roots.as_slice() else {
-        return Err(bad(format!("expected one root link, found {}", roots.len())));
+        return Err(bad(format!(
+            "expected one root link, found {}",
+            roots.len()
+        )));
     };
     // Deepest path from the root, counting movable joints.
-    fn walk<'a>(doc: &'a urdf_rs::Robot, link: &str, depth: usize) -> Option<Vec<&'a urdf_rs::Joint>> {
+    fn walk<'a>(
+        doc: &'a urdf_rs::Robot,
+        link: &str,
+        depth: usize,
+    ) -> Option<Vec<&'a urdf_rs::Joint>> {
         if depth > 256 {
             return None;
         }
         let mut best: Vec<&urdf_rs::Joint> = Vec::new();
         let movable = |p: &Vec<&urdf_rs::Joint>| {
-            p.iter().filter(|j| !matches!(j.joint_type, urdf_rs::JointType::Fixed)).count()
+            p.iter()
+                .filter(|j| !matches!(j.joint_type, urdf_rs::JointType::Fixed))
+                .count()
         };
         for j in doc.joints.iter().filter(|j| j.parent.link == link) {
             let mut path = vec![j];
             path.extend(walk(doc, &j.child.link, depth + 1)?);
-            if movable(&path) > movable(&best) || (movable(&path) == movable(&best) && path.len() > best.len()) {
+            if movable(&path) > movable(&best)
+                || (movable(&path) == movable(&best) && path.len() > best.len())
+            {
                 best = path;
             }
         }
         Some(best)
     }
-    let path = walk(&doc, root, 0).ok_or_else(|| bad("the joint tree has a cycle or is too deep"))?;
+    let path =
+        walk(&doc, root, 0).ok_or_else(|| bad("the joint tree has a cycle or is too deep"))?;
     let mut joints: Vec<JointSpec> = Vec::new();
     let mut pending = Isometry3::identity();
     for j in path {
@@ -181,14 +231,20 @@ pub fn from_urdf(text: &str) -> Result<Robot, RobotError> {
                 }
                 let limits = match j.joint_type {
                     T::Revolute => {
-                        if !(j.limit.lower < j.limit.upper) {
+                        if j.limit.lower.partial_cmp(&j.limit.upper)
+                            != Some(std::cmp::Ordering::Less)
+                        {
                             return Err(bad(format!("joint {} has empty limits", j.name)));
                         }
                         Some((j.limit.lower, j.limit.upper))
                     }
                     _ => None,
                 };
-                let velocity = if j.limit.velocity > 0.0 { j.limit.velocity } else { 1.0 };
+                let velocity = if j.limit.velocity > 0.0 {
+                    j.limit.velocity
+                } else {
+                    1.0
+                };
                 joints.push(JointSpec {
                     name: j.name.clone(),
                     parent_from_joint: pending * pose(&j.origin),
@@ -208,9 +264,11 @@ pub fn from_urdf(text: &str) -> Result<Robot, RobotError> {
         }
     }
     let count = joints.len();
-    let joints: [JointSpec; N_JOINTS] = joints
-        .try_into()
-        .map_err(|_| bad(format!("the chain has {count} movable joints; vlink needs exactly {N_JOINTS}")))?;
+    let joints: [JointSpec; N_JOINTS] = joints.try_into().map_err(|_| {
+        bad(format!(
+            "the chain has {count} movable joints; vlink needs exactly {N_JOINTS}"
+        ))
+    })?;
     let mut robot = Robot {
         name: doc.name.clone(),
         joints,
@@ -230,7 +288,10 @@ mod tests {
 
     #[test]
     fn urdf_round_trip_matches_the_dh_model() {
-        for (table, robot) in [(arms::jaco2_dh(), arms::jaco2()), (arms::ur5e_dh(), arms::ur5e())] {
+        for (table, robot) in [
+            (arms::jaco2_dh(), arms::jaco2()),
+            (arms::ur5e_dh(), arms::ur5e()),
+        ] {
             let loaded = from_urdf(&to_urdf(&robot)).expect("our own URDF loads");
             assert_eq!(loaded.name, robot.name);
             let mut rng = SplitMix64::new(3);
@@ -253,8 +314,14 @@ mod tests {
 
     #[test]
     fn bad_descriptions_are_named() {
-        assert!(from_urdf("<robot").unwrap_err().to_string().contains("not valid URDF"));
-        let five = to_urdf(&arms::jaco2()).replace("type=\"continuous\">\n    <parent link=\"link_5\"", "type=\"fixed\">\n    <parent link=\"link_5\"");
+        assert!(from_urdf("<robot")
+            .unwrap_err()
+            .to_string()
+            .contains("not valid URDF"));
+        let five = to_urdf(&arms::jaco2()).replace(
+            "type=\"continuous\">\n    <parent link=\"link_5\"",
+            "type=\"fixed\">\n    <parent link=\"link_5\"",
+        );
         let err = from_urdf(&five).unwrap_err().to_string();
         assert!(err.contains("5 movable joints"), "{err}");
     }

@@ -99,8 +99,8 @@ pub fn validate(robot: &Robot, wps: &[Waypoint], opts: &PlanOptions) -> Validati
             worst_axis = Some((axis, w.segment.label()));
         }
         let d = rpy_deviation(&tool.rotation, &w.target_rotation);
-        for k in 0..3 {
-            r.max_rpy_deviation_rad[k] = r.max_rpy_deviation_rad[k].max(d[k].abs());
+        for (m, dk) in r.max_rpy_deviation_rad.iter_mut().zip(d) {
+            *m = m.max(dk.abs());
         }
     }
     // Dynamics, move by move: a move is the run of waypoints of one segment plus the waypoint
@@ -118,15 +118,15 @@ pub fn validate(robot: &Robot, wps: &[Waypoint], opts: &PlanOptions) -> Validati
         if dts.iter().all(|&d| d > 0.0) {
             let (vel, acc) = joint_kinematics(&qs, &dts);
             for v in &vel {
-                for i in 0..N_JOINTS {
-                    let lim = robot.joints[i].max_velocity * opts.speed_scale;
-                    r.max_velocity_ratio = r.max_velocity_ratio.max(v[i].abs() / lim);
+                for (vi, j) in v.iter().zip(&robot.joints) {
+                    let lim = j.max_velocity * opts.speed_scale;
+                    r.max_velocity_ratio = r.max_velocity_ratio.max(vi.abs() / lim);
                 }
             }
             for a in &acc {
-                for i in 0..N_JOINTS {
-                    let lim = robot.joints[i].max_acceleration * opts.speed_scale;
-                    r.max_acceleration_ratio = r.max_acceleration_ratio.max(a[i].abs() / lim);
+                for (ai, j) in a.iter().zip(&robot.joints) {
+                    let lim = j.max_acceleration * opts.speed_scale;
+                    r.max_acceleration_ratio = r.max_acceleration_ratio.max(ai.abs() / lim);
                 }
             }
             for (pair, dt) in run.windows(2).zip(&dts) {
@@ -135,11 +135,16 @@ pub fn validate(robot: &Robot, wps: &[Waypoint], opts: &PlanOptions) -> Validati
                 r.max_tool_speed_m_s = r.max_tool_speed_m_s.max((b - a).norm() / dt);
             }
         } else {
-            r.reasons.push(format!("time does not advance while the arm {}", segment.label()));
+            r.reasons.push(format!(
+                "time does not advance while the arm {}",
+                segment.label()
+            ));
         }
         for pair in run.windows(2) {
             for i in 0..N_JOINTS {
-                r.max_joint_step_rad = r.max_joint_step_rad.max((pair[1].q[i] - pair[0].q[i]).abs());
+                r.max_joint_step_rad = r
+                    .max_joint_step_rad
+                    .max((pair[1].q[i] - pair[0].q[i]).abs());
             }
         }
         k = e + 1;

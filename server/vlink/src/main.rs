@@ -1,1 +1,609 @@
-fn main(){}
+//! `vlink`: the operator console's command line. Until the server lands, the engine's tools:
+//! fk, ik, plan, sweep, urdf, bench and a demo of the paper's scenario.
+
+#![cfg_attr(test, allow(clippy::unwrap_used))]
+
+mod args;
+mod bench;
+mod wire;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+use vlink_engine::ik::{self, Goal, IkOptions, Require};
+use vlink_engine::plan::{self, PlanOptions, Task};
+use vlink_engine::{pose, scenario, urdf, Robot};
+
+#[derive(Parser)]
+#[command(
+    name = "vlink",
+    version,
+    about = "Keeps an arm with a locked joint working: locked-joint IK, planning and validation."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Clone)]
+struct ArmArgs {
+    /// Built-in arm: jaco2 (the paper's Kinova Jaco2 j2n6s300) or ur5e.
+    #[arg(long, default_value = "jaco2")]
+    arm: String,
+    /// A URDF file with a serial chain of six revolute or continuous joints, instead of --arm.
+    #[arg(long)]
+    urdf: Option<PathBuf>,
+}
+
+#[derive(Args, Clone)]
+struct PlanArgs {
+    /// Hover height above the pick and place points, m.
+    #[arg(long, default_value = "0.10", allow_hyphen_values = true)]
+    hover: String,
+    /// Fraction of the joints' velocity and acceleration limits, (0, 1].
+    #[arg(long, default_value = "0.10", allow_hyphen_values = true)]
+    speed_scale: String,
+    /// How far the approach axis may tilt from vertical while grasping, deg.
+    #[arg(long, default_value = "20", allow_hyphen_values = true)]
+    axis_tolerance_deg: String,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RequireArg {
+    Position,
+    Axis,
+    Full,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BenchKind {
+    Ik,
+    Plan,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Forward kinematics: the tool frame for six actuator angles (deg).
+    Fk {
+        /// Actuator angles q1,..,q6 in degrees.
+        #[arg(long, allow_hyphen_values = true)]
+        joints: String,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// Inverse kinematics, with locked joints.
+    Ik {
+        /// x,y,z in metres, optionally followed by roll,pitch,yaw in degrees (R = Rz(yaw) Ry(pitch) Rx(roll)).
+        #[arg(long, allow_hyphen_values = true)]
+        target: String,
+        /// A locked joint: JOINT=DEGREES (repeatable, up to two).
+        #[arg(long, allow_hyphen_values = true)]
+        lock: Vec<String>,
+        /// Seed q1,..,q6 in degrees (default: the middle of the limits).
+        #[arg(long, allow_hyphen_values = true)]
+        seed: Option<String>,
+        /// What must be met (default: full with an orientation and no lock, axis with a lock, position without an orientation).
+        #[arg(long, value_enum)]
+        require: Option<RequireArg>,
+        /// Tolerance on the approach axis when it is required, deg (default: exact).
+        #[arg(long, default_value = "0", allow_hyphen_values = true)]
+        axis_tolerance_deg: String,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// Plan a pick-and-place (or a point-to-point move) for the healthy, unaware and adapted arm.
+    Plan {
+        /// Pick point x,y,z in metres.
+        #[arg(long, allow_hyphen_values = true)]
+        pick: Option<String>,
+        /// Place point x,y,z in metres.
+        #[arg(long, allow_hyphen_values = true)]
+        place: Option<String>,
+        /// Point-to-point instead: the target x,y,z in metres.
+        #[arg(long, allow_hyphen_values = true, conflicts_with_all = ["pick", "place"])]
+        to: Option<String>,
+        /// Start q1,..,q6 in degrees (default: the arm's home).
+        #[arg(long, allow_hyphen_values = true)]
+        start: Option<String>,
+        /// A locked joint: JOINT=DEGREES (repeatable, up to two).
+        #[arg(long, allow_hyphen_values = true)]
+        lock: Vec<String>,
+        #[command(flatten)]
+        plan: PlanArgs,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// The paper's Table II: pick at A, place at C, with each joint locked at each angle.
+    Sweep {
+        /// Joints to lock, one at a time.
+        #[arg(long, default_value = "1,2,3,4,5,6")]
+        joints: String,
+        /// Locked angles, deg.
+        #[arg(
+            long,
+            default_value = "30,50,70,90,110,130,150",
+            allow_hyphen_values = true
+        )]
+        angles: String,
+        #[command(flatten)]
+        plan: PlanArgs,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// Print the arm as URDF (assets/<arm>.urdf is this output).
+    Urdf {
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// Benchmarks: ik (TRAC-IK's protocol) or plan.
+    Bench {
+        /// Which benchmark.
+        #[arg(value_enum)]
+        which: BenchKind,
+        /// IK targets per case.
+        #[arg(long, default_value_t = 10_000)]
+        samples: usize,
+        /// IK timeout per solve, ms.
+        #[arg(long, default_value = "5")]
+        timeout_ms: String,
+        /// Planning runs to take the median of.
+        #[arg(long, default_value_t = 30)]
+        runs: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// The paper's scenario: joint 3 stuck at 50 deg, pick at A, place at C, and the Table II sweep.
+    Demo,
+}
+
+/// A failed command: what to print and how to exit.
+struct Failure(String);
+
+impl From<String> for Failure {
+    fn from(s: String) -> Self {
+        Failure(s)
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                let _ = e.print();
+                return if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
+                    ExitCode::from(2)
+                } else {
+                    ExitCode::SUCCESS
+                };
+            }
+            let text = e.to_string();
+            let first = text
+                .lines()
+                .next()
+                .unwrap_or("invalid arguments")
+                .trim_start_matches("error: ");
+            eprintln!("vlink: {first} (see vlink --help)");
+            return ExitCode::from(2);
+        }
+    };
+    match run(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Failure(msg)) => {
+            eprintln!("vlink: {msg}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn print_json<T: serde::Serialize>(v: &T) -> Result<(), Failure> {
+    let s =
+        serde_json::to_string_pretty(v).map_err(|e| format!("cannot encode the result: {e}"))?;
+    println!("{s}");
+    Ok(())
+}
+
+fn number(flag: &str, text: &str) -> Result<f64, String> {
+    Ok(args::numbers(flag, text, &[1])?[0])
+}
+
+fn plan_options(p: &PlanArgs) -> Result<PlanOptions, String> {
+    let opts = PlanOptions {
+        hover_m: number("--hover", &p.hover)?,
+        speed_scale: number("--speed-scale", &p.speed_scale)?,
+        axis_tolerance_rad: number("--axis-tolerance-deg", &p.axis_tolerance_deg)?.to_radians(),
+        ..PlanOptions::default()
+    };
+    if !(opts.hover_m > 0.0 && opts.hover_m <= 0.5) {
+        return Err(format!(
+            "--hover: must be in (0, 0.5] m, got {}",
+            opts.hover_m
+        ));
+    }
+    if !(opts.speed_scale > 0.0 && opts.speed_scale <= 1.0) {
+        return Err(format!(
+            "--speed-scale: must be in (0, 1], got {}",
+            opts.speed_scale
+        ));
+    }
+    let tol = opts.axis_tolerance_rad.to_degrees();
+    if !(tol > 0.0 && tol <= 90.0) {
+        return Err(format!(
+            "--axis-tolerance-deg: must be in (0, 90], got {tol}"
+        ));
+    }
+    Ok(opts)
+}
+
+fn check_locks(locks: &vlink_engine::Locks) -> Result<(), String> {
+    if locks.count() > 2 {
+        return Err(format!(
+            "--lock: at most two joints may be locked, got {}",
+            locks.count()
+        ));
+    }
+    Ok(())
+}
+
+fn run(command: Command) -> Result<(), Failure> {
+    match command {
+        Command::Fk { joints, json, arm } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            let q = args::joints_deg("--joints", &joints, &robot)?;
+            let out = wire::Fk::new(&robot, &q);
+            if json {
+                return print_json(&out);
+            }
+            let p = out.position_m;
+            println!("position_m: {:.6} {:.6} {:.6}", p[0], p[1], p[2]);
+            for row in out.rotation {
+                println!("rotation:   {:9.6} {:9.6} {:9.6}", row[0], row[1], row[2]);
+            }
+            let r = out.rpy_deg;
+            println!("rpy_deg:    {:.3} {:.3} {:.3}", r[0], r[1], r[2]);
+            Ok(())
+        }
+        Command::Ik {
+            target,
+            lock,
+            seed,
+            require,
+            axis_tolerance_deg,
+            json,
+            arm,
+        } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            let v = args::numbers("--target", &target, &[3, 6])?;
+            let locks = args::locks(&lock, &robot)?;
+            check_locks(&locks)?;
+            let seed = match seed {
+                Some(s) => args::joints_deg("--seed", &s, &robot)?,
+                None => robot.mid_limits(),
+            };
+            let rotation = (v.len() == 6)
+                .then(|| pose::from_rpy(v[3].to_radians(), v[4].to_radians(), v[5].to_radians()));
+            let require = match (require, rotation.is_some(), locks.count() > 0) {
+                (Some(RequireArg::Position), _, _) => Require::Position,
+                (Some(RequireArg::Axis), true, _) => Require::Axis,
+                (Some(RequireArg::Full), true, _) => Require::Full,
+                (Some(_), false, _) => {
+                    return Err("--require axis and full need roll,pitch,yaw in --target"
+                        .to_string()
+                        .into())
+                }
+                (None, false, _) => Require::Position,
+                (None, true, false) => Require::Full,
+                (None, true, true) => Require::Axis,
+            };
+            let axis_tolerance = number("--axis-tolerance-deg", &axis_tolerance_deg)?;
+            if !(0.0..=90.0).contains(&axis_tolerance) {
+                return Err(format!(
+                    "--axis-tolerance-deg: must be in [0, 90], got {axis_tolerance}"
+                )
+                .into());
+            }
+            let goal = Goal {
+                position: nalgebra::Vector3::new(v[0], v[1], v[2]),
+                rotation,
+                require,
+                axis_tolerance_rad: axis_tolerance.to_radians(),
+            };
+            let required = match require {
+                Require::Position => "position",
+                Require::Axis => "axis",
+                Require::Full => "full",
+            };
+            let answer = ik::solve(&robot, &goal, &locks, &seed, &IkOptions::default())
+                .map_err(|e| e.to_string())?;
+            let out = match &answer {
+                Ok(s) => wire::Ik::new(s, required, None),
+                Err(u) => wire::Ik::new(&u.best, required, Some(u.reason.clone())),
+            };
+            if json {
+                return print_json(&out);
+            }
+            let q: Vec<String> = out.q_deg.iter().map(|a| format!("{a:.3}")).collect();
+            println!("status: {}", out.status);
+            println!("q_deg: {}", q.join(","));
+            println!("position_error_mm: {:.4}", out.position_error_mm);
+            if let (Some(a), Some(o)) = (out.axis_error_deg, out.orientation_error_deg) {
+                println!("axis_error_deg: {a:.4}\norientation_error_deg: {o:.4}");
+            }
+            if let Some(r) = &out.reason {
+                println!("reason: {r}");
+            }
+            Ok(())
+        }
+        Command::Plan {
+            pick,
+            place,
+            to,
+            start,
+            lock,
+            plan: p,
+            json,
+            arm,
+        } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            let task = match (pick, place, to) {
+                (Some(a), Some(b), None) => Task::PickAndPlace {
+                    pick_m: args::point_m("--pick", &a)?,
+                    place_m: args::point_m("--place", &b)?,
+                },
+                (None, None, Some(t)) => Task::PointToPoint {
+                    target_m: args::point_m("--to", &t)?,
+                },
+                _ => return Err("give --pick and --place, or --to".to_string().into()),
+            };
+            let start = match start {
+                Some(s) => args::joints_deg("--start", &s, &robot)?,
+                None => robot.home,
+            };
+            let locks = args::locks(&lock, &robot)?;
+            check_locks(&locks)?;
+            let opts = plan_options(&p)?;
+            let c =
+                plan::compare(&robot, &start, &task, &locks, &opts).map_err(|e| e.to_string())?;
+            if json {
+                return print_json(&wire::Comparison::new(&robot, &c));
+            }
+            print_comparison(&robot, &task, &locks, &c);
+            Ok(())
+        }
+        Command::Sweep {
+            joints,
+            angles,
+            plan: p,
+            json,
+            arm,
+        } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            let joints = args::joint_list("--joints", &joints)?;
+            let angles: Vec<f64> = args::numbers("--angles", &angles, &[])?
+                .iter()
+                .map(|a| a.to_radians())
+                .collect();
+            let opts = plan_options(&p)?;
+            let cells = scenario::sweep(&robot, &joints, &angles, &opts);
+            let out = wire::Sweep {
+                cells: cells.iter().map(wire::CellOut::from).collect(),
+            };
+            if json {
+                return print_json(&out);
+            }
+            print_sweep(&out, &joints, &angles);
+            Ok(())
+        }
+        Command::Urdf { arm } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            print!("{}", urdf::to_urdf(&robot));
+            Ok(())
+        }
+        Command::Bench {
+            which,
+            samples,
+            timeout_ms,
+            runs,
+            json,
+            arm,
+        } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            let timeout = number("--timeout-ms", &timeout_ms)?;
+            if !(timeout > 0.0 && timeout <= 10_000.0) {
+                return Err(format!("--timeout-ms: must be in (0, 10000], got {timeout}").into());
+            }
+            if samples == 0 || runs == 0 {
+                return Err("--samples and --runs must be at least 1".to_string().into());
+            }
+            match which {
+                BenchKind::Ik => {
+                    let b = bench::ik(&robot, samples, Duration::from_secs_f64(timeout / 1e3))?;
+                    if json {
+                        return print_json(&b);
+                    }
+                    println!("IK, TRAC-IK protocol: {samples} targets per case, timeout {timeout} ms, success = every 6-D component < 1e-5");
+                    println!(
+                        "{:<10} {:<6} {:>9} {:>10} {:>10}",
+                        "case", "solver", "solved", "mean_us", "median_us"
+                    );
+                    for r in &b.ik {
+                        println!(
+                            "{:<10} {:<6} {:>8.2}% {:>10.1} {:>10.1}",
+                            r.case,
+                            r.solver,
+                            r.solve_rate * 100.0,
+                            r.mean_us,
+                            r.median_us
+                        );
+                    }
+                    Ok(())
+                }
+                BenchKind::Plan => {
+                    let b = bench::plan(&robot, runs)?;
+                    if json {
+                        return print_json(&b);
+                    }
+                    println!("paper pick-and-place, joint 3 locked at 50 deg (three plans): median {:.2} ms over {} runs (adapted ok: {})", b.plan.median_ms, b.plan.runs, b.plan.adapted_ok);
+                    println!("same task, joint 4 locked at 30 deg (three plans): median {:.2} ms (adapted ok: {})", b.plan_adapted_ok.median_ms, b.plan_adapted_ok.adapted_ok);
+                    println!(
+                        "Table II sweep, {} cells: {:.3} s ({} succeed)",
+                        b.sweep.cells, b.sweep.secs, b.sweep.successes
+                    );
+                    Ok(())
+                }
+            }
+        }
+        Command::Demo => {
+            let robot = vlink_engine::arms::jaco2();
+            let task = Task::PickAndPlace {
+                pick_m: scenario::POINT_A,
+                place_m: scenario::POINT_C,
+            };
+            let opts = PlanOptions::default();
+            for (joint, angle) in [(3, 50.0), (4, 30.0)] {
+                let locks = vlink_engine::Locks::one(&robot, joint, f64::to_radians(angle))
+                    .map_err(|e| e.to_string())?;
+                let c = plan::compare(&robot, &robot.home, &task, &locks, &opts)
+                    .map_err(|e| e.to_string())?;
+                print_comparison(&robot, &task, &locks, &c);
+                println!();
+            }
+            let angles = scenario::TABLE2_ANGLES_DEG.map(f64::to_radians);
+            let joints = [1, 2, 3, 4, 5, 6];
+            let cells = scenario::sweep(&robot, &joints, &angles, &opts);
+            let out = wire::Sweep {
+                cells: cells.iter().map(wire::CellOut::from).collect(),
+            };
+            print_sweep(&out, &joints, &angles);
+            Ok(())
+        }
+    }
+}
+
+fn print_comparison(
+    robot: &Robot,
+    task: &Task,
+    locks: &vlink_engine::Locks,
+    c: &plan::PlanComparison,
+) {
+    let fault = if locks.count() > 0 {
+        locks.describe()
+    } else {
+        "no joint locked".to_string()
+    };
+    match task {
+        Task::PickAndPlace {
+            pick_m: a,
+            place_m: b,
+        } => println!(
+            "{}: pick at ({:.3}, {:.3}, {:.3}) m, place at ({:.3}, {:.3}, {:.3}) m, {fault}",
+            robot.name, a.x, a.y, a.z, b.x, b.y, b.z
+        ),
+        Task::PointToPoint { target_m: t } => println!(
+            "{}: move to ({:.3}, {:.3}, {:.3}) m, {fault}",
+            robot.name, t.x, t.y, t.z
+        ),
+    }
+    println!(
+        "{:<10} {:<5} {:>14} {:>13} {:>22} {:>9} {:>10}",
+        "plan", "", "task error mm", "axis err deg", "roll/pitch/yaw dev deg", "secs", "waypoints"
+    );
+    for (name, p) in [
+        ("healthy", &c.healthy),
+        ("unadapted", &c.unadapted),
+        ("adapted", &c.adapted),
+    ] {
+        let r = &p.report;
+        let d = r.max_rpy_deviation_rad.map(f64::to_degrees);
+        println!(
+            "{:<10} {:<5} {:>14.2} {:>13.2} {:>22} {:>9.1} {:>10}",
+            name,
+            if r.ok { "PASS" } else { "FAIL" },
+            r.task_position_error_m * 1e3,
+            r.max_axis_error_rad.to_degrees(),
+            format!("{:.1}/{:.1}/{:.1}", d[0], d[1], d[2]),
+            r.duration_secs,
+            p.waypoints.len()
+        );
+        for reason in &r.reasons {
+            println!("    - {reason}");
+        }
+        for note in &r.notes {
+            println!("    note: {note}");
+        }
+    }
+}
+
+fn print_sweep(out: &wire::Sweep, joints: &[usize], angles: &[f64]) {
+    println!("Table II sweep: pick at A, place at C from home, one joint locked (ours / paper's; . = not in the paper)");
+    let mut header = format!("{:>8}", "angle");
+    for j in joints {
+        header += &format!(" {:>13}", format!("joint {j}"));
+    }
+    println!("{header}");
+    for a in angles {
+        let mut line = format!("{:>8.1}", a.to_degrees());
+        for j in joints {
+            let cell = out
+                .cells
+                .iter()
+                .find(|c| c.joint == *j && (c.angle_deg - a.to_degrees()).abs() < 1e-9);
+            let text = match cell {
+                Some(c) => format!(
+                    "{} / {}",
+                    if c.success { "ok" } else { "FAIL" },
+                    match c.paper_success {
+                        Some(true) => "ok",
+                        Some(false) => "FAIL",
+                        None => ".",
+                    }
+                ),
+                None => "-".into(),
+            };
+            line += &format!(" {text:>13}");
+        }
+        println!("{line}");
+    }
+    let agree = out
+        .cells
+        .iter()
+        .filter(|c| c.paper_success == Some(c.success))
+        .count();
+    let compared = out
+        .cells
+        .iter()
+        .filter(|c| c.paper_success.is_some())
+        .count();
+    if compared > 0 {
+        println!("agreement with the paper's Table II: {agree} of {compared} cells");
+    }
+    println!("reasons:");
+    for c in out.cells.iter().filter(|c| !c.success) {
+        println!(
+            "  joint {} at {:.0} deg: {}",
+            c.joint, c.angle_deg, c.reason
+        );
+    }
+}
