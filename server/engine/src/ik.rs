@@ -479,12 +479,27 @@ fn levenberg_marquardt(
 /// `n - V V^T` for the eigenvectors V of `j^T j` with non-negligible eigenvalues (`j`'s row space):
 /// the projector onto the part of `n`'s range that `j` does not see (`j`'s rows lie in it).
 fn null_projector<const K: usize>(n: &Matrix6<f64>, j: &SMatrix<f64, K, 6>) -> Matrix6<f64> {
-    let eig = nalgebra::linalg::SymmetricEigen::new(j.transpose() * j);
+    // P = n - J^T (J J^T)^+ J, with the pseudo-inverse from the eigenpairs of the small K x K
+    // matrix J J^T (K <= 3, padded to 3 x 3): rank-deficient rows drop out exactly.
+    let jjt = j * j.transpose();
+    if let Some(inv) = jjt.try_inverse() {
+        // Well conditioned (condition number below 1e4): the closed form.
+        if inv.norm() * jjt.trace() < 1e8 {
+            return n - j.transpose() * inv * j;
+        }
+    }
+    let padded = nalgebra::Matrix3::from_fn(|r, c| if r < K && c < K { jjt[(r, c)] } else { 0.0 });
+    let eig = nalgebra::linalg::SymmetricEigen::new(padded);
+    let largest = eig.eigenvalues.amax();
     let mut p = *n;
     for (k, &ev) in eig.eigenvalues.iter().enumerate() {
-        if ev > 1e-14 {
-            let v = eig.eigenvectors.column(k);
-            p -= v * v.transpose();
+        if ev > 1e-12 * largest.max(1e-300) && ev > 1e-18 {
+            let u = eig.eigenvectors.column(k);
+            let mut w = Vector6::zeros();
+            for r in 0..K {
+                w += j.row(r).transpose() * u[r];
+            }
+            p -= w * w.transpose() / ev;
         }
     }
     p
@@ -599,6 +614,7 @@ fn task_priority(
     mut q: Joints,
     opts: &IkOptions,
 ) -> (Joints, usize) {
+    let free_joints = N_JOINTS - locks.count();
     let mut selection = Matrix6::<f64>::identity();
     for i in 0..N_JOINTS {
         if locks.is_locked(i) {
@@ -642,16 +658,21 @@ fn task_priority(
         let p1 = damped_pinv(&l.j1, lambda1);
         let mut dq = p1 * l.e1;
         if let Some((e2, j2, e3, j3)) = &l.oriented {
-            // Exact null-space projectors (from the SVD), so that lower levels cannot leak into
-            // higher ones; the damped inverses only shape the steps.
+            // Exact null-space projectors, so that lower levels cannot leak into higher ones;
+            // the damped inverses only shape the steps.
             let n1 = null_projector(&selection, &l.j1);
             let j2n = j2 * n1;
             let p2 = damped_pinv(&j2n, adaptive_damping(&j2n, 0.05, 0.1) + 1e-6);
             dq += clip(p2 * (e2 - j2 * dq), 0.2);
-            let n2 = null_projector(&n1, &j2n);
-            let j3n = j3 * n2;
-            let p3 = damped_pinv(&j3n, adaptive_damping(&j3n, 0.1, 0.1) + 1e-6);
-            dq += clip(p3 * (SVector::<f64, 1>::new(*e3) - j3 * dq), 0.2);
+            // With five free joints or fewer and the axis rows of full rank, position and axis
+            // use every degree of freedom: the roll has no room, skip its level.
+            let roll_has_room = free_joints > 5 || manipulability(&j2n) < 1e-4;
+            if roll_has_room {
+                let n2 = null_projector(&n1, &j2n);
+                let j3n = j3 * n2;
+                let p3 = damped_pinv(&j3n, adaptive_damping(&j3n, 0.1, 0.1) + 1e-6);
+                dq += clip(p3 * (SVector::<f64, 1>::new(*e3) - j3 * dq), 0.2);
+            }
         }
         let dq = limit_step(dq);
         // Backtrack while the weighted position-and-axis error grows; progress on the position
