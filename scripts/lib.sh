@@ -1,0 +1,86 @@
+# Shared set-up for scripts/run.sh and scripts/test.sh (sourced, not run).
+# Installs what vlink needs on a Debian or Ubuntu machine when it is missing: a C toolchain,
+# the Rust toolchain, and (as the project grows) the system libraries listed below.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+
+say() { printf '[vlink] %s\n' "$*" >&2; }
+
+if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
+
+# Debian packages the build needs.
+APT_PACKAGES=(build-essential pkg-config ca-certificates curl)
+
+apt_updated=0
+apt_install() {
+  if ! command -v apt-get >/dev/null 2>&1; then
+    say "missing packages ($*) and no apt-get: install them by hand"
+    exit 1
+  fi
+  if [ "$apt_updated" -eq 0 ]; then
+    say "apt-get update"
+    $SUDO apt-get update -qq
+    apt_updated=1
+  fi
+  say "apt-get install $*"
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "$@" >/dev/null
+}
+
+ensure_apt_packages() {
+  local missing=()
+  for p in "$@"; do
+    dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+  done
+  # A machine with a working C compiler and pkg-config does not need build-essential itself.
+  if command -v cc >/dev/null 2>&1 && command -v make >/dev/null 2>&1; then
+    missing=("${missing[@]/build-essential}")
+  fi
+  local wanted=()
+  for p in "${missing[@]}"; do [ -n "$p" ] && wanted+=("$p"); done
+  if [ "${#wanted[@]}" -gt 0 ]; then apt_install "${wanted[@]}"; fi
+}
+
+ensure_rust() {
+  if ! command -v cargo >/dev/null 2>&1 && [ -f "$HOME/.cargo/env" ]; then
+    # shellcheck disable=SC1091
+    . "$HOME/.cargo/env"
+  fi
+  if ! command -v cargo >/dev/null 2>&1; then
+    say "no Rust toolchain: installing rustup (stable, minimal profile)"
+    if curl -fsSL https://sh.rustup.rs -o /tmp/rustup-init.sh; then
+      sh /tmp/rustup-init.sh -y --profile minimal --component rustfmt,clippy >/dev/null
+      # shellcheck disable=SC1091
+      . "$HOME/.cargo/env"
+    else
+      say "rustup is out of reach; trying Debian's cargo"
+      apt_install cargo rustc rustfmt rust-clippy || true
+    fi
+  fi
+  command -v cargo >/dev/null 2>&1 || { say "no cargo after set-up: install Rust 1.85 or newer"; exit 1; }
+  local v
+  v="$(rustc --version | awk '{print $2}')"
+  if [ "$(printf '%s\n%s\n' "1.85.0" "$v" | sort -V | head -n1)" != "1.85.0" ]; then
+    if command -v rustup >/dev/null 2>&1; then
+      say "Rust $v is older than 1.85: updating"
+      rustup update stable >/dev/null
+    else
+      say "Rust $v is older than 1.85, which vlink needs: install a newer toolchain"
+      exit 1
+    fi
+  fi
+}
+
+ensure_rust_components() {
+  if command -v rustup >/dev/null 2>&1; then
+    for c in rustfmt clippy; do
+      rustup component list --installed 2>/dev/null | grep -q "^$c" || rustup component add "$c" >/dev/null 2>&1 || true
+    done
+  fi
+}
+
+setup() {
+  ensure_apt_packages "${APT_PACKAGES[@]}"
+  ensure_rust
+}
