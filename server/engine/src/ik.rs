@@ -727,9 +727,13 @@ fn explain(robot: &Robot, goal: &Goal, locks: &Locks, best: &IkSolution) -> Stri
     let limits = if at_limits.is_empty() {
         String::new()
     } else {
-        format!(" ({} at its limit)", at_limits.join(", "))
+        let verb = if at_limits.len() == 1 { "at its limit" } else { "at their limits" };
+        format!(" ({} {verb})", at_limits.join(" and "))
     };
-    if !best.met.position {
+    let axis_missed = goal.require >= Require::Axis && !best.met.axis;
+    // A position within a tenth of a millimetre that the solver did not polish further is not
+    // the story when the axis is far off: tell the axis.
+    if !best.met.position && !(axis_missed && best.position_error_m < 1e-4) {
         let d = (goal.position - robot.shoulder_in_base().coords).norm();
         let reach = robot.reach_bound_m();
         if d > reach {
@@ -740,12 +744,12 @@ fn explain(robot: &Robot, goal: &Goal, locks: &Locks, best: &IkSolution) -> Stri
             );
         }
         return format!(
-            "{context}the tool gets no closer than {:.1} mm to the target position{limits}",
+            "{context}the tool gets no closer than {:.2} mm to the target position{limits}",
             best.position_error_m * 1e3
         );
     }
     let axis = best.axis_error_rad.unwrap_or(0.0).to_degrees();
-    if goal.require >= Require::Axis && !best.met.axis {
+    if axis_missed {
         return format!(
             "{context}the position is reachable but the approach axis is not: best {axis:.2} deg off{limits}"
         );
