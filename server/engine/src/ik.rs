@@ -727,7 +727,11 @@ fn explain(robot: &Robot, goal: &Goal, locks: &Locks, best: &IkSolution) -> Stri
     let limits = if at_limits.is_empty() {
         String::new()
     } else {
-        let verb = if at_limits.len() == 1 { "at its limit" } else { "at their limits" };
+        let verb = if at_limits.len() == 1 {
+            "at its limit"
+        } else {
+            "at their limits"
+        };
         format!(" ({} {verb})", at_limits.join(" and "))
     };
     let axis_missed = goal.require >= Require::Axis && !best.met.axis;
