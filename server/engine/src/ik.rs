@@ -737,7 +737,8 @@ fn explain(robot: &Robot, goal: &Goal, locks: &Locks, best: &IkSolution) -> Stri
     let axis_missed = goal.require >= Require::Axis && !best.met.axis;
     // A position within a tenth of a millimetre that the solver did not polish further is not
     // the story when the axis is far off: tell the axis.
-    if !best.met.position && !(axis_missed && best.position_error_m < 1e-4) {
+    let only_unpolished = axis_missed && best.position_error_m < 1e-4;
+    if !best.met.position && !only_unpolished {
         let d = (goal.position - robot.shoulder_in_base().coords).norm();
         let reach = robot.reach_bound_m();
         if d > reach {
