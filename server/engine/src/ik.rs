@@ -707,6 +707,30 @@ fn task_priority(
             break;
         }
     }
+    // Polish: the lower levels' second-order pull can leave the position a hair short of the
+    // tolerance. A few steps on the position alone (the axis held in its null space when it is
+    // required) finish it.
+    for _ in 0..10 {
+        if l.e1.amax() < opts.tolerance_m || l.e1.norm() > 1e-3 {
+            break;
+        }
+        its += 1;
+        let p1 = damped_pinv(&l.j1, 1e-12);
+        let mut dq = p1 * l.e1;
+        if let (Require::Axis | Require::Full, Some((e2, j2, _, _))) = (goal.require, &l.oriented) {
+            let n1 = null_projector(&selection, &l.j1);
+            let j2n = j2 * n1;
+            let p2 = damped_pinv(&j2n, adaptive_damping(&j2n, 0.05, 0.1) + 1e-6);
+            dq += clip(p2 * (e2 - j2 * dq), 0.05);
+        }
+        let q_try = clamp_step(robot, &q, &limit_step(dq), 1.0);
+        let l_try = levels(robot, goal, locks, &q_try);
+        if l_try.e1.norm() >= l.e1.norm() {
+            break;
+        }
+        q = q_try;
+        l = l_try;
+    }
     (q, its)
 }
 
@@ -838,6 +862,78 @@ mod tests {
                 }
             }
             assert!(solved >= n - 2, "joint {joint}: {solved}/{n}");
+        }
+    }
+
+    #[test]
+    fn two_locked_joints_and_another_arm() {
+        // Two locks (the paper's future work): position goals from configurations that hold
+        // both joints, on the Jaco2 and on the UR5e.
+        for robot in [arms::jaco2(), arms::ur5e()] {
+            let mut rng = SplitMix64::new(21);
+            let mut solved = 0;
+            let mut total = 0;
+            let n = 100;
+            for _ in 0..n {
+                let q = sample(&robot, &mut rng);
+                let locks = Locks::one(&robot, 3, q[2])
+                    .and_then(|l| l.with(&robot, 5, q[4]))
+                    .expect("locks");
+                let goal = Goal::position(robot.fk(&q).translation.vector);
+                let opts = IkOptions {
+                    time_budget: Duration::from_secs(1),
+                    ..Default::default()
+                };
+                // A target where the four free joints are singular for the position (joint 3
+                // straight, say) sits on the workspace's boundary; damped steps approach it only
+                // slowly, so those are left out of the count.
+                let (_, mut jac) = robot.jacobian(&q);
+                zero_locked_columns(&mut jac, &locks);
+                let jp: SMatrix<f64, 3, 6> = jac.fixed_rows::<3>(0).into_owned();
+                let smallest = nalgebra::linalg::SymmetricEigen::new(jp * jp.transpose())
+                    .eigenvalues
+                    .min();
+                if smallest.max(0.0).sqrt() < 0.02 {
+                    continue;
+                }
+                total += 1;
+                let r = solve(&robot, &goal, &locks, &robot.mid_limits(), &opts).expect("valid");
+                if let Ok(s) = r {
+                    assert!(s.position_error_m < 2e-6, "{}", s.position_error_m);
+                    assert_eq!((s.q[2], s.q[4]), (q[2], q[4]));
+                    robot.check_joints(&s.q).expect("within limits");
+                    solved += 1;
+                }
+            }
+            assert!(
+                total > 60 && solved == total,
+                "{}: {solved}/{total}",
+                robot.name
+            );
+            // And full poses with one lock on this arm too.
+            let mut solved = 0;
+            for _ in 0..n {
+                let q = sample(&robot, &mut rng);
+                let target = robot.fk(&q);
+                let locks = Locks::one(&robot, 2, q[1]).expect("lock");
+                let opts = IkOptions {
+                    time_budget: Duration::from_secs(1),
+                    ..Default::default()
+                };
+                if let Ok(s) = solve(
+                    &robot,
+                    &Goal::pose(&target),
+                    &locks,
+                    &robot.mid_limits(),
+                    &opts,
+                )
+                .expect("valid")
+                {
+                    check_pose(&robot, &s.q, &target);
+                    solved += 1;
+                }
+            }
+            assert!(solved >= n - 2, "{} locked 2: {solved}/{n}", robot.name);
         }
     }
 

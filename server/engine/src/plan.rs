@@ -813,6 +813,33 @@ mod tests {
     }
 
     #[test]
+    fn point_to_point_of_figs_7_and_8() {
+        // Start to (0.20, -0.45, 0.02) with joint 3 stuck at 70 deg.
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        let task = Task::PointToPoint {
+            target_m: scenario::P2P_END,
+        };
+        let fault = Locks::one(&robot, 3, 70f64.to_radians()).expect("lock");
+        let c = compare(&robot, &robot.home, &task, &fault, &opts).expect("valid");
+        assert!(c.healthy.report.ok, "{:?}", c.healthy.report.reasons);
+        assert!(c.adapted.report.ok, "{:?}", c.adapted.report.reasons);
+        let last = c.adapted.waypoints.last().expect("waypoints");
+        assert!((robot.fk(&last.q_actual).translation.vector - scenario::P2P_END).norm() < 1e-4);
+        assert!(!c.unadapted.report.ok);
+        assert!(c
+            .unadapted
+            .report
+            .reasons
+            .iter()
+            .any(|r| r.contains("misses its target")));
+        // Time runs from rest to rest within the limits.
+        assert!(c.adapted.report.max_velocity_ratio <= 1.0 + 1e-6);
+        assert!(c.adapted.report.max_acceleration_ratio <= 1.0 + 1e-6);
+        assert!(c.adapted.report.duration_secs > 1.0);
+    }
+
+    #[test]
     fn ur5e_plans_too() {
         let robot = arms::ur5e();
         let task = Task::PickAndPlace {

@@ -183,8 +183,13 @@ pub fn validate(robot: &Robot, wps: &[Waypoint], opts: &PlanOptions) -> Validati
         ));
     }
     if r.task_position_error_m > opts.position_tolerance_m {
+        let what = if wps[last].segment == Segment::Move {
+            "its target"
+        } else {
+            "its grip or release point"
+        };
         r.reasons.push(format!(
-            "the tool misses its grip or release point by {:.1} mm (tolerance {:.1} mm)",
+            "the tool misses {what} by {:.1} mm (tolerance {:.1} mm)",
             r.task_position_error_m * 1e3,
             opts.position_tolerance_m * 1e3
         ));
