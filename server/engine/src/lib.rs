@@ -16,11 +16,14 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))]
 
 pub mod arms;
+pub mod camera;
 pub mod dh;
+pub mod handeye;
 pub mod ik;
 pub mod paper_ik;
 pub mod plan;
 pub mod pose;
+pub mod recover;
 pub mod rng;
 pub mod robot;
 pub mod scenario;

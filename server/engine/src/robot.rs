@@ -160,6 +160,26 @@ impl Robot {
         (frames.tool, jac)
     }
 
+    /// `(base_from_joint_j_before, joint_j_after_from_tool)` for 0-based joint `j`: the chain
+    /// up to joint j's origin and the chain after its rotation, so that
+    /// `fk(q) = before * R(axis_j, q_j) * after`.
+    pub fn split(&self, q: &Joints, j: usize) -> (Isometry3<f64>, Isometry3<f64>) {
+        let mut before = Isometry3::identity();
+        for i in 0..j {
+            before = before
+                * self.joints[i].parent_from_joint
+                * UnitQuaternion::from_axis_angle(&self.joints[i].axis, q[i]);
+        }
+        before *= self.joints[j].parent_from_joint;
+        let mut after = Isometry3::identity();
+        for i in j + 1..N_JOINTS {
+            after = after
+                * self.joints[i].parent_from_joint
+                * UnitQuaternion::from_axis_angle(&self.joints[i].axis, q[i]);
+        }
+        (before, after * self.flange_from_tool)
+    }
+
     /// Joint origins in the base frame (the points the table clearance check watches).
     pub fn joint_points(&self, q: &Joints) -> [Point3<f64>; N_JOINTS] {
         let f = self.frames(q);

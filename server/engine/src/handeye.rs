@@ -1,0 +1,445 @@
+//! Hand-eye calibration math for the eye-to-hand cell (camera fixed near the base, tag on the
+//! tool): residuals of a calibration against its samples, the tag mounting from a camera pose,
+//! a joint refinement of both transforms (and optionally the intrinsics, with a prior) on the
+//! corner pixels, and the choice of well-conditioned sample poses. OpenCV's closed-form solvers
+//! (Tsai, Park, Horaud, Andreff, Daniilidis, Shah, Li) live in the vision crate; they give this
+//! refinement its starting point.
+
+use crate::camera::{project_tag, tag_faces_camera, Intrinsics};
+use crate::rng::SplitMix64;
+use crate::robot::{Joints, Robot, N_JOINTS};
+use nalgebra::{
+    DMatrix, DVector, Isometry3, Translation3, UnitQuaternion, Vector2, Vector3, Vector6,
+};
+
+/// One calibration sample: the healthy arm's joint readings and the tag's corners in the image
+/// (OpenCV pixel convention), plus the tag pose PnP measured from them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Joint readings, rad.
+    pub q: Joints,
+    /// Corner pixels in AprilTag's order, OpenCV convention.
+    pub corners_px: [Vector2<f64>; 4],
+    /// The measured tag pose.
+    pub camera_from_tag: Isometry3<f64>,
+}
+
+/// The result of a hand-eye calibration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandEye {
+    /// The camera in the robot's base frame.
+    pub base_from_camera: Isometry3<f64>,
+    /// The tag on the tool.
+    pub tool_from_tag: Isometry3<f64>,
+}
+
+impl HandEye {
+    /// Where the calibration predicts the tag in the camera for joints `q`.
+    pub fn camera_from_tag(&self, robot: &Robot, q: &Joints) -> Isometry3<f64> {
+        self.base_from_camera.inverse() * robot.fk(q) * self.tool_from_tag
+    }
+}
+
+/// How well a calibration explains its samples.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Residuals {
+    /// Mean distance between the predicted and the measured tag position, m.
+    pub mean_m: f64,
+    /// Largest such distance, m.
+    pub max_m: f64,
+    /// Mean rotation between predicted and measured tag orientation, rad.
+    pub mean_rad: f64,
+    /// Largest, rad.
+    pub max_rad: f64,
+    /// RMS of the corner reprojection error, px.
+    pub rms_px: f64,
+}
+
+/// Residuals of `he` over `samples`.
+pub fn residuals(
+    robot: &Robot,
+    k: &Intrinsics,
+    tag_size_m: f64,
+    samples: &[Sample],
+    he: &HandEye,
+) -> Residuals {
+    let mut r = Residuals::default();
+    let mut sq = 0.0;
+    let mut n_px = 0;
+    for s in samples {
+        let predicted = he.camera_from_tag(robot, &s.q);
+        let dt = (predicted.translation.vector - s.camera_from_tag.translation.vector).norm();
+        let dr = predicted.rotation.angle_to(&s.camera_from_tag.rotation);
+        r.mean_m += dt;
+        r.mean_rad += dr;
+        r.max_m = r.max_m.max(dt);
+        r.max_rad = r.max_rad.max(dr);
+        match project_tag(k, &predicted, tag_size_m) {
+            Some(px) => {
+                for (p, o) in px.iter().zip(&s.corners_px) {
+                    sq += (p - o).norm_squared();
+                    n_px += 1;
+                }
+            }
+            None => {
+                sq += 1e6;
+                n_px += 1;
+            }
+        }
+    }
+    let n = samples.len().max(1) as f64;
+    r.mean_m /= n;
+    r.mean_rad /= n;
+    r.rms_px = (sq / n_px.max(1) as f64).sqrt();
+    r
+}
+
+/// The tag mounting implied by a camera pose: the average over the samples of
+/// `tool_from_base * base_from_camera * camera_from_tag`.
+pub fn tool_from_tag_given_camera(
+    robot: &Robot,
+    samples: &[Sample],
+    base_from_camera: &Isometry3<f64>,
+) -> Isometry3<f64> {
+    let each: Vec<Isometry3<f64>> = samples
+        .iter()
+        .map(|s| robot.fk(&s.q).inverse() * base_from_camera * s.camera_from_tag)
+        .collect();
+    average(&each)
+}
+
+/// The mean of rigid transforms: arithmetic mean of translations, normalised mean of aligned
+/// quaternions (the chordal L2 mean, fine for rotations within tens of degrees of each other).
+pub fn average(ts: &[Isometry3<f64>]) -> Isometry3<f64> {
+    let Some(first) = ts.first() else {
+        return Isometry3::identity();
+    };
+    let mut t = Vector3::zeros();
+    let mut q = nalgebra::Vector4::zeros();
+    let reference = first.rotation.coords;
+    for x in ts {
+        t += x.translation.vector;
+        let c = x.rotation.coords;
+        q += if c.dot(&reference) < 0.0 { -c } else { c };
+    }
+    let n = ts.len() as f64;
+    Isometry3::from_parts(
+        Translation3::from(t / n),
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(q / n)),
+    )
+}
+
+/// A prior on the intrinsics for the joint refinement: the nominal values and their standard
+/// deviations (px). Distortion stays at its nominal value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IntrinsicsPrior {
+    /// Nominal intrinsics.
+    pub nominal: Intrinsics,
+    /// Standard deviation of fx and fy, px.
+    pub focal_sigma_px: f64,
+    /// Standard deviation of cx and cy, px.
+    pub center_sigma_px: f64,
+}
+
+fn exp6(v: &[f64]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(v[3], v[4], v[5]),
+        UnitQuaternion::from_scaled_axis(Vector3::new(v[0], v[1], v[2])),
+    )
+}
+
+/// The refined calibration, the intrinsics it used (refined when a prior was given), and the
+/// final RMS reprojection error, px.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Refined {
+    /// The calibration.
+    pub hand_eye: HandEye,
+    /// The intrinsics.
+    pub intrinsics: Intrinsics,
+    /// RMS corner reprojection error, px.
+    pub rms_px: f64,
+    /// Iterations used.
+    pub iterations: usize,
+}
+
+/// Refines `init` by Levenberg-Marquardt on every sample's corner pixels: both transforms (12
+/// parameters, as corrections on the left of each), and with a prior the four pinhole
+/// intrinsics too (a MAP estimate). Pixel residuals make the metres and the radians commensurate
+/// by what the camera actually measures, which the closed-form solvers cannot.
+pub fn refine(
+    robot: &Robot,
+    samples: &[Sample],
+    init: &HandEye,
+    k: &Intrinsics,
+    tag_size_m: f64,
+    prior: Option<&IntrinsicsPrior>,
+) -> Refined {
+    let n_params = if prior.is_some() { 16 } else { 12 };
+    let build = |p: &DVector<f64>| -> (HandEye, Intrinsics) {
+        let he = HandEye {
+            base_from_camera: exp6(&p.as_slice()[0..6]) * init.base_from_camera,
+            tool_from_tag: init.tool_from_tag * exp6(&p.as_slice()[6..12]),
+        };
+        let mut kk = *k;
+        if prior.is_some() {
+            kk.fx += p[12];
+            kk.fy += p[13];
+            kk.cx += p[14];
+            kk.cy += p[15];
+        }
+        (he, kk)
+    };
+    let residual = |p: &DVector<f64>| -> DVector<f64> {
+        let (he, kk) = build(p);
+        let extra = if prior.is_some() { 4 } else { 0 };
+        let mut r = DVector::zeros(samples.len() * 8 + extra);
+        for (i, s) in samples.iter().enumerate() {
+            let predicted = he.camera_from_tag(robot, &s.q);
+            match project_tag(&kk, &predicted, tag_size_m) {
+                Some(px) => {
+                    for c in 0..4 {
+                        r[i * 8 + 2 * c] = px[c].x - s.corners_px[c].x;
+                        r[i * 8 + 2 * c + 1] = px[c].y - s.corners_px[c].y;
+                    }
+                }
+                None => {
+                    for c in 0..8 {
+                        r[i * 8 + c] = 1e3;
+                    }
+                }
+            }
+        }
+        if let Some(pr) = prior {
+            let base = samples.len() * 8;
+            r[base] = (kk.fx - pr.nominal.fx) / pr.focal_sigma_px;
+            r[base + 1] = (kk.fy - pr.nominal.fy) / pr.focal_sigma_px;
+            r[base + 2] = (kk.cx - pr.nominal.cx) / pr.center_sigma_px;
+            r[base + 3] = (kk.cy - pr.nominal.cy) / pr.center_sigma_px;
+        }
+        r
+    };
+    let mut p = DVector::zeros(n_params);
+    let mut r = residual(&p);
+    let mut cost = r.norm_squared();
+    let mut lambda = 1e-3;
+    let mut iterations = 0;
+    for _ in 0..50 {
+        iterations += 1;
+        let mut jac = DMatrix::zeros(r.len(), n_params);
+        for c in 0..n_params {
+            let h = if c < 12 { 1e-7 } else { 1e-4 };
+            let mut pp = p.clone();
+            pp[c] += h;
+            let rp = residual(&pp);
+            jac.set_column(c, &((rp - &r) / h));
+        }
+        let jtj = jac.transpose() * &jac;
+        let g = jac.transpose() * &r;
+        let mut improved = false;
+        for _ in 0..8 {
+            let mut a = jtj.clone();
+            for d in 0..n_params {
+                a[(d, d)] += lambda * (jtj[(d, d)] + 1e-9);
+            }
+            let Some(step) = a.cholesky().map(|c| c.solve(&(-&g))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let p_try = &p + &step;
+            let r_try = residual(&p_try);
+            let cost_try = r_try.norm_squared();
+            if cost_try < cost {
+                let rel = (cost - cost_try) / cost.max(1e-300);
+                p = p_try;
+                r = r_try;
+                cost = cost_try;
+                lambda = (lambda * 0.3).max(1e-12);
+                improved = rel > 1e-12;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    let (hand_eye, intrinsics) = build(&p);
+    let n_px = (samples.len() * 8).max(1) as f64;
+    let px_sq: f64 = r.iter().take(samples.len() * 8).map(|v| v * v).sum();
+    Refined {
+        hand_eye,
+        intrinsics,
+        rms_px: (px_sq / n_px).sqrt(),
+        iterations,
+    }
+}
+
+/// Why a sample was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum SampleError {
+    /// Too close to one already taken.
+    #[error("near-duplicate of sample {index}: {rotation_deg:.1} deg and {translation_mm:.0} mm from it")]
+    NearDuplicate {
+        /// The sample it duplicates.
+        index: usize,
+        /// Rotation between the two tool poses.
+        rotation_deg: f64,
+        /// Distance between them.
+        translation_mm: f64,
+    },
+}
+
+/// Minimum rotation between two calibration poses, rad, unless they are this far apart.
+pub const MIN_SAMPLE_ROTATION_RAD: f64 = 0.087; // 5 deg
+/// Minimum distance between two calibration poses, m, unless rotated apart.
+pub const MIN_SAMPLE_DISTANCE_M: f64 = 0.02;
+
+/// Refuses `q` when its tool pose is within 5 deg and 20 mm of an accepted one.
+pub fn check_new_sample(robot: &Robot, accepted: &[Joints], q: &Joints) -> Result<(), SampleError> {
+    let t = robot.fk(q);
+    for (index, a) in accepted.iter().enumerate() {
+        let u = robot.fk(a);
+        let rot = t.rotation.angle_to(&u.rotation);
+        let dist = (t.translation.vector - u.translation.vector).norm();
+        if rot < MIN_SAMPLE_ROTATION_RAD && dist < MIN_SAMPLE_DISTANCE_M {
+            return Err(SampleError::NearDuplicate {
+                index,
+                rotation_deg: rot.to_degrees(),
+                translation_mm: dist * 1e3,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Coverage of a sample set, for the operator.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Coverage {
+    /// Largest rotation between two sample poses, rad (variety of the relative motions).
+    pub max_pair_rotation_rad: f64,
+    /// Mean tilt of the tag away from facing the camera, rad (25 deg or more pins its rotation).
+    pub mean_tilt_rad: f64,
+    /// Fraction of a 4 x 4 grid over the image that has a tag centre in it.
+    pub image_coverage: f64,
+}
+
+/// Coverage of samples as the nominal model sees them.
+pub fn coverage(robot: &Robot, k: &Intrinsics, he: &HandEye, qs: &[Joints]) -> Coverage {
+    let mut c = Coverage::default();
+    let mut cells = [false; 16];
+    for (i, a) in qs.iter().enumerate() {
+        let ta = robot.fk(a);
+        for b in &qs[i + 1..] {
+            c.max_pair_rotation_rad = c
+                .max_pair_rotation_rad
+                .max(ta.rotation.angle_to(&robot.fk(b).rotation));
+        }
+        let ct = he.camera_from_tag(robot, a);
+        let normal = ct.rotation * -Vector3::z();
+        let to_cam = -ct.translation.vector.normalize();
+        c.mean_tilt_rad += normal.dot(&to_cam).clamp(-1.0, 1.0).acos();
+        if let Some(px) = k.project(&ct.translation.vector) {
+            let gx = ((px.x / k.width as f64) * 4.0).floor();
+            let gy = ((px.y / k.height as f64) * 4.0).floor();
+            if (0.0..4.0).contains(&gx) && (0.0..4.0).contains(&gy) {
+                cells[gy as usize * 4 + gx as usize] = true;
+            }
+        }
+    }
+    c.mean_tilt_rad /= qs.len().max(1) as f64;
+    c.image_coverage = cells.iter().filter(|&&x| x).count() as f64 / 16.0;
+    c
+}
+
+/// Whether the nominal model sees the whole tag for joints `q`: in front, facing within
+/// `max_tilt_rad`, every corner `margin_px` inside the image.
+pub fn tag_visible(
+    robot: &Robot,
+    k: &Intrinsics,
+    he: &HandEye,
+    tag_size_m: f64,
+    q: &Joints,
+    margin_px: f64,
+    max_tilt_rad: f64,
+) -> bool {
+    let ct = he.camera_from_tag(robot, q);
+    if !tag_faces_camera(&ct, max_tilt_rad.cos()) {
+        return false;
+    }
+    match project_tag(k, &ct, tag_size_m) {
+        Some(px) => px.iter().all(|p| k.contains(p, margin_px)),
+        None => false,
+    }
+}
+
+/// Chooses `n` calibration poses around `center` for good conditioning: each joint perturbed
+/// (up to 20 deg for joints 1-3, 45 deg for the wrist), kept when the nominal model sees the tag
+/// tilted 15-55 deg from frontal, within the joint limits and 5 cm above the table, then picked
+/// greedily to spread the tool's orientations (no near-duplicates).
+pub fn choose_poses(
+    robot: &Robot,
+    k: &Intrinsics,
+    nominal: &HandEye,
+    tag_size_m: f64,
+    center: &Joints,
+    n: usize,
+    seed: u64,
+) -> Vec<Joints> {
+    let mut rng = SplitMix64::new(seed);
+    let spread: [f64; N_JOINTS] = [20f64, 20.0, 20.0, 45.0, 45.0, 45.0].map(f64::to_radians);
+    let mut candidates: Vec<Joints> = Vec::new();
+    for _ in 0..4000 {
+        let q: Joints = std::array::from_fn(|i| center[i] + rng.range(-spread[i], spread[i]));
+        if robot.check_joints(&q).is_err() || robot.fk(&q).translation.vector.z < 0.05 {
+            continue;
+        }
+        let ct = nominal.camera_from_tag(robot, &q);
+        let normal = ct.rotation * -Vector3::z();
+        let tilt = normal
+            .dot(&-ct.translation.vector.normalize())
+            .clamp(-1.0, 1.0)
+            .acos();
+        if !(15f64.to_radians()..55f64.to_radians()).contains(&tilt) {
+            continue;
+        }
+        if tag_visible(robot, k, nominal, tag_size_m, &q, 40.0, 55f64.to_radians()) {
+            candidates.push(q);
+        }
+    }
+    let mut chosen: Vec<Joints> = Vec::new();
+    while chosen.len() < n && !candidates.is_empty() {
+        // The candidate whose tool orientation is farthest from every chosen one.
+        let mut best = (f64::NEG_INFINITY, 0usize);
+        for (ci, c) in candidates.iter().enumerate() {
+            let tc = robot.fk(c);
+            let d = chosen
+                .iter()
+                .map(|s| tc.rotation.angle_to(&robot.fk(s).rotation))
+                .fold(f64::INFINITY, f64::min);
+            let d = if chosen.is_empty() { 0.0 } else { d };
+            if d > best.0 {
+                best = (d, ci);
+            }
+        }
+        let q = candidates.swap_remove(best.1);
+        if check_new_sample(robot, &chosen, &q).is_ok() {
+            chosen.push(q);
+        }
+    }
+    chosen
+}
+
+/// A 6-vector `[rotation vector; translation]` of the difference `a^-1 b`.
+pub fn difference(a: &Isometry3<f64>, b: &Isometry3<f64>) -> Vector6<f64> {
+    let d = a.inverse() * b;
+    let r = d.rotation.scaled_axis();
+    Vector6::new(
+        r.x,
+        r.y,
+        r.z,
+        d.translation.vector.x,
+        d.translation.vector.y,
+        d.translation.vector.z,
+    )
+}

@@ -1,0 +1,492 @@
+//! Recovering a broken joint from what the camera sees (the "virtual link").
+//!
+//! - [`virtual_link_angle`]: the paper's eq. 6 for one frame, with atan2 instead of acos (which
+//!   loses the sign): the measured tool pose `base_from_camera * camera_from_tag * tag_from_tool`
+//!   and the healthy joints' readings leave one rotation about joint j's axis.
+//! - [`fit`]: the estimator vlink reports: the unknown angle(s) or offset fitted to the tag's corner
+//!   pixels over all frames and configurations at once (a bundle adjustment with one or two
+//!   unknowns), robust to dropped and outlying frames, with a 95 % interval.
+//! - [`rank_joints`]: which joint is broken, without being told: each hypothesis is scored by how
+//!   well one free angle explains the pixels.
+//! - [`propose_view`]: when the tag is out of view, a motion of the healthy joints that brings it
+//!   back for every angle the broken joint may have.
+
+use crate::camera::{project_tag, Intrinsics};
+use crate::handeye::{tag_visible, HandEye};
+use crate::rng::SplitMix64;
+use crate::robot::{wrap_pi, Joints, Robot, N_JOINTS};
+use nalgebra::{DMatrix, DVector, Isometry3, Vector2, Vector3};
+use std::f64::consts::PI;
+
+/// What the pipeline knows about the cell: the calibration, the intrinsics and the tag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cell {
+    /// The hand-eye calibration.
+    pub hand_eye: HandEye,
+    /// The camera's intrinsics.
+    pub intrinsics: Intrinsics,
+    /// Side of the tag's black square, m.
+    pub tag_size_m: f64,
+}
+
+/// One frame: the joint readings (a broken joint's reading is whatever its encoder says) and the
+/// tag's corners if it was detected.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Frame {
+    /// Encoder readings, rad.
+    pub q_reading: Joints,
+    /// Corners in AprilTag's order, OpenCV pixel convention; None when not detected.
+    pub corners_px: Option<[Vector2<f64>; 4]>,
+}
+
+/// What is unknown about the joints.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unknown {
+    /// Joint (0-based) locked at an unknown angle; its reading is ignored.
+    Locked(usize),
+    /// Joint (0-based) moves, but its reading is off by an unknown constant.
+    Offset(usize),
+    /// Two joints (0-based) locked at unknown angles.
+    TwoLocked(usize, usize),
+}
+
+impl Unknown {
+    fn dim(&self) -> usize {
+        match self {
+            Unknown::TwoLocked(..) => 2,
+            _ => 1,
+        }
+    }
+
+    /// The joint values for a frame's readings and the parameters.
+    pub fn joints(&self, reading: &Joints, p: &[f64]) -> Joints {
+        let mut q = *reading;
+        match *self {
+            Unknown::Locked(j) => q[j] = p[0],
+            Unknown::Offset(j) => q[j] = reading[j] + p[0],
+            Unknown::TwoLocked(a, b) => {
+                q[a] = p[0];
+                q[b] = p[1];
+            }
+        }
+        q
+    }
+
+    fn grid(&self, robot: &Robot) -> Vec<Vec<f64>> {
+        let range = |j: usize| -> Vec<f64> {
+            let (lo, hi) = robot.joints[j].limits.unwrap_or((-PI, PI));
+            let n = 180;
+            (0..n)
+                .map(|k| lo + (hi - lo) * (k as f64 + 0.5) / n as f64)
+                .collect()
+        };
+        match *self {
+            Unknown::Locked(j) => range(j).into_iter().map(|a| vec![a]).collect(),
+            Unknown::Offset(_) => (0..180)
+                .map(|k| vec![-PI + 2.0 * PI * (k as f64 + 0.5) / 180.0])
+                .collect(),
+            Unknown::TwoLocked(a, b) => {
+                let coarse = |j: usize| -> Vec<f64> {
+                    let (lo, hi) = robot.joints[j].limits.unwrap_or((-PI, PI));
+                    (0..48)
+                        .map(|k| lo + (hi - lo) * (k as f64 + 0.5) / 48.0)
+                        .collect()
+                };
+                let (ga, gb) = (coarse(a), coarse(b));
+                ga.iter()
+                    .flat_map(|x| gb.iter().map(move |y| vec![*x, *y]))
+                    .collect()
+            }
+        }
+    }
+}
+
+/// A fit's answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fit {
+    /// The parameters (angle or offset, rad), one or two.
+    pub params: Vec<f64>,
+    /// Half-width of the 95 % interval of each, rad.
+    pub ci95: Vec<f64>,
+    /// RMS corner residual over the frames used, px.
+    pub rms_px: f64,
+    /// Frames that went into the fit.
+    pub frames_used: usize,
+    /// Frames left out: no detection, or an outlier.
+    pub frames_dropped: usize,
+}
+
+/// Why a fit could not be made.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum RecoverError {
+    /// Too few frames with a detection.
+    #[error("the tag was detected in {detected} frames; at least {needed} are needed")]
+    TooFewFrames {
+        /// Frames with a detection.
+        detected: usize,
+        /// Frames needed.
+        needed: usize,
+    },
+    /// The joints given are not valid.
+    #[error("{0}")]
+    BadJoint(String),
+}
+
+fn frame_residuals(
+    robot: &Robot,
+    cell: &Cell,
+    unknown: &Unknown,
+    frame: &Frame,
+    p: &[f64],
+    out: &mut [f64],
+) {
+    let corners = frame
+        .corners_px
+        .as_ref()
+        .expect("only detected frames are fitted");
+    let q = unknown.joints(&frame.q_reading, p);
+    let ct = cell.hand_eye.camera_from_tag(robot, &q);
+    match project_tag(&cell.intrinsics, &ct, cell.tag_size_m) {
+        Some(px) => {
+            for c in 0..4 {
+                out[2 * c] = px[c].x - corners[c].x;
+                out[2 * c + 1] = px[c].y - corners[c].y;
+            }
+        }
+        None => out.iter_mut().for_each(|v| *v = 1e3),
+    }
+}
+
+fn cost(robot: &Robot, cell: &Cell, unknown: &Unknown, frames: &[&Frame], p: &[f64]) -> f64 {
+    let mut r = [0.0; 8];
+    frames
+        .iter()
+        .map(|f| {
+            frame_residuals(robot, cell, unknown, f, p, &mut r);
+            r.iter().map(|v| v * v).sum::<f64>()
+        })
+        .sum()
+}
+
+/// Gauss-Newton (with Levenberg damping) from `p0`; returns the parameters, the stacked
+/// Jacobian and residuals at the end.
+fn refine(
+    robot: &Robot,
+    cell: &Cell,
+    unknown: &Unknown,
+    frames: &[&Frame],
+    p0: Vec<f64>,
+) -> (Vec<f64>, DMatrix<f64>, DVector<f64>) {
+    let d = unknown.dim();
+    let n = frames.len() * 8;
+    let eval = |p: &[f64]| -> DVector<f64> {
+        let mut r = DVector::zeros(n);
+        for (i, f) in frames.iter().enumerate() {
+            frame_residuals(
+                robot,
+                cell,
+                unknown,
+                f,
+                p,
+                &mut r.as_mut_slice()[i * 8..i * 8 + 8],
+            );
+        }
+        r
+    };
+    let jacobian = |p: &[f64], r: &DVector<f64>| -> DMatrix<f64> {
+        let mut jac = DMatrix::zeros(n, d);
+        for c in 0..d {
+            let mut pp = p.to_vec();
+            pp[c] += 1e-7;
+            jac.set_column(c, &((eval(&pp) - r) / 1e-7));
+        }
+        jac
+    };
+    let mut p = p0;
+    let mut r = eval(&p);
+    let mut c = r.norm_squared();
+    let mut lambda = 1e-4;
+    for _ in 0..30 {
+        let jac = jacobian(&p, &r);
+        let jtj = jac.transpose() * &jac;
+        let g = jac.transpose() * &r;
+        let mut moved = false;
+        for _ in 0..6 {
+            let mut a = jtj.clone();
+            for i in 0..d {
+                a[(i, i)] += lambda * jtj[(i, i)] + 1e-12;
+            }
+            let Some(step) = a.lu().solve(&(-&g)) else {
+                break;
+            };
+            let p_try: Vec<f64> = p.iter().zip(step.iter()).map(|(x, s)| x + s).collect();
+            let r_try = eval(&p_try);
+            let c_try = r_try.norm_squared();
+            if c_try <= c {
+                let small = step.amax() < 1e-10;
+                p = p_try;
+                r = r_try;
+                c = c_try;
+                lambda = (lambda * 0.3).max(1e-12);
+                moved = !small;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !moved {
+            break;
+        }
+    }
+    let jac = jacobian(&p, &r);
+    (p, jac, r)
+}
+
+/// Fits `unknown` to every detected frame: a coarse grid over the joint's range on a subset of
+/// frames, Gauss-Newton on all of them, frames whose residual is an outlier (above 4 times the
+/// median and 2 px RMS) dropped and the fit repeated. The 95 % interval is the cluster-robust
+/// (per-frame sandwich) standard error times 1.96: it accounts for noise and for errors that are
+/// shared within a frame, not for a biased calibration.
+pub fn fit(
+    robot: &Robot,
+    cell: &Cell,
+    frames: &[Frame],
+    unknown: Unknown,
+) -> Result<Fit, RecoverError> {
+    let check = |j: usize| {
+        if j < N_JOINTS {
+            Ok(())
+        } else {
+            Err(RecoverError::BadJoint(format!("unknown joint {}", j + 1)))
+        }
+    };
+    match unknown {
+        Unknown::Locked(j) | Unknown::Offset(j) => check(j)?,
+        Unknown::TwoLocked(a, b) => {
+            check(a)?;
+            check(b)?;
+            if a == b {
+                return Err(RecoverError::BadJoint(
+                    "the two locked joints must differ".into(),
+                ));
+            }
+        }
+    }
+    let detected: Vec<&Frame> = frames.iter().filter(|f| f.corners_px.is_some()).collect();
+    let d = unknown.dim();
+    let needed = 2 * d;
+    if detected.len() < needed {
+        return Err(RecoverError::TooFewFrames {
+            detected: detected.len(),
+            needed,
+        });
+    }
+    // Coarse grid on up to 12 frames spread over the set.
+    let step = (detected.len() / 12).max(1);
+    let subset: Vec<&Frame> = detected.iter().step_by(step).copied().collect();
+    let mut best = (f64::INFINITY, vec![0.0; d]);
+    for p in unknown.grid(robot) {
+        let c = cost(robot, cell, &unknown, &subset, &p);
+        if c < best.0 {
+            best = (c, p);
+        }
+    }
+    let (mut p, mut jac, mut r) = refine(robot, cell, &unknown, &detected, best.1);
+    let mut used = detected.clone();
+    // Drop outlying frames once.
+    let per_frame: Vec<f64> = (0..used.len())
+        .map(|i| (r.rows(i * 8, 8).norm_squared() / 8.0).sqrt())
+        .collect();
+    let mut sorted = per_frame.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    let keep: Vec<bool> = per_frame
+        .iter()
+        .map(|&e| e <= (4.0 * median).max(2.0))
+        .collect();
+    if keep.iter().any(|k| !k) && keep.iter().filter(|k| **k).count() >= needed {
+        used = used
+            .iter()
+            .zip(&keep)
+            .filter(|(_, k)| **k)
+            .map(|(f, _)| *f)
+            .collect();
+        (p, jac, r) = refine(robot, cell, &unknown, &used, p);
+    }
+    // Cluster-robust covariance: (J^T J)^-1 (sum_k g_k g_k^T) (J^T J)^-1, g_k = J_k^T r_k.
+    let jtj = jac.transpose() * &jac;
+    let inv = jtj
+        .clone()
+        .try_inverse()
+        .unwrap_or_else(|| DMatrix::from_element(d, d, f64::INFINITY));
+    let mut meat = DMatrix::zeros(d, d);
+    for i in 0..used.len() {
+        let g = jac.rows(i * 8, 8).transpose() * r.rows(i * 8, 8);
+        meat += &g * g.transpose();
+    }
+    let m = used.len() as f64;
+    let cov = &inv * meat * &inv * (m / (m - d as f64).max(1.0));
+    // The sandwich alone can be optimistic with few frames; never report less than the
+    // plain least-squares interval.
+    let sigma2 = r.norm_squared() / ((r.len() - d).max(1)) as f64;
+    let plain = &inv * sigma2;
+    let ci95 = (0..d)
+        .map(|i| 1.96 * cov[(i, i)].max(plain[(i, i)]).sqrt())
+        .collect();
+    let params = match unknown {
+        Unknown::Offset(_) => p.iter().map(|&x| wrap_pi(x)).collect(),
+        _ => p,
+    };
+    Ok(Fit {
+        params,
+        ci95,
+        rms_px: (r.norm_squared() / r.len() as f64).sqrt(),
+        frames_used: used.len(),
+        frames_dropped: frames.len() - used.len(),
+    })
+}
+
+/// The paper's eq. 6 for one frame, with atan2: the angle of 0-based joint `j` that the measured
+/// tag pose implies, given the other joints' readings.
+pub fn virtual_link_angle(
+    robot: &Robot,
+    hand_eye: &HandEye,
+    q_reading: &Joints,
+    camera_from_tag: &Isometry3<f64>,
+    j: usize,
+) -> f64 {
+    let base_from_tool =
+        hand_eye.base_from_camera * camera_from_tag * hand_eye.tool_from_tag.inverse();
+    let (before, after) = robot.split(q_reading, j);
+    // before * R(axis, q_j) * after = base_from_tool
+    let m = (before.inverse() * base_from_tool * after.inverse())
+        .rotation
+        .to_rotation_matrix()
+        .into_inner();
+    let a = robot.joints[j].axis.into_inner();
+    let helper = if a.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let u = a.cross(&helper).normalize();
+    let v = a.cross(&u);
+    // The least-squares angle of the part of M that turns about a.
+    let cos = 0.5 * (u.dot(&(m * u)) + v.dot(&(m * v)));
+    let sin = 0.5 * (v.dot(&(m * u)) - u.dot(&(m * v)));
+    sin.atan2(cos)
+}
+
+/// One joint hypothesis and how well it explains the frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hypothesis {
+    /// 0-based joint.
+    pub joint: usize,
+    /// RMS corner residual with that joint free, px (lower is better).
+    pub rms_px: f64,
+    /// The angle it implies, rad.
+    pub angle: f64,
+}
+
+/// Scores every joint as the locked one, best first. A hypothesis that cannot be fitted scores
+/// infinity.
+pub fn rank_joints(robot: &Robot, cell: &Cell, frames: &[Frame]) -> Vec<Hypothesis> {
+    let mut out: Vec<Hypothesis> = (0..N_JOINTS)
+        .map(|j| match fit(robot, cell, frames, Unknown::Locked(j)) {
+            Ok(f) => Hypothesis {
+                joint: j,
+                rms_px: f.rms_px,
+                angle: f.params[0],
+            },
+            Err(_) => Hypothesis {
+                joint: j,
+                rms_px: f64::INFINITY,
+                angle: f64::NAN,
+            },
+        })
+        .collect();
+    out.sort_by(|a, b| a.rms_px.total_cmp(&b.rms_px));
+    out
+}
+
+/// A proposed motion of the healthy joints.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewProposal {
+    /// Joints to move to (the broken joint keeps its reading, which is ignored).
+    pub q: Joints,
+    /// Fraction of the broken joint's possible angles for which the tag is then in view.
+    pub visible_fraction: f64,
+    /// Largest healthy-joint change, rad.
+    pub max_change: f64,
+}
+
+/// A configuration of the healthy joints near `q` from which the tag is in view for as many of
+/// the broken joint's angles in `range` as possible (13 samples), preferring small motions.
+/// None when no candidate sees it at all.
+pub fn propose_view(
+    robot: &Robot,
+    cell: &Cell,
+    q: &Joints,
+    broken: usize,
+    range: (f64, f64),
+    seed: u64,
+) -> Option<ViewProposal> {
+    let samples: Vec<f64> = (0..13)
+        .map(|k| range.0 + (range.1 - range.0) * k as f64 / 12.0)
+        .collect();
+    let score = |c: &Joints| -> f64 {
+        let seen = samples
+            .iter()
+            .filter(|&&a| {
+                let mut x = *c;
+                x[broken] = a;
+                robot.check_joints(&x).is_ok()
+                    && tag_visible(
+                        robot,
+                        &cell.intrinsics,
+                        &cell.hand_eye,
+                        cell.tag_size_m,
+                        &x,
+                        20.0,
+                        60f64.to_radians(),
+                    )
+            })
+            .count();
+        seen as f64 / samples.len() as f64
+    };
+    let mut rng = SplitMix64::new(seed);
+    let mut best: Option<ViewProposal> = None;
+    for k in 0..3000 {
+        let reach = if k < 1000 { 0.35 } else { 0.9 };
+        let c: Joints = std::array::from_fn(|i| {
+            if i == broken || k == 0 {
+                q[i]
+            } else {
+                q[i] + rng.range(-reach, reach)
+            }
+        });
+        let s = score(&c);
+        if s == 0.0 {
+            continue;
+        }
+        let change = (0..N_JOINTS)
+            .filter(|&i| i != broken)
+            .map(|i| (c[i] - q[i]).abs())
+            .fold(0.0, f64::max);
+        let better = match &best {
+            None => true,
+            Some(b) => {
+                s > b.visible_fraction + 1e-9
+                    || ((s - b.visible_fraction).abs() < 1e-9 && change < b.max_change)
+            }
+        };
+        if better {
+            best = Some(ViewProposal {
+                q: c,
+                visible_fraction: s,
+                max_change: change,
+            });
+        }
+    }
+    best
+}
