@@ -139,6 +139,8 @@ pub struct IntrinsicsPrior {
     pub focal_sigma_px: f64,
     /// Standard deviation of cx and cy, px.
     pub center_sigma_px: f64,
+    /// Standard deviation of the radial coefficients k1 and k2 (0: keep them nominal).
+    pub radial_sigma: f64,
 }
 
 fn exp6(v: &[f64]) -> Isometry3<f64> {
@@ -164,7 +166,7 @@ pub struct Refined {
 
 /// Refines `init` by Levenberg-Marquardt on every sample's corner pixels: both transforms (12
 /// parameters, as corrections on the left of each), and with a prior the four pinhole
-/// intrinsics too (a MAP estimate). Pixel residuals make the metres and the radians commensurate
+/// intrinsics and optionally k1, k2 too (a MAP estimate). Pixel residuals make the metres and the radians commensurate
 /// by what the camera actually measures, which the closed-form solvers cannot.
 pub fn refine(
     robot: &Robot,
@@ -174,7 +176,12 @@ pub fn refine(
     tag_size_m: f64,
     prior: Option<&IntrinsicsPrior>,
 ) -> Refined {
-    let n_params = if prior.is_some() { 16 } else { 12 };
+    let radial = prior.is_some_and(|p| p.radial_sigma > 0.0);
+    let n_params = match (prior.is_some(), radial) {
+        (false, _) => 12,
+        (true, false) => 16,
+        (true, true) => 18,
+    };
     let build = |p: &DVector<f64>| -> (HandEye, Intrinsics) {
         let he = HandEye {
             base_from_camera: exp6(&p.as_slice()[0..6]) * init.base_from_camera,
@@ -187,11 +194,15 @@ pub fn refine(
             kk.cx += p[14];
             kk.cy += p[15];
         }
+        if radial {
+            kk.dist[0] += p[16];
+            kk.dist[1] += p[17];
+        }
         (he, kk)
     };
     let residual = |p: &DVector<f64>| -> DVector<f64> {
         let (he, kk) = build(p);
-        let extra = if prior.is_some() { 4 } else { 0 };
+        let extra = n_params - 12;
         let mut r = DVector::zeros(samples.len() * 8 + extra);
         for (i, s) in samples.iter().enumerate() {
             let predicted = he.camera_from_tag(robot, &s.q);
@@ -215,6 +226,10 @@ pub fn refine(
             r[base + 1] = (kk.fy - pr.nominal.fy) / pr.focal_sigma_px;
             r[base + 2] = (kk.cx - pr.nominal.cx) / pr.center_sigma_px;
             r[base + 3] = (kk.cy - pr.nominal.cy) / pr.center_sigma_px;
+            if radial {
+                r[base + 4] = (kk.dist[0] - pr.nominal.dist[0]) / pr.radial_sigma;
+                r[base + 5] = (kk.dist[1] - pr.nominal.dist[1]) / pr.radial_sigma;
+            }
         }
         r
     };
@@ -227,7 +242,11 @@ pub fn refine(
         iterations += 1;
         let mut jac = DMatrix::zeros(r.len(), n_params);
         for c in 0..n_params {
-            let h = if c < 12 { 1e-7 } else { 1e-4 };
+            let h = match c {
+                0..12 => 1e-7,
+                12..16 => 1e-4,
+                _ => 1e-7,
+            };
             let mut pp = p.clone();
             pp[c] += h;
             let rp = residual(&pp);

@@ -19,10 +19,13 @@ pub mod bundle;
 pub mod camera_info;
 pub mod detect;
 pub mod error;
+pub mod evaluate;
 pub mod handeye;
 pub mod image;
+pub mod pipeline;
 pub mod pose;
 pub mod sim;
+pub mod simulate;
 pub mod source;
 pub mod tag;
 

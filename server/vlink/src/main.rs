@@ -5,6 +5,7 @@
 
 mod args;
 mod bench;
+mod vision_cmd;
 mod wire;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -60,6 +61,14 @@ enum RequireArg {
 enum BenchKind {
     Ik,
     Plan,
+    Vision,
+    Recover,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum KindArg {
+    Locked,
+    EncoderOffset,
 }
 
 #[derive(Subcommand)]
@@ -162,6 +171,12 @@ enum Command {
         /// Planning runs to take the median of.
         #[arg(long, default_value_t = 30)]
         runs: usize,
+        /// Vision: frames; recover: frames per trial.
+        #[arg(long, default_value_t = 30)]
+        frames: usize,
+        /// Recover: angles per joint.
+        #[arg(long, default_value_t = 7)]
+        angles: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -170,10 +185,84 @@ enum Command {
     },
     /// The paper's scenario: joint 3 stuck at 50 deg, pick at A, place at C, and the Table II sweep.
     Demo,
+    /// Detect AprilTags in images (and their poses, with --camera and --tag-size).
+    Detect {
+        /// Image files.
+        images: Vec<PathBuf>,
+        /// Tag family.
+        #[arg(long, default_value = "tag36h11")]
+        family: String,
+        /// camera_info YAML, for the pose.
+        #[arg(long)]
+        camera: Option<PathBuf>,
+        /// Side of the tag's black square, m, for the pose.
+        #[arg(long)]
+        tag_size: Option<String>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Hand-eye calibration of a calibration bundle; writes BUNDLE/handeye.json.
+    Calibrate {
+        /// The bundle directory.
+        bundle: PathBuf,
+        /// One method only: tsai, park, horaud, andreff, daniilidis, shah, li (default: all, the best kept).
+        #[arg(long)]
+        method: Option<String>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// Recover a broken joint's angle (or encoder offset) from a recovery bundle.
+    Recover {
+        /// The bundle directory.
+        bundle: PathBuf,
+        /// handeye.json (default: the bundle's, or ../calibration/handeye.json beside it).
+        #[arg(long)]
+        handeye: Option<PathBuf>,
+        /// The broken joint, or two joints such as 3,5 (default: the best-ranked joint).
+        #[arg(long)]
+        joint: Option<String>,
+        /// What is wrong with it.
+        #[arg(long, value_enum, default_value = "locked")]
+        kind: KindArg,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
+    /// Simulate the cell: OUT/calibration, OUT/recovery and OUT/truth.json.
+    Simulate {
+        /// The broken joint(s), such as 3 or 3,5.
+        #[arg(long)]
+        joint: String,
+        /// The locked angle(s), actuator degrees.
+        #[arg(long, allow_hyphen_values = true)]
+        angle: Option<String>,
+        /// Instead of a lock: the joint moves and its encoder reads this many degrees off.
+        #[arg(long, allow_hyphen_values = true)]
+        offset: Option<String>,
+        /// Recovery frames.
+        #[arg(long, default_value_t = 30)]
+        frames: usize,
+        /// Calibration poses.
+        #[arg(long, default_value_t = 15)]
+        poses: usize,
+        /// Seed of the simulated world.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output directory.
+        out: PathBuf,
+        #[command(flatten)]
+        arm: ArmArgs,
+    },
 }
 
 /// A failed command: what to print and how to exit.
-struct Failure(String);
+pub(crate) struct Failure(pub(crate) String);
 
 impl From<String> for Failure {
     fn from(s: String) -> Self {
@@ -218,7 +307,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn print_json<T: serde::Serialize>(v: &T) -> Result<(), Failure> {
+pub(crate) fn print_json<T: serde::Serialize>(v: &T) -> Result<(), Failure> {
     let s =
         serde_json::to_string_pretty(v).map_err(|e| format!("cannot encode the result: {e}"))?;
     println!("{s}");
@@ -421,21 +510,14 @@ fn run(command: Command) -> Result<(), Failure> {
             print!("{}", urdf::to_urdf(&robot));
             Ok(())
         }
-        Command::Bench {
-            which,
-            samples,
-            timeout_ms,
-            runs,
-            json,
-            arm,
-        } => {
+        Command::Bench { which, samples, timeout_ms, runs, frames, angles, json, arm } => {
             let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
             let timeout = number("--timeout-ms", &timeout_ms)?;
             if !(timeout > 0.0 && timeout <= 10_000.0) {
                 return Err(format!("--timeout-ms: must be in (0, 10000], got {timeout}").into());
             }
-            if samples == 0 || runs == 0 {
-                return Err("--samples and --runs must be at least 1".to_string().into());
+            if samples == 0 || runs == 0 || frames == 0 || angles == 0 {
+                return Err("--samples, --runs, --frames and --angles must be at least 1".to_string().into());
             }
             match which {
                 BenchKind::Ik => {
@@ -460,6 +542,13 @@ fn run(command: Command) -> Result<(), Failure> {
                     }
                     Ok(())
                 }
+                BenchKind::Vision => Ok(vision_cmd::bench_vision(&robot, frames, json)?),
+                BenchKind::Recover => {
+                    if frames < 4 {
+                        return Err("--frames: at least 4 per trial".to_string().into());
+                    }
+                    Ok(vision_cmd::bench_recover(&robot, angles, frames, json)?)
+                }
                 BenchKind::Plan => {
                     let b = bench::plan(&robot, runs)?;
                     if json {
@@ -474,6 +563,52 @@ fn run(command: Command) -> Result<(), Failure> {
                     Ok(())
                 }
             }
+        }
+        Command::Detect { images, family, camera, tag_size, json } => {
+            let size = match tag_size {
+                Some(t) => Some(number("--tag-size", &t)?),
+                None => None,
+            };
+            Ok(vision_cmd::detect(&images, &family, camera.as_deref(), size, json)?)
+        }
+        Command::Calibrate { bundle, method, json, arm } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            Ok(vision_cmd::calibrate(&robot, &bundle, method.as_deref(), json)?)
+        }
+        Command::Recover { bundle, handeye, joint, kind, json, arm } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            let joints = match joint {
+                Some(j) => args::joint_list("--joint", &j)?,
+                None => Vec::new(),
+            };
+            if joints.len() > 2 {
+                return Err("--joint: one or two joints".to_string().into());
+            }
+            let kind = match kind {
+                KindArg::Locked => vlink_vision::pipeline::FaultKind::Locked,
+                KindArg::EncoderOffset => vlink_vision::pipeline::FaultKind::EncoderOffset,
+            };
+            Ok(vision_cmd::recover(&robot, &bundle, handeye.as_deref(), &joints, kind, json)?)
+        }
+        Command::Simulate { joint, angle, offset, frames, poses, seed, out, arm } => {
+            let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
+            let joints = args::joint_list("--joint", &joint)?;
+            if joints.len() > 2 {
+                return Err("--joint: one or two joints".to_string().into());
+            }
+            let offset = match offset {
+                Some(o) => Some(number("--offset", &o)?),
+                None => None,
+            };
+            let angles = match (&angle, offset) {
+                (Some(a), None) => args::numbers("--angle", a, &[joints.len()])?,
+                (None, Some(_)) => Vec::new(),
+                _ => return Err("give --angle (a locked joint) or --offset (an encoder offset)".to_string().into()),
+            };
+            if frames < 4 || poses < 3 {
+                return Err("--frames must be at least 4 and --poses at least 3".to_string().into());
+            }
+            Ok(vision_cmd::simulate(&robot, &joints, &angles, offset, frames, poses, seed, &out)?)
         }
         Command::Demo => {
             let robot = vlink_engine::arms::jaco2();

@@ -1,0 +1,202 @@
+//! The pipeline over bundles and frames: detection (with a search window around where the
+//! previous frame saw the tag, or where the calibration predicts it), tag poses, calibration
+//! samples, and the recovery of a broken joint.
+
+use crate::bundle::{Bundle, HandEyeFile, SampleLine};
+use crate::detect::{Detection, TagDetector, Window};
+use crate::error::VisionError;
+use crate::handeye::{calibrate, Calibration};
+use crate::image::GrayImage;
+use crate::pose::{self, TagPose};
+use nalgebra::Vector2;
+use vlink_engine::camera::{project_tag, Intrinsics};
+use vlink_engine::handeye::{HandEye, IntrinsicsPrior, Sample};
+use vlink_engine::recover::{self, Cell, Fit, Frame, Hypothesis, Unknown};
+use vlink_engine::robot::{Joints, N_JOINTS};
+use vlink_engine::Robot;
+
+/// One frame as the pipeline saw it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observed {
+    /// Encoder readings, rad.
+    pub q_reading: Joints,
+    /// Time, s.
+    pub t_secs: f64,
+    /// The tag's detection, if any (the bundle's tag id only).
+    pub detection: Option<Detection>,
+    /// Its pose with the intrinsics used.
+    pub pose: Option<TagPose>,
+    /// Whether a search window sufficed.
+    pub windowed: bool,
+}
+
+/// Tracks the tag from frame to frame: a window around the last detection, else around the
+/// calibration's prediction (when the joints are trusted), else the full frame.
+pub struct Tracker<'a> {
+    detector: &'a TagDetector,
+    intrinsics: Intrinsics,
+    tag_id: u32,
+    tag_size_m: f64,
+    last: Option<[Vector2<f64>; 4]>,
+    predictor: Option<(&'a Robot, HandEye)>,
+}
+
+impl<'a> Tracker<'a> {
+    /// A tracker; `predictor` predicts the tag from healthy joint readings.
+    pub fn new(detector: &'a TagDetector, intrinsics: Intrinsics, tag_id: u32, tag_size_m: f64, predictor: Option<(&'a Robot, HandEye)>) -> Self {
+        Self { detector, intrinsics, tag_id, tag_size_m, last: None, predictor }
+    }
+
+    /// Where the tag is expected in the next frame, as a window.
+    pub fn window(&self, q_reading: &Joints) -> Option<Window> {
+        let (w, h) = (self.intrinsics.width as usize, self.intrinsics.height as usize);
+        if let Some(c) = &self.last {
+            return Window::around(c, 24.0, w, h);
+        }
+        let (robot, he) = self.predictor.as_ref()?;
+        let px = project_tag(&self.intrinsics, &he.camera_from_tag(robot, q_reading), self.tag_size_m)?;
+        Window::around(&px, 40.0, w, h)
+    }
+
+    /// Detects and solves the pose in one frame.
+    pub fn observe(&mut self, image: &GrayImage, q_reading: &Joints, t_secs: f64) -> Result<Observed, VisionError> {
+        let window = self.window(q_reading);
+        let (found, windowed) = self.detector.detect_in(image, window)?;
+        let detection = found.into_iter().filter(|d| d.id == self.tag_id).max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin));
+        let pose = match &detection {
+            Some(d) => pose::solve(&self.intrinsics, &d.corners_opencv(), self.tag_size_m).ok(),
+            None => None,
+        };
+        self.last = detection.as_ref().map(|d| d.corners_opencv());
+        Ok(Observed { q_reading: *q_reading, t_secs, detection, pose, windowed })
+    }
+}
+
+fn q_rad(line: &SampleLine) -> Joints {
+    line.q_deg.map(f64::to_radians)
+}
+
+/// Observes every frame of a bundle.
+pub fn observe_bundle(bundle: &Bundle, detector: &TagDetector, intrinsics: &Intrinsics, predictor: Option<(&Robot, HandEye)>) -> Result<Vec<Observed>, VisionError> {
+    if detector.family() != bundle.tag.family {
+        return Err(VisionError::Format { path: bundle.dir.join("tag.json").to_string_lossy().into(), detail: format!("the detector decodes {}, the bundle's tag is {}", detector.family(), bundle.tag.family) });
+    }
+    let mut tracker = Tracker::new(detector, *intrinsics, bundle.tag.id, bundle.tag.size_m, predictor);
+    bundle
+        .samples
+        .iter()
+        .map(|s| {
+            let image = bundle.image(s)?;
+            if image.width != intrinsics.width as usize || image.height != intrinsics.height as usize {
+                return Err(VisionError::Format {
+                    path: s.image.clone(),
+                    detail: format!("image is {}x{}, camera.yaml says {}x{}", image.width, image.height, intrinsics.width, intrinsics.height),
+                });
+            }
+            tracker.observe(&image, &q_rad(s), s.t_secs)
+        })
+        .collect()
+}
+
+/// Calibration samples from observations (frames with a detection and a pose).
+pub fn samples(observed: &[Observed]) -> Vec<Sample> {
+    observed
+        .iter()
+        .filter_map(|o| {
+            let d = o.detection.as_ref()?;
+            let p = o.pose?;
+            Some(Sample { q: o.q_reading, corners_px: d.corners_opencv(), camera_from_tag: p.camera_from_tag })
+        })
+        .collect()
+}
+
+/// The default prior on the intrinsics: 1 % of the focal length, 5 px for the principal point,
+/// 0.02 for k1 and k2 (what a checkerboard calibration of a webcam leaves).
+pub fn default_prior(nominal: &Intrinsics) -> IntrinsicsPrior {
+    IntrinsicsPrior { nominal: *nominal, focal_sigma_px: 0.01 * nominal.fx, center_sigma_px: 5.0, radial_sigma: 0.02 }
+}
+
+/// Calibrates from a calibration bundle.
+pub fn calibrate_bundle(robot: &Robot, bundle: &Bundle, detector: &TagDetector, methods: &[&str], refine_intrinsics: bool) -> Result<(Calibration, usize), VisionError> {
+    let observed = observe_bundle(bundle, detector, &bundle.camera, None)?;
+    let s = samples(&observed);
+    let prior = default_prior(&bundle.camera);
+    let cal = calibrate(robot, &s, &bundle.camera, bundle.tag.size_m, refine_intrinsics.then_some(&prior), methods)?;
+    Ok((cal, s.len()))
+}
+
+/// How a joint is broken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultKind {
+    /// Locked at an unknown angle.
+    Locked,
+    /// Moves, but its encoder is off by a constant.
+    EncoderOffset,
+}
+
+/// A recovery's answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recovery {
+    /// 0-based joint(s) fitted.
+    pub joints: Vec<usize>,
+    /// What was fitted.
+    pub kind: FaultKind,
+    /// The fit (for an offset: the correction to add to the reading).
+    pub fit: Fit,
+    /// Every joint hypothesis, best first (locked model, one joint).
+    pub ranking: Vec<Hypothesis>,
+    /// The paper's per-frame eq. 6 (atan2), for the first joint, one per frame with a pose.
+    pub virtual_link: Vec<f64>,
+    /// The estimate as frames accumulate: (frames, estimate, ci95).
+    pub history: Vec<(usize, f64, f64)>,
+    /// The first frame count at which the interval was narrower than the target.
+    pub converged_at: Option<usize>,
+    /// Frames in the bundle.
+    pub frames_total: usize,
+}
+
+/// Recovers the broken joint(s) from observations. `joints` empty: the best-ranked joint.
+pub fn recover(robot: &Robot, cell: &Cell, observed: &[Observed], joints: &[usize], kind: FaultKind, target_ci95: f64) -> Result<Recovery, VisionError> {
+    let frames: Vec<Frame> = observed.iter().map(|o| Frame { q_reading: o.q_reading, corners_px: o.detection.as_ref().map(|d| d.corners_opencv()) }).collect();
+    let ranking = recover::rank_joints(robot, cell, &frames);
+    let joints: Vec<usize> = if joints.is_empty() { ranking.first().map(|h| vec![h.joint]).unwrap_or_default() } else { joints.to_vec() };
+    if joints.iter().any(|&j| j >= N_JOINTS) || joints.is_empty() || joints.len() > 2 {
+        return Err(VisionError::Calibration("one or two joints, numbered 1 to 6".into()));
+    }
+    let unknown = match (kind, joints.as_slice()) {
+        (FaultKind::Locked, [j]) => Unknown::Locked(*j),
+        (FaultKind::EncoderOffset, [j]) => Unknown::Offset(*j),
+        (FaultKind::Locked, [a, b]) => Unknown::TwoLocked(*a, *b),
+        _ => return Err(VisionError::Calibration("an encoder offset is estimated for one joint at a time".into())),
+    };
+    let fit = recover::fit(robot, cell, &frames, unknown).map_err(|e| VisionError::Calibration(e.to_string()))?;
+    let virtual_link = observed
+        .iter()
+        .filter_map(|o| o.pose.map(|p| recover::virtual_link_angle(robot, &cell.hand_eye, &o.q_reading, &p.camera_from_tag, joints[0])))
+        .collect();
+    let mut history = Vec::new();
+    let mut converged_at = None;
+    let detected: Vec<usize> = frames.iter().enumerate().filter(|(_, f)| f.corners_px.is_some()).map(|(i, _)| i).collect();
+    let step = 2usize.max(detected.len() / 15);
+    let mut n = 4.min(detected.len());
+    while n <= detected.len() && n > 0 {
+        let upto = detected[n - 1] + 1;
+        if let Ok(f) = recover::fit(robot, cell, &frames[..upto], unknown) {
+            history.push((upto, f.params[0], f.ci95[0]));
+            if converged_at.is_none() && f.ci95.iter().all(|c| *c < target_ci95) {
+                converged_at = Some(upto);
+            }
+        }
+        if n == detected.len() {
+            break;
+        }
+        n = (n + step).min(detected.len());
+    }
+    Ok(Recovery { joints, kind, fit, ranking, virtual_link, history, converged_at, frames_total: frames.len() })
+}
+
+/// The pipeline's cell from a bundle and its calibration file.
+pub fn cell_from(bundle: &Bundle, handeye: &HandEyeFile) -> Result<Cell, VisionError> {
+    let he = handeye.hand_eye().map_err(|detail| VisionError::Format { path: "handeye.json".into(), detail })?;
+    Ok(Cell { hand_eye: he, intrinsics: handeye.intrinsics(&bundle.camera), tag_size_m: bundle.tag.size_m })
+}
