@@ -11,7 +11,9 @@ say() { printf '[vlink] %s\n' "$*" >&2; }
 if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
 
 # Debian packages the build needs.
-APT_PACKAGES=(build-essential pkg-config ca-certificates curl)
+# OpenCV 4.6 for PnP and hand-eye (its Rust bindings are generated with libclang at build
+# time); the AprilTag C sources come vendored with the apriltag crate.
+APT_PACKAGES=(build-essential pkg-config ca-certificates curl libopencv-dev clang libclang-dev)
 
 apt_updated=0
 apt_install() {

@@ -421,7 +421,8 @@ pub struct ViewProposal {
 }
 
 /// A configuration of the healthy joints near `q` from which the tag is in view for as many of
-/// the broken joint's angles in `range` as possible (13 samples), preferring small motions.
+/// the broken joint's angles in `range` as possible (13 samples), preferring small motions
+/// (candidates within 20 deg first, then 50, then anywhere).
 /// None when no candidate sees it at all.
 pub fn propose_view(
     robot: &Robot,
@@ -456,8 +457,12 @@ pub fn propose_view(
     };
     let mut rng = SplitMix64::new(seed);
     let mut best: Option<ViewProposal> = None;
-    for k in 0..3000 {
-        let reach = if k < 1000 { 0.35 } else { 0.9 };
+    for k in 0..4000 {
+        let reach = match k {
+            0..1000 => 0.35,
+            1000..2000 => 0.9,
+            _ => PI,
+        };
         let c: Joints = std::array::from_fn(|i| {
             if i == broken || k == 0 {
                 q[i]

@@ -164,19 +164,18 @@ impl Robot {
     /// up to joint j's origin and the chain after its rotation, so that
     /// `fk(q) = before * R(axis_j, q_j) * after`.
     pub fn split(&self, q: &Joints, j: usize) -> (Isometry3<f64>, Isometry3<f64>) {
-        let mut before = Isometry3::identity();
-        for i in 0..j {
-            before = before
-                * self.joints[i].parent_from_joint
-                * UnitQuaternion::from_axis_angle(&self.joints[i].axis, q[i]);
-        }
-        before *= self.joints[j].parent_from_joint;
-        let mut after = Isometry3::identity();
-        for i in j + 1..N_JOINTS {
-            after = after
-                * self.joints[i].parent_from_joint
-                * UnitQuaternion::from_axis_angle(&self.joints[i].axis, q[i]);
-        }
+        let rotated = |acc: Isometry3<f64>, (spec, &qi): (&JointSpec, &f64)| {
+            acc * spec.parent_from_joint * UnitQuaternion::from_axis_angle(&spec.axis, qi)
+        };
+        let before = self.joints[..j]
+            .iter()
+            .zip(&q[..j])
+            .fold(Isometry3::identity(), rotated)
+            * self.joints[j].parent_from_joint;
+        let after = self.joints[j + 1..]
+            .iter()
+            .zip(&q[j + 1..])
+            .fold(Isometry3::identity(), rotated);
         (before, after * self.flange_from_tool)
     }
 

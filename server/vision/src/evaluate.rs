@@ -25,22 +25,55 @@ pub struct HandEyeAccuracy {
 }
 
 /// Calibrates the cell from `poses` simulated samples and measures it against the truth.
-pub fn calibrate_cell(cell: &SimCell, detector: &TagDetector, poses: usize, seed: u64, refine_intrinsics: bool) -> Result<(Calibration, HandEyeAccuracy), VisionError> {
+pub fn calibrate_cell(
+    cell: &SimCell,
+    detector: &TagDetector,
+    poses: usize,
+    seed: u64,
+    refine_intrinsics: bool,
+) -> Result<(Calibration, HandEyeAccuracy), VisionError> {
     let k = cell.nominal.intrinsics;
     let frames = calibration_frames(cell, poses, seed);
     let observed: Vec<_> = frames
         .iter()
-        .map(|f| Tracker::new(detector, k, cell.config.tag_id, cell.config.tag_size_m, None).observe(&f.image, &f.q_reading, f.t_secs))
+        .map(|f| {
+            Tracker::new(
+                detector,
+                k,
+                cell.config.tag_id,
+                cell.config.tag_size_m,
+                None,
+            )
+            .observe(&f.image, &f.q_reading, f.t_secs)
+        })
         .collect::<Result<_, _>>()?;
     let samples = pipeline::samples(&observed);
     let prior = default_prior(&k);
-    let cal = calibrate(&cell.robot, &samples, &k, cell.config.tag_size_m, refine_intrinsics.then_some(&prior), &[])?;
+    let cal = calibrate(
+        &cell.robot,
+        &samples,
+        &k,
+        cell.config.tag_size_m,
+        refine_intrinsics.then_some(&prior),
+        &[],
+    )?;
     let t = cell.truth().hand_eye;
     let acc = HandEyeAccuracy {
-        camera_m: (cal.hand_eye.base_from_camera.translation.vector - t.base_from_camera.translation.vector).norm(),
-        camera_rad: cal.hand_eye.base_from_camera.rotation.angle_to(&t.base_from_camera.rotation),
-        tag_m: (cal.hand_eye.tool_from_tag.translation.vector - t.tool_from_tag.translation.vector).norm(),
-        tag_rad: cal.hand_eye.tool_from_tag.rotation.angle_to(&t.tool_from_tag.rotation),
+        camera_m: (cal.hand_eye.base_from_camera.translation.vector
+            - t.base_from_camera.translation.vector)
+            .norm(),
+        camera_rad: cal
+            .hand_eye
+            .base_from_camera
+            .rotation
+            .angle_to(&t.base_from_camera.rotation),
+        tag_m: (cal.hand_eye.tool_from_tag.translation.vector - t.tool_from_tag.translation.vector)
+            .norm(),
+        tag_rad: cal
+            .hand_eye
+            .tool_from_tag
+            .rotation
+            .angle_to(&t.tool_from_tag.rotation),
     };
     Ok((cal, acc))
 }
@@ -76,12 +109,40 @@ impl Trial {
 }
 
 /// Recovers `joint` locked at `angle` with `frames` frames.
-pub fn trial(cell: &SimCell, detector: &TagDetector, cal: &Calibration, joint: usize, angle: f64, frames: usize, seed: u64) -> Result<Trial, VisionError> {
-    let pc = Cell { hand_eye: cal.hand_eye, intrinsics: cal.intrinsics, tag_size_m: cell.config.tag_size_m };
-    let sim = recovery_frames(cell, &SimFault::Locked(vec![(joint, angle)]), frames, seed, detector, Some(&pc))?;
+pub fn trial(
+    cell: &SimCell,
+    detector: &TagDetector,
+    cal: &Calibration,
+    joint: usize,
+    angle: f64,
+    frames: usize,
+    seed: u64,
+) -> Result<Trial, VisionError> {
+    let pc = Cell {
+        hand_eye: cal.hand_eye,
+        intrinsics: cal.intrinsics,
+        tag_size_m: cell.config.tag_size_m,
+    };
+    let sim = recovery_frames(
+        cell,
+        &SimFault::Locked(vec![(joint, angle)]),
+        frames,
+        seed,
+        detector,
+        Some(&pc),
+    )?;
     let start = Instant::now();
-    let mut tracker = Tracker::new(detector, cal.intrinsics, cell.config.tag_id, cell.config.tag_size_m, None);
-    let observed: Vec<_> = sim.iter().map(|f| tracker.observe(&f.image, &f.q_reading, f.t_secs)).collect::<Result<_, _>>()?;
+    let mut tracker = Tracker::new(
+        detector,
+        cal.intrinsics,
+        cell.config.tag_id,
+        cell.config.tag_size_m,
+        None,
+    );
+    let observed: Vec<_> = sim
+        .iter()
+        .map(|f| tracker.observe(&f.image, &f.q_reading, f.t_secs))
+        .collect::<Result<_, _>>()?;
     let mut t = Trial {
         joint,
         true_angle: angle,
@@ -93,14 +154,24 @@ pub fn trial(cell: &SimCell, detector: &TagDetector, cal: &Calibration, joint: u
         secs: 0.0,
         failure: None,
     };
-    match pipeline::recover(&cell.robot, &pc, &observed, &[joint], FaultKind::Locked, 0.05f64.to_radians()) {
+    match pipeline::recover(
+        &cell.robot,
+        &pc,
+        &observed,
+        &[joint],
+        FaultKind::Locked,
+        0.05f64.to_radians(),
+    ) {
         Ok(r) => {
             t.estimate = r.fit.params[0];
             t.ci95 = r.fit.ci95[0];
             t.frames_used = r.fit.frames_used;
             t.ranked_first = r.ranking.first().is_some_and(|h| h.joint == joint);
             if !r.virtual_link.is_empty() {
-                let (s, c) = r.virtual_link.iter().fold((0.0, 0.0), |(s, c), a| (s + a.sin(), c + a.cos()));
+                let (s, c) = r
+                    .virtual_link
+                    .iter()
+                    .fold((0.0, 0.0), |(s, c), a| (s + a.sin(), c + a.cos()));
                 t.virtual_link_mean = f64::atan2(s, c);
             }
         }
@@ -115,7 +186,9 @@ pub fn trial(cell: &SimCell, detector: &TagDetector, cal: &Calibration, joint: u
 pub fn trial_angles(cell: &SimCell, joint: usize, count: usize) -> Vec<f64> {
     let home = cell.robot.home[joint];
     let half = if joint < 3 { 45f64 } else { 90.0 }.to_radians();
-    let (lo, hi) = cell.robot.joints[joint].limits.unwrap_or((f64::NEG_INFINITY, f64::INFINITY));
+    let (lo, hi) = cell.robot.joints[joint]
+        .limits
+        .unwrap_or((f64::NEG_INFINITY, f64::INFINITY));
     (0..count)
         .map(|k| {
             let a = home - half + 2.0 * half * k as f64 / (count.max(2) - 1) as f64;

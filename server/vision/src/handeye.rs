@@ -8,6 +8,7 @@
 //! - `calibrateRobotWorldHandEye` (Shah, Li) solves AX = ZB with A = "world to camera", B = "base
 //!   to gripper". Here the tag plays the camera on the hand and our camera the static world:
 //!   A = `tag_from_camera`, B = `tool_from_base`, so X = `camera_from_base` and Z = `tag_from_tool`.
+//!
 //! The tests check both mappings against a known cell.
 
 use crate::error::VisionError;

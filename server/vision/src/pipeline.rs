@@ -43,32 +43,66 @@ pub struct Tracker<'a> {
 
 impl<'a> Tracker<'a> {
     /// A tracker; `predictor` predicts the tag from healthy joint readings.
-    pub fn new(detector: &'a TagDetector, intrinsics: Intrinsics, tag_id: u32, tag_size_m: f64, predictor: Option<(&'a Robot, HandEye)>) -> Self {
-        Self { detector, intrinsics, tag_id, tag_size_m, last: None, predictor }
+    pub fn new(
+        detector: &'a TagDetector,
+        intrinsics: Intrinsics,
+        tag_id: u32,
+        tag_size_m: f64,
+        predictor: Option<(&'a Robot, HandEye)>,
+    ) -> Self {
+        Self {
+            detector,
+            intrinsics,
+            tag_id,
+            tag_size_m,
+            last: None,
+            predictor,
+        }
     }
 
     /// Where the tag is expected in the next frame, as a window.
     pub fn window(&self, q_reading: &Joints) -> Option<Window> {
-        let (w, h) = (self.intrinsics.width as usize, self.intrinsics.height as usize);
+        let (w, h) = (
+            self.intrinsics.width as usize,
+            self.intrinsics.height as usize,
+        );
         if let Some(c) = &self.last {
             return Window::around(c, 24.0, w, h);
         }
         let (robot, he) = self.predictor.as_ref()?;
-        let px = project_tag(&self.intrinsics, &he.camera_from_tag(robot, q_reading), self.tag_size_m)?;
+        let px = project_tag(
+            &self.intrinsics,
+            &he.camera_from_tag(robot, q_reading),
+            self.tag_size_m,
+        )?;
         Window::around(&px, 40.0, w, h)
     }
 
     /// Detects and solves the pose in one frame.
-    pub fn observe(&mut self, image: &GrayImage, q_reading: &Joints, t_secs: f64) -> Result<Observed, VisionError> {
+    pub fn observe(
+        &mut self,
+        image: &GrayImage,
+        q_reading: &Joints,
+        t_secs: f64,
+    ) -> Result<Observed, VisionError> {
         let window = self.window(q_reading);
         let (found, windowed) = self.detector.detect_in(image, window)?;
-        let detection = found.into_iter().filter(|d| d.id == self.tag_id).max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin));
+        let detection = found
+            .into_iter()
+            .filter(|d| d.id == self.tag_id)
+            .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin));
         let pose = match &detection {
             Some(d) => pose::solve(&self.intrinsics, &d.corners_opencv(), self.tag_size_m).ok(),
             None => None,
         };
         self.last = detection.as_ref().map(|d| d.corners_opencv());
-        Ok(Observed { q_reading: *q_reading, t_secs, detection, pose, windowed })
+        Ok(Observed {
+            q_reading: *q_reading,
+            t_secs,
+            detection,
+            pose,
+            windowed,
+        })
     }
 }
 
@@ -77,20 +111,43 @@ fn q_rad(line: &SampleLine) -> Joints {
 }
 
 /// Observes every frame of a bundle.
-pub fn observe_bundle(bundle: &Bundle, detector: &TagDetector, intrinsics: &Intrinsics, predictor: Option<(&Robot, HandEye)>) -> Result<Vec<Observed>, VisionError> {
+pub fn observe_bundle(
+    bundle: &Bundle,
+    detector: &TagDetector,
+    intrinsics: &Intrinsics,
+    predictor: Option<(&Robot, HandEye)>,
+) -> Result<Vec<Observed>, VisionError> {
     if detector.family() != bundle.tag.family {
-        return Err(VisionError::Format { path: bundle.dir.join("tag.json").to_string_lossy().into(), detail: format!("the detector decodes {}, the bundle's tag is {}", detector.family(), bundle.tag.family) });
+        return Err(VisionError::Format {
+            path: bundle.dir.join("tag.json").to_string_lossy().into(),
+            detail: format!(
+                "the detector decodes {}, the bundle's tag is {}",
+                detector.family(),
+                bundle.tag.family
+            ),
+        });
     }
-    let mut tracker = Tracker::new(detector, *intrinsics, bundle.tag.id, bundle.tag.size_m, predictor);
+    let mut tracker = Tracker::new(
+        detector,
+        *intrinsics,
+        bundle.tag.id,
+        bundle.tag.size_m,
+        predictor,
+    );
     bundle
         .samples
         .iter()
         .map(|s| {
             let image = bundle.image(s)?;
-            if image.width != intrinsics.width as usize || image.height != intrinsics.height as usize {
+            if image.width != intrinsics.width as usize
+                || image.height != intrinsics.height as usize
+            {
                 return Err(VisionError::Format {
                     path: s.image.clone(),
-                    detail: format!("image is {}x{}, camera.yaml says {}x{}", image.width, image.height, intrinsics.width, intrinsics.height),
+                    detail: format!(
+                        "image is {}x{}, camera.yaml says {}x{}",
+                        image.width, image.height, intrinsics.width, intrinsics.height
+                    ),
                 });
             }
             tracker.observe(&image, &q_rad(s), s.t_secs)
@@ -105,7 +162,11 @@ pub fn samples(observed: &[Observed]) -> Vec<Sample> {
         .filter_map(|o| {
             let d = o.detection.as_ref()?;
             let p = o.pose?;
-            Some(Sample { q: o.q_reading, corners_px: d.corners_opencv(), camera_from_tag: p.camera_from_tag })
+            Some(Sample {
+                q: o.q_reading,
+                corners_px: d.corners_opencv(),
+                camera_from_tag: p.camera_from_tag,
+            })
         })
         .collect()
 }
@@ -113,15 +174,33 @@ pub fn samples(observed: &[Observed]) -> Vec<Sample> {
 /// The default prior on the intrinsics: 1 % of the focal length, 5 px for the principal point,
 /// 0.02 for k1 and k2 (what a checkerboard calibration of a webcam leaves).
 pub fn default_prior(nominal: &Intrinsics) -> IntrinsicsPrior {
-    IntrinsicsPrior { nominal: *nominal, focal_sigma_px: 0.01 * nominal.fx, center_sigma_px: 5.0, radial_sigma: 0.02 }
+    IntrinsicsPrior {
+        nominal: *nominal,
+        focal_sigma_px: 0.01 * nominal.fx,
+        center_sigma_px: 5.0,
+        radial_sigma: 0.02,
+    }
 }
 
 /// Calibrates from a calibration bundle.
-pub fn calibrate_bundle(robot: &Robot, bundle: &Bundle, detector: &TagDetector, methods: &[&str], refine_intrinsics: bool) -> Result<(Calibration, usize), VisionError> {
+pub fn calibrate_bundle(
+    robot: &Robot,
+    bundle: &Bundle,
+    detector: &TagDetector,
+    methods: &[&str],
+    refine_intrinsics: bool,
+) -> Result<(Calibration, usize), VisionError> {
     let observed = observe_bundle(bundle, detector, &bundle.camera, None)?;
     let s = samples(&observed);
     let prior = default_prior(&bundle.camera);
-    let cal = calibrate(robot, &s, &bundle.camera, bundle.tag.size_m, refine_intrinsics.then_some(&prior), methods)?;
+    let cal = calibrate(
+        robot,
+        &s,
+        &bundle.camera,
+        bundle.tag.size_m,
+        refine_intrinsics.then_some(&prior),
+        methods,
+    )?;
     Ok((cal, s.len()))
 }
 
@@ -156,27 +235,66 @@ pub struct Recovery {
 }
 
 /// Recovers the broken joint(s) from observations. `joints` empty: the best-ranked joint.
-pub fn recover(robot: &Robot, cell: &Cell, observed: &[Observed], joints: &[usize], kind: FaultKind, target_ci95: f64) -> Result<Recovery, VisionError> {
-    let frames: Vec<Frame> = observed.iter().map(|o| Frame { q_reading: o.q_reading, corners_px: o.detection.as_ref().map(|d| d.corners_opencv()) }).collect();
+pub fn recover(
+    robot: &Robot,
+    cell: &Cell,
+    observed: &[Observed],
+    joints: &[usize],
+    kind: FaultKind,
+    target_ci95: f64,
+) -> Result<Recovery, VisionError> {
+    let frames: Vec<Frame> = observed
+        .iter()
+        .map(|o| Frame {
+            q_reading: o.q_reading,
+            corners_px: o.detection.as_ref().map(|d| d.corners_opencv()),
+        })
+        .collect();
     let ranking = recover::rank_joints(robot, cell, &frames);
-    let joints: Vec<usize> = if joints.is_empty() { ranking.first().map(|h| vec![h.joint]).unwrap_or_default() } else { joints.to_vec() };
+    let joints: Vec<usize> = if joints.is_empty() {
+        ranking.first().map(|h| vec![h.joint]).unwrap_or_default()
+    } else {
+        joints.to_vec()
+    };
     if joints.iter().any(|&j| j >= N_JOINTS) || joints.is_empty() || joints.len() > 2 {
-        return Err(VisionError::Calibration("one or two joints, numbered 1 to 6".into()));
+        return Err(VisionError::Calibration(
+            "one or two joints, numbered 1 to 6".into(),
+        ));
     }
     let unknown = match (kind, joints.as_slice()) {
         (FaultKind::Locked, [j]) => Unknown::Locked(*j),
         (FaultKind::EncoderOffset, [j]) => Unknown::Offset(*j),
         (FaultKind::Locked, [a, b]) => Unknown::TwoLocked(*a, *b),
-        _ => return Err(VisionError::Calibration("an encoder offset is estimated for one joint at a time".into())),
+        _ => {
+            return Err(VisionError::Calibration(
+                "an encoder offset is estimated for one joint at a time".into(),
+            ))
+        }
     };
-    let fit = recover::fit(robot, cell, &frames, unknown).map_err(|e| VisionError::Calibration(e.to_string()))?;
+    let fit = recover::fit(robot, cell, &frames, unknown)
+        .map_err(|e| VisionError::Calibration(e.to_string()))?;
     let virtual_link = observed
         .iter()
-        .filter_map(|o| o.pose.map(|p| recover::virtual_link_angle(robot, &cell.hand_eye, &o.q_reading, &p.camera_from_tag, joints[0])))
+        .filter_map(|o| {
+            o.pose.map(|p| {
+                recover::virtual_link_angle(
+                    robot,
+                    &cell.hand_eye,
+                    &o.q_reading,
+                    &p.camera_from_tag,
+                    joints[0],
+                )
+            })
+        })
         .collect();
     let mut history = Vec::new();
     let mut converged_at = None;
-    let detected: Vec<usize> = frames.iter().enumerate().filter(|(_, f)| f.corners_px.is_some()).map(|(i, _)| i).collect();
+    let detected: Vec<usize> = frames
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f.corners_px.is_some())
+        .map(|(i, _)| i)
+        .collect();
     let step = 2usize.max(detected.len() / 15);
     let mut n = 4.min(detected.len());
     while n <= detected.len() && n > 0 {
@@ -192,11 +310,27 @@ pub fn recover(robot: &Robot, cell: &Cell, observed: &[Observed], joints: &[usiz
         }
         n = (n + step).min(detected.len());
     }
-    Ok(Recovery { joints, kind, fit, ranking, virtual_link, history, converged_at, frames_total: frames.len() })
+    Ok(Recovery {
+        joints,
+        kind,
+        fit,
+        ranking,
+        virtual_link,
+        history,
+        converged_at,
+        frames_total: frames.len(),
+    })
 }
 
 /// The pipeline's cell from a bundle and its calibration file.
 pub fn cell_from(bundle: &Bundle, handeye: &HandEyeFile) -> Result<Cell, VisionError> {
-    let he = handeye.hand_eye().map_err(|detail| VisionError::Format { path: "handeye.json".into(), detail })?;
-    Ok(Cell { hand_eye: he, intrinsics: handeye.intrinsics(&bundle.camera), tag_size_m: bundle.tag.size_m })
+    let he = handeye.hand_eye().map_err(|detail| VisionError::Format {
+        path: "handeye.json".into(),
+        detail,
+    })?;
+    Ok(Cell {
+        hand_eye: he,
+        intrinsics: handeye.intrinsics(&bundle.camera),
+        tag_size_m: bundle.tag.size_m,
+    })
 }

@@ -11,7 +11,7 @@ use std::path::Path;
 use vlink_engine::handeye::choose_poses;
 use vlink_engine::recover::{propose_view, Cell};
 use vlink_engine::rng::SplitMix64;
-use vlink_engine::robot::{Joints, N_JOINTS};
+use vlink_engine::robot::Joints;
 
 /// A fault staged in the simulation.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,7 +39,15 @@ pub struct SimFrame {
 /// nominal model as the pipeline would.
 pub fn calibration_frames(cell: &SimCell, n: usize, seed: u64) -> Vec<SimFrame> {
     let nominal = &cell.nominal;
-    let poses = choose_poses(&cell.robot, &nominal.intrinsics, &nominal.hand_eye, cell.config.tag_size_m, &cell.robot.home, n, seed);
+    let poses = choose_poses(
+        &cell.robot,
+        &nominal.intrinsics,
+        &nominal.hand_eye,
+        cell.config.tag_size_m,
+        &cell.robot.home,
+        n,
+        seed,
+    );
     let mut rng = SplitMix64::new(seed ^ 0xCA1);
     poses
         .iter()
@@ -57,7 +65,14 @@ pub fn calibration_frames(cell: &SimCell, n: usize, seed: u64) -> Vec<SimFrame> 
 /// three nearby configurations (the encoder-offset joint moves too). When the first frame shows
 /// no tag, the pipeline's view proposal (from the nominal model, for every angle the joint may
 /// have) moves the healthy joints first.
-pub fn recovery_frames(cell: &SimCell, fault: &SimFault, frames: usize, seed: u64, detector: &TagDetector, calibration: Option<&Cell>) -> Result<Vec<SimFrame>, VisionError> {
+pub fn recovery_frames(
+    cell: &SimCell,
+    fault: &SimFault,
+    frames: usize,
+    seed: u64,
+    detector: &TagDetector,
+    calibration: Option<&Cell>,
+) -> Result<Vec<SimFrame>, VisionError> {
     let robot = &cell.robot;
     let mut rng = SplitMix64::new(seed ^ 0x2EC);
     let mut base = robot.home;
@@ -81,15 +96,20 @@ pub fn recovery_frames(cell: &SimCell, fault: &SimFault, frames: usize, seed: u6
     };
     // Does the pipeline see the tag where the arm stopped?
     let first = cell.render(&base, &mut rng);
-    let seen = detector.detect(&first)?.iter().any(|d| d.id == cell.config.tag_id);
+    let seen = detector
+        .detect(&first)?
+        .iter()
+        .any(|d| d.id == cell.config.tag_id);
     if !seen {
         if let (Some(&j), Some(c)) = (locked.first(), calibration) {
             let reading = read(&base, &mut rng);
-            let range = robot.joints[j].limits.unwrap_or((-std::f64::consts::PI, std::f64::consts::PI));
+            let range = robot.joints[j]
+                .limits
+                .unwrap_or((-std::f64::consts::PI, std::f64::consts::PI));
             if let Some(p) = propose_view(robot, c, &reading, j, range, seed) {
-                for i in 0..N_JOINTS {
+                for (i, (b, pq)) in base.iter_mut().zip(p.q).enumerate() {
                     if !locked.contains(&i) {
-                        base[i] = p.q[i];
+                        *b = pq;
                     }
                 }
             }
@@ -111,8 +131,17 @@ pub fn recovery_frames(cell: &SimCell, fault: &SimFault, frames: usize, seed: u6
     let mut out = Vec::with_capacity(frames);
     for k in 0..frames {
         let q = configs[(k * configs.len()) / frames.max(1)];
-        let q = if robot.check_joints(&q).is_ok() { q } else { base };
-        out.push(SimFrame { image: cell.render(&q, &mut rng), t_secs: k as f64 / cell.config.fps, q_reading: read(&q, &mut rng), q_true: q });
+        let q = if robot.check_joints(&q).is_ok() {
+            q
+        } else {
+            base
+        };
+        out.push(SimFrame {
+            image: cell.render(&q, &mut rng),
+            t_secs: k as f64 / cell.config.fps,
+            q_reading: read(&q, &mut rng),
+            q_true: q,
+        });
     }
     Ok(out)
 }
@@ -142,7 +171,11 @@ pub struct TruthFault {
 }
 
 fn write_frames(dir: &Path, cell: &SimCell, frames: &[SimFrame]) -> Result<(), VisionError> {
-    let tag = TagSpec { family: cell.config.family.clone(), id: cell.config.tag_id, size_m: cell.config.tag_size_m };
+    let tag = TagSpec {
+        family: cell.config.family.clone(),
+        id: cell.config.tag_id,
+        size_m: cell.config.tag_size_m,
+    };
     let mut w = BundleWriter::create(dir, &cell.nominal.intrinsics, &tag)?;
     for f in frames {
         w.push(&f.image, f.t_secs, f.q_reading.map(f64::to_degrees))?;
@@ -151,7 +184,15 @@ fn write_frames(dir: &Path, cell: &SimCell, frames: &[SimFrame]) -> Result<(), V
 }
 
 /// Writes `out/calibration`, `out/recovery` and `out/truth.json`.
-pub fn write_run(cell: &SimCell, fault: &SimFault, calibration_poses: usize, frames: usize, seed: u64, detector: &TagDetector, out: &Path) -> Result<(usize, usize), VisionError> {
+pub fn write_run(
+    cell: &SimCell,
+    fault: &SimFault,
+    calibration_poses: usize,
+    frames: usize,
+    seed: u64,
+    detector: &TagDetector,
+    out: &Path,
+) -> Result<(usize, usize), VisionError> {
     let cal = calibration_frames(cell, calibration_poses, seed);
     let rec = recovery_frames(cell, fault, frames, seed, detector, None)?;
     write_frames(&out.join("calibration"), cell, &cal)?;
@@ -160,9 +201,15 @@ pub fn write_run(cell: &SimCell, fault: &SimFault, calibration_poses: usize, fra
     let fault_json = match fault {
         SimFault::Locked(l) => TruthFault {
             kind: "locked",
-            joints: l.iter().map(|(j, a)| serde_json::json!({"joint": j + 1, "angle_deg": a.to_degrees()})).collect(),
+            joints: l
+                .iter()
+                .map(|(j, a)| serde_json::json!({"joint": j + 1, "angle_deg": a.to_degrees()}))
+                .collect(),
         },
-        SimFault::EncoderOffset(j, o) => TruthFault { kind: "encoder_offset", joints: vec![serde_json::json!({"joint": j + 1, "offset_deg": o.to_degrees()})] },
+        SimFault::EncoderOffset(j, o) => TruthFault {
+            kind: "encoder_offset",
+            joints: vec![serde_json::json!({"joint": j + 1, "offset_deg": o.to_degrees()})],
+        },
     };
     let t = Truth {
         fault: fault_json,
@@ -171,7 +218,13 @@ pub fn write_run(cell: &SimCell, fault: &SimFault, calibration_poses: usize, fra
         intrinsics: truth.intrinsics,
         recovery_q_true_deg: rec.iter().map(|f| f.q_true.map(f64::to_degrees)).collect(),
     };
-    let text = serde_json::to_string_pretty(&t).map_err(|e| VisionError::Format { path: "truth.json".into(), detail: e.to_string() })?;
-    std::fs::write(out.join("truth.json"), text).map_err(|e| VisionError::Io { path: out.join("truth.json").to_string_lossy().into(), detail: e.to_string() })?;
+    let text = serde_json::to_string_pretty(&t).map_err(|e| VisionError::Format {
+        path: "truth.json".into(),
+        detail: e.to_string(),
+    })?;
+    std::fs::write(out.join("truth.json"), text).map_err(|e| VisionError::Io {
+        path: out.join("truth.json").to_string_lossy().into(),
+        detail: e.to_string(),
+    })?;
     Ok((cal.len(), rec.len()))
 }

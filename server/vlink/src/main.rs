@@ -510,14 +510,27 @@ fn run(command: Command) -> Result<(), Failure> {
             print!("{}", urdf::to_urdf(&robot));
             Ok(())
         }
-        Command::Bench { which, samples, timeout_ms, runs, frames, angles, json, arm } => {
+        Command::Bench {
+            which,
+            samples,
+            timeout_ms,
+            runs,
+            frames,
+            angles,
+            json,
+            arm,
+        } => {
             let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
             let timeout = number("--timeout-ms", &timeout_ms)?;
             if !(timeout > 0.0 && timeout <= 10_000.0) {
                 return Err(format!("--timeout-ms: must be in (0, 10000], got {timeout}").into());
             }
             if samples == 0 || runs == 0 || frames == 0 || angles == 0 {
-                return Err("--samples, --runs, --frames and --angles must be at least 1".to_string().into());
+                return Err(
+                    "--samples, --runs, --frames and --angles must be at least 1"
+                        .to_string()
+                        .into(),
+                );
             }
             match which {
                 BenchKind::Ik => {
@@ -564,18 +577,47 @@ fn run(command: Command) -> Result<(), Failure> {
                 }
             }
         }
-        Command::Detect { images, family, camera, tag_size, json } => {
+        Command::Detect {
+            images,
+            family,
+            camera,
+            tag_size,
+            json,
+        } => {
             let size = match tag_size {
                 Some(t) => Some(number("--tag-size", &t)?),
                 None => None,
             };
-            Ok(vision_cmd::detect(&images, &family, camera.as_deref(), size, json)?)
+            Ok(vision_cmd::detect(
+                &images,
+                &family,
+                camera.as_deref(),
+                size,
+                json,
+            )?)
         }
-        Command::Calibrate { bundle, method, json, arm } => {
+        Command::Calibrate {
+            bundle,
+            method,
+            json,
+            arm,
+        } => {
             let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
-            Ok(vision_cmd::calibrate(&robot, &bundle, method.as_deref(), json)?)
+            Ok(vision_cmd::calibrate(
+                &robot,
+                &bundle,
+                method.as_deref(),
+                json,
+            )?)
         }
-        Command::Recover { bundle, handeye, joint, kind, json, arm } => {
+        Command::Recover {
+            bundle,
+            handeye,
+            joint,
+            kind,
+            json,
+            arm,
+        } => {
             let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
             let joints = match joint {
                 Some(j) => args::joint_list("--joint", &j)?,
@@ -588,9 +630,25 @@ fn run(command: Command) -> Result<(), Failure> {
                 KindArg::Locked => vlink_vision::pipeline::FaultKind::Locked,
                 KindArg::EncoderOffset => vlink_vision::pipeline::FaultKind::EncoderOffset,
             };
-            Ok(vision_cmd::recover(&robot, &bundle, handeye.as_deref(), &joints, kind, json)?)
+            Ok(vision_cmd::recover(
+                &robot,
+                &bundle,
+                handeye.as_deref(),
+                &joints,
+                kind,
+                json,
+            )?)
         }
-        Command::Simulate { joint, angle, offset, frames, poses, seed, out, arm } => {
+        Command::Simulate {
+            joint,
+            angle,
+            offset,
+            frames,
+            poses,
+            seed,
+            out,
+            arm,
+        } => {
             let robot = args::robot(&arm.arm, arm.urdf.as_deref())?;
             let joints = args::joint_list("--joint", &joint)?;
             if joints.len() > 2 {
@@ -603,12 +661,22 @@ fn run(command: Command) -> Result<(), Failure> {
             let angles = match (&angle, offset) {
                 (Some(a), None) => args::numbers("--angle", a, &[joints.len()])?,
                 (None, Some(_)) => Vec::new(),
-                _ => return Err("give --angle (a locked joint) or --offset (an encoder offset)".to_string().into()),
+                _ => {
+                    return Err(
+                        "give --angle (a locked joint) or --offset (an encoder offset)"
+                            .to_string()
+                            .into(),
+                    )
+                }
             };
             if frames < 4 || poses < 3 {
-                return Err("--frames must be at least 4 and --poses at least 3".to_string().into());
+                return Err("--frames must be at least 4 and --poses at least 3"
+                    .to_string()
+                    .into());
             }
-            Ok(vision_cmd::simulate(&robot, &joints, &angles, offset, frames, poses, seed, &out)?)
+            Ok(vision_cmd::simulate(
+                &robot, &joints, &angles, offset, frames, poses, seed, &out,
+            )?)
         }
         Command::Demo => {
             let robot = vlink_engine::arms::jaco2();

@@ -12,7 +12,11 @@ use vlink_vision::pipeline::{self, FaultKind};
 use vlink_vision::{camera_info, evaluate, pose, sim, simulate};
 
 fn detector(family: &str) -> Result<TagDetector, String> {
-    TagDetector::spawn(&DetectorConfig { family: family.to_string(), ..DetectorConfig::default() }).map_err(|e| e.to_string())
+    TagDetector::spawn(&DetectorConfig {
+        family: family.to_string(),
+        ..DetectorConfig::default()
+    })
+    .map_err(|e| e.to_string())
 }
 
 #[derive(Serialize)]
@@ -40,14 +44,23 @@ struct DetectOut {
 }
 
 /// `vlink detect`.
-pub fn detect(images: &[PathBuf], family: &str, camera: Option<&Path>, tag_size: Option<f64>, json: bool) -> Result<(), String> {
+pub fn detect(
+    images: &[PathBuf],
+    family: &str,
+    camera: Option<&Path>,
+    tag_size: Option<f64>,
+    json: bool,
+) -> Result<(), String> {
     vlink_vision::tag::check_family(family).map_err(|e| format!("--family: {e}"))?;
     let k = match (camera, tag_size) {
         (Some(c), Some(s)) => {
             if !(s.is_finite() && s > 0.0 && s < 2.0) {
                 return Err(format!("--tag-size: must be in (0, 2) m, got {s}"));
             }
-            Some((camera_info::read(c).map_err(|e| format!("--camera: {e}"))?, s))
+            Some((
+                camera_info::read(c).map_err(|e| format!("--camera: {e}"))?,
+                s,
+            ))
         }
         (None, None) => None,
         _ => return Err("--camera and --tag-size go together (both give the pose)".into()),
@@ -63,7 +76,9 @@ pub fn detect(images: &[PathBuf], family: &str, camera: Option<&Path>, tag_size:
         let detections = found
             .into_iter()
             .map(|d| {
-                let p = k.as_ref().and_then(|(k, s)| pose::solve(k, &d.corners_opencv(), *s).ok());
+                let p = k
+                    .as_ref()
+                    .and_then(|(k, s)| pose::solve(k, &d.corners_opencv(), *s).ok());
                 DetectionOut {
                     id: d.id,
                     family: d.family.clone(),
@@ -75,7 +90,10 @@ pub fn detect(images: &[PathBuf], family: &str, camera: Option<&Path>, tag_size:
                 }
             })
             .collect();
-        out.images.push(ImageOut { image: path.to_string_lossy().into(), detections });
+        out.images.push(ImageOut {
+            image: path.to_string_lossy().into(),
+            detections,
+        });
     }
     if json {
         return crate::print_json(&out).map_err(|e| e.0);
@@ -105,7 +123,13 @@ struct ResidualOut {
 
 impl From<vlink_engine::handeye::Residuals> for ResidualOut {
     fn from(r: vlink_engine::handeye::Residuals) -> Self {
-        Self { mean_mm: r.mean_m * 1e3, max_mm: r.max_m * 1e3, mean_deg: r.mean_rad.to_degrees(), max_deg: r.max_rad.to_degrees(), rms_px: r.rms_px }
+        Self {
+            mean_mm: r.mean_m * 1e3,
+            max_mm: r.max_m * 1e3,
+            mean_deg: r.mean_rad.to_degrees(),
+            max_deg: r.max_rad.to_degrees(),
+            rms_px: r.rms_px,
+        }
     }
 }
 
@@ -131,18 +155,32 @@ struct CalibrateOut {
 }
 
 /// `vlink calibrate`.
-pub fn calibrate(robot: &Robot, dir: &Path, method: Option<&str>, json: bool) -> Result<(), String> {
+pub fn calibrate(
+    robot: &Robot,
+    dir: &Path,
+    method: Option<&str>,
+    json: bool,
+) -> Result<(), String> {
     let bundle = Bundle::read(dir).map_err(|e| e.to_string())?;
     if let Some(m) = method {
         if !vlink_vision::handeye::METHODS.contains(&m) {
-            return Err(format!("--method: unknown method '{m}'; known: {}", vlink_vision::handeye::METHODS.join(", ")));
+            return Err(format!(
+                "--method: unknown method '{m}'; known: {}",
+                vlink_vision::handeye::METHODS.join(", ")
+            ));
         }
     }
     let det = detector(&bundle.tag.family)?;
     let methods: Vec<&str> = method.into_iter().collect();
-    let (cal, n) = pipeline::calibrate_bundle(robot, &bundle, &det, &methods, true).map_err(|e| e.to_string())?;
-    let file = HandEyeFile::new(&cal.hand_eye, Some(cal.chosen.clone()), Some(&cal.intrinsics));
-    file.write(&bundle.handeye_path()).map_err(|e| e.to_string())?;
+    let (cal, n) = pipeline::calibrate_bundle(robot, &bundle, &det, &methods, true)
+        .map_err(|e| e.to_string())?;
+    let file = HandEyeFile::new(
+        &cal.hand_eye,
+        Some(cal.chosen.clone()),
+        Some(&cal.intrinsics),
+    );
+    file.write(&bundle.handeye_path())
+        .map_err(|e| e.to_string())?;
     let out = CalibrateOut {
         samples: n,
         chosen: cal.chosen.clone(),
@@ -166,18 +204,37 @@ pub fn calibrate(robot: &Robot, dir: &Path, method: Option<&str>, json: bool) ->
     if json {
         return crate::print_json(&out).map_err(|e| e.0);
     }
-    println!("{} samples; residuals per method (closed form -> refined on the pixels):", out.samples);
-    println!("{:<11} {:>22} {:>22} {:>9}", "method", "mean mm / deg", "refined mm / deg", "rms px");
+    println!(
+        "{} samples; residuals per method (closed form -> refined on the pixels):",
+        out.samples
+    );
+    println!(
+        "{:<11} {:>22} {:>22} {:>9}",
+        "method", "mean mm / deg", "refined mm / deg", "rms px"
+    );
     for m in &out.methods {
         match (&m.closed_form, &m.refined) {
-            (Some(c), Some(r)) => println!("{:<11} {:>22} {:>22} {:>9.3}", m.method, format!("{:.2} / {:.3}", c.mean_mm, c.mean_deg), format!("{:.2} / {:.3}", r.mean_mm, r.mean_deg), r.rms_px),
-            _ => println!("{:<11} failed: {}", m.method, m.error.clone().unwrap_or_default()),
+            (Some(c), Some(r)) => println!(
+                "{:<11} {:>22} {:>22} {:>9.3}",
+                m.method,
+                format!("{:.2} / {:.3}", c.mean_mm, c.mean_deg),
+                format!("{:.2} / {:.3}", r.mean_mm, r.mean_deg),
+                r.rms_px
+            ),
+            _ => println!(
+                "{:<11} failed: {}",
+                m.method,
+                m.error.clone().unwrap_or_default()
+            ),
         }
         if let Some(w) = &m.warning {
             println!("    warning: {w}");
         }
     }
-    println!("chosen: {} (rms {:.3} px); written to {}", out.chosen, out.residuals.rms_px, out.written);
+    println!(
+        "chosen: {} (rms {:.3} px); written to {}",
+        out.chosen, out.residuals.rms_px, out.written
+    );
     Ok(())
 }
 
@@ -226,12 +283,21 @@ fn circular_mean(v: &[f64]) -> Option<f64> {
     if v.is_empty() {
         return None;
     }
-    let (s, c) = v.iter().fold((0.0, 0.0), |(s, c), a| (s + a.sin(), c + a.cos()));
+    let (s, c) = v
+        .iter()
+        .fold((0.0, 0.0), |(s, c), a| (s + a.sin(), c + a.cos()));
     Some(f64::atan2(s, c))
 }
 
 /// `vlink recover`.
-pub fn recover(robot: &Robot, dir: &Path, handeye: Option<&Path>, joints: &[usize], kind: FaultKind, json: bool) -> Result<(), String> {
+pub fn recover(
+    robot: &Robot,
+    dir: &Path,
+    handeye: Option<&Path>,
+    joints: &[usize],
+    kind: FaultKind,
+    json: bool,
+) -> Result<(), String> {
     let bundle = Bundle::read(dir).map_err(|e| e.to_string())?;
     let he_path = match handeye {
         Some(p) => p.to_path_buf(),
@@ -243,7 +309,8 @@ pub fn recover(robot: &Robot, dir: &Path, handeye: Option<&Path>, joints: &[usiz
     let he = HandEyeFile::read(&he_path).map_err(|e| format!("--handeye: {e}"))?;
     let cell = pipeline::cell_from(&bundle, &he).map_err(|e| e.to_string())?;
     let det = detector(&bundle.tag.family)?;
-    let observed = pipeline::observe_bundle(&bundle, &det, &cell.intrinsics, None).map_err(|e| e.to_string())?;
+    let observed = pipeline::observe_bundle(&bundle, &det, &cell.intrinsics, None)
+        .map_err(|e| e.to_string())?;
     let kind_name = match kind {
         FaultKind::Locked => "locked",
         FaultKind::EncoderOffset => "encoder_offset",
@@ -268,7 +335,14 @@ pub fn recover(robot: &Robot, dir: &Path, handeye: Option<&Path>, joints: &[usiz
         detail: None,
         proposal: None,
     };
-    match pipeline::recover(robot, &cell, &observed, &zero_based, kind, 0.05f64.to_radians()) {
+    match pipeline::recover(
+        robot,
+        &cell,
+        &observed,
+        &zero_based,
+        kind,
+        0.05f64.to_radians(),
+    ) {
         Ok(r) => {
             let one_based: Vec<usize> = r.joints.iter().map(|j| j + 1).collect();
             out.joint = one_based.first().copied();
@@ -283,17 +357,39 @@ pub fn recover(robot: &Robot, dir: &Path, handeye: Option<&Path>, joints: &[usiz
             out.ci95_deg = r.fit.ci95.iter().map(|c| c.to_degrees()).reduce(f64::max);
             out.frames_used = r.fit.frames_used;
             out.rms_px = Some(r.fit.rms_px);
-            out.ranking = r.ranking.iter().map(|h| RankOut { joint: h.joint + 1, score: h.rms_px, angle_deg: h.angle.to_degrees() }).collect();
+            out.ranking = r
+                .ranking
+                .iter()
+                .map(|h| RankOut {
+                    joint: h.joint + 1,
+                    score: h.rms_px,
+                    angle_deg: h.angle.to_degrees(),
+                })
+                .collect();
             out.virtual_link_mean_deg = circular_mean(&r.virtual_link).map(f64::to_degrees);
-            out.history = r.history.iter().map(|(n, a, c)| HistoryOut { frames: *n, angle_deg: a.to_degrees(), ci95_deg: c.to_degrees() }).collect();
+            out.history = r
+                .history
+                .iter()
+                .map(|(n, a, c)| HistoryOut {
+                    frames: *n,
+                    angle_deg: a.to_degrees(),
+                    ci95_deg: c.to_degrees(),
+                })
+                .collect();
             out.converged_at_frame = r.converged_at;
         }
         Err(e) => {
             out.status = "no_view";
             out.detail = Some(e.to_string());
             if let (Some(&j), Some(last)) = (zero_based.first(), observed.last()) {
-                let range = robot.joints[j].limits.unwrap_or((-std::f64::consts::PI, std::f64::consts::PI));
-                out.proposal = propose_view(robot, &cell, &last.q_reading, j, range, 1).map(|p| ProposalOut { q_deg: p.q.map(f64::to_degrees), visible_fraction: p.visible_fraction });
+                let range = robot.joints[j]
+                    .limits
+                    .unwrap_or((-std::f64::consts::PI, std::f64::consts::PI));
+                out.proposal =
+                    propose_view(robot, &cell, &last.q_reading, j, range, 1).map(|p| ProposalOut {
+                        q_deg: p.q.map(f64::to_degrees),
+                        visible_fraction: p.visible_fraction,
+                    });
             }
         }
     }
@@ -312,9 +408,17 @@ pub fn recover(robot: &Robot, dir: &Path, handeye: Option<&Path>, joints: &[usiz
     match kind {
         FaultKind::Locked => println!(
             "joint {} {}: {} deg +- {:.4} deg (95 %), {} of {} frames, rms {:.3} px",
-            out.joints.iter().map(|j| j.to_string()).collect::<Vec<_>>().join(" and "),
+            out.joints
+                .iter()
+                .map(|j| j.to_string())
+                .collect::<Vec<_>>()
+                .join(" and "),
             kind_name,
-            out.angles_deg.iter().map(|a| format!("{a:.4}")).collect::<Vec<_>>().join(", "),
+            out.angles_deg
+                .iter()
+                .map(|a| format!("{a:.4}"))
+                .collect::<Vec<_>>()
+                .join(", "),
             out.ci95_deg.unwrap_or(f64::NAN),
             out.frames_used,
             out.frames_total,
@@ -334,18 +438,38 @@ pub fn recover(robot: &Robot, dir: &Path, handeye: Option<&Path>, joints: &[usiz
     }
     println!("ranking (rms px with that joint free):");
     for r in &out.ranking {
-        println!("  joint {}: {:.3} px (angle {:.2} deg)", r.joint, r.score, r.angle_deg);
+        println!(
+            "  joint {}: {:.3} px (angle {:.2} deg)",
+            r.joint, r.score, r.angle_deg
+        );
     }
     Ok(())
 }
 
 /// `vlink simulate`.
 #[allow(clippy::too_many_arguments)]
-pub fn simulate(robot: &Robot, joints: &[usize], angles_deg: &[f64], offset_deg: Option<f64>, frames: usize, poses: usize, seed: u64, out: &Path) -> Result<(), String> {
-    if out.join("calibration").join("samples.jsonl").exists() || out.join("recovery").join("samples.jsonl").exists() {
-        return Err(format!("{} already holds a simulated run; choose another directory", out.display()));
+pub fn simulate(
+    robot: &Robot,
+    joints: &[usize],
+    angles_deg: &[f64],
+    offset_deg: Option<f64>,
+    frames: usize,
+    poses: usize,
+    seed: u64,
+    out: &Path,
+) -> Result<(), String> {
+    if out.join("calibration").join("samples.jsonl").exists()
+        || out.join("recovery").join("samples.jsonl").exists()
+    {
+        return Err(format!(
+            "{} already holds a simulated run; choose another directory",
+            out.display()
+        ));
     }
-    let config = sim::SimConfig { seed, ..sim::SimConfig::default() };
+    let config = sim::SimConfig {
+        seed,
+        ..sim::SimConfig::default()
+    };
     let cell = sim::SimCell::new(robot.clone(), config).map_err(|e| e.to_string())?;
     let fault = match offset_deg {
         Some(o) => {
@@ -356,18 +480,36 @@ pub fn simulate(robot: &Robot, joints: &[usize], angles_deg: &[f64], offset_deg:
         }
         None => {
             if joints.len() != angles_deg.len() {
-                return Err(format!("--angle: give one angle per joint ({} joints, {} angles)", joints.len(), angles_deg.len()));
+                return Err(format!(
+                    "--angle: give one angle per joint ({} joints, {} angles)",
+                    joints.len(),
+                    angles_deg.len()
+                ));
             }
             let mut locks = vlink_engine::Locks::none();
             for (j, a) in joints.iter().zip(angles_deg) {
-                locks = locks.with(robot, *j, a.to_radians()).map_err(|e| format!("--angle: {e}"))?;
+                locks = locks
+                    .with(robot, *j, a.to_radians())
+                    .map_err(|e| format!("--angle: {e}"))?;
             }
-            simulate::SimFault::Locked(joints.iter().zip(angles_deg).map(|(j, a)| (j - 1, a.to_radians())).collect())
+            simulate::SimFault::Locked(
+                joints
+                    .iter()
+                    .zip(angles_deg)
+                    .map(|(j, a)| (j - 1, a.to_radians()))
+                    .collect(),
+            )
         }
     };
     let det = detector(&cell.config.family)?;
-    let (c, r) = simulate::write_run(&cell, &fault, poses, frames, seed, &det, out).map_err(|e| e.to_string())?;
-    println!("wrote {}/calibration ({c} samples), {}/recovery ({r} frames) and {}/truth.json", out.display(), out.display(), out.display());
+    let (c, r) = simulate::write_run(&cell, &fault, poses, frames, seed, &det, out)
+        .map_err(|e| e.to_string())?;
+    println!(
+        "wrote {}/calibration ({c} samples), {}/recovery ({r} frames) and {}/truth.json",
+        out.display(),
+        out.display(),
+        out.display()
+    );
     Ok(())
 }
 
@@ -402,7 +544,8 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
 
 /// `vlink bench vision`: detection plus pose per 640x480 frame.
 pub fn bench_vision(robot: &Robot, frames: usize, json: bool) -> Result<(), String> {
-    let cell = sim::SimCell::new(robot.clone(), sim::SimConfig::default()).map_err(|e| e.to_string())?;
+    let cell =
+        sim::SimCell::new(robot.clone(), sim::SimConfig::default()).map_err(|e| e.to_string())?;
     let k = cell.nominal.intrinsics;
     let mut rng = vlink_engine::rng::SplitMix64::new(5);
     // The arm moving slowly through its calibration poses' neighbourhood.
@@ -417,13 +560,19 @@ pub fn bench_vision(robot: &Robot, frames: usize, json: bool) -> Result<(), Stri
         render.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let det = detector("tag36h11")?;
-    let det2 = TagDetector::spawn(&DetectorConfig { decimation: 2.0, ..DetectorConfig::default() }).map_err(|e| e.to_string())?;
+    let det2 = TagDetector::spawn(&DetectorConfig {
+        decimation: 2.0,
+        ..DetectorConfig::default()
+    })
+    .map_err(|e| e.to_string())?;
     let mut tracker = pipeline::Tracker::new(&det, k, 0, 0.03, None);
     let (mut win, mut full, mut full2) = (Vec::new(), Vec::new(), Vec::new());
     let mut hits = 0;
     for (i, im) in images.iter().enumerate() {
         let t = Instant::now();
-        let o = tracker.observe(im, &robot.home, i as f64).map_err(|e| e.to_string())?;
+        let o = tracker
+            .observe(im, &robot.home, i as f64)
+            .map_err(|e| e.to_string())?;
         win.push(t.elapsed().as_secs_f64() * 1e3);
         if o.windowed && o.pose.is_some() {
             hits += 1;
@@ -454,9 +603,20 @@ pub fn bench_vision(robot: &Robot, frames: usize, json: bool) -> Result<(), Stri
         return crate::print_json(&out).map_err(|e| e.0);
     }
     println!("detection + pose per 640x480 frame, {} frames:", out.frames);
-    println!("  search window: median {:.2} ms, p95 {:.2} ms ({:.0} % of frames found in the window)", out.window_median_ms, out.window_p95_ms, out.window_hit_rate * 100.0);
-    println!("  full frame:    median {:.2} ms (decimation 1), {:.2} ms (decimation 2)", out.full_frame_median_ms, out.full_frame_decimate2_median_ms);
-    println!("  rendering the simulated frame: median {:.2} ms", out.render_median_ms);
+    println!(
+        "  search window: median {:.2} ms, p95 {:.2} ms ({:.0} % of frames found in the window)",
+        out.window_median_ms,
+        out.window_p95_ms,
+        out.window_hit_rate * 100.0
+    );
+    println!(
+        "  full frame:    median {:.2} ms (decimation 1), {:.2} ms (decimation 2)",
+        out.full_frame_median_ms, out.full_frame_decimate2_median_ms
+    );
+    println!(
+        "  rendering the simulated frame: median {:.2} ms",
+        out.render_median_ms
+    );
     Ok(())
 }
 
@@ -501,7 +661,15 @@ struct RecoverBench {
 fn stats(joint: usize, trials: &[&evaluate::Trial]) -> JointStats {
     let ok: Vec<&&evaluate::Trial> = trials.iter().filter(|t| t.failure.is_none()).collect();
     let e: Vec<f64> = ok.iter().map(|t| t.error().to_degrees()).collect();
-    let vl_errors: Vec<f64> = ok.iter().filter(|t| t.virtual_link_mean.is_finite()).map(|t| vlink_engine::robot::wrap_pi(t.virtual_link_mean - t.true_angle).abs().to_degrees()).collect();
+    let vl_errors: Vec<f64> = ok
+        .iter()
+        .filter(|t| t.virtual_link_mean.is_finite())
+        .map(|t| {
+            vlink_engine::robot::wrap_pi(t.virtual_link_mean - t.true_angle)
+                .abs()
+                .to_degrees()
+        })
+        .collect();
     let mut secs: Vec<f64> = ok.iter().map(|t| t.secs).collect();
     let covered = ok.iter().filter(|t| t.error() <= t.ci95).count();
     let first = ok.iter().filter(|t| t.ranked_first).count();
@@ -521,14 +689,27 @@ fn stats(joint: usize, trials: &[&evaluate::Trial]) -> JointStats {
 }
 
 /// `vlink bench recover`: locked-angle accuracy on the simulated cell.
-pub fn bench_recover(robot: &Robot, angles_per_joint: usize, frames: usize, json: bool) -> Result<(), String> {
-    let cell = sim::SimCell::new(robot.clone(), sim::SimConfig::default()).map_err(|e| e.to_string())?;
+pub fn bench_recover(
+    robot: &Robot,
+    angles_per_joint: usize,
+    frames: usize,
+    json: bool,
+) -> Result<(), String> {
+    let cell =
+        sim::SimCell::new(robot.clone(), sim::SimConfig::default()).map_err(|e| e.to_string())?;
     let det = detector("tag36h11")?;
-    let (cal, acc) = evaluate::calibrate_cell(&cell, &det, 15, 7, true).map_err(|e| e.to_string())?;
+    let (cal, acc) =
+        evaluate::calibrate_cell(&cell, &det, 15, 7, true).map_err(|e| e.to_string())?;
     let mut trials = Vec::new();
     for j in 0..6 {
-        for (i, a) in evaluate::trial_angles(&cell, j, angles_per_joint).into_iter().enumerate() {
-            trials.push(evaluate::trial(&cell, &det, &cal, j, a, frames, 1000 + (j * 100 + i) as u64).map_err(|e| e.to_string())?);
+        for (i, a) in evaluate::trial_angles(&cell, j, angles_per_joint)
+            .into_iter()
+            .enumerate()
+        {
+            trials.push(
+                evaluate::trial(&cell, &det, &cal, j, a, frames, 1000 + (j * 100 + i) as u64)
+                    .map_err(|e| e.to_string())?,
+            );
         }
     }
     let all: Vec<&evaluate::Trial> = trials.iter().collect();
@@ -540,7 +721,14 @@ pub fn bench_recover(robot: &Robot, angles_per_joint: usize, frames: usize, json
         hand_eye_tag_error_deg: acc.tag_rad.to_degrees(),
         frames_per_trial: frames,
         all: stats(0, &all),
-        joints: (0..6).map(|j| stats(j + 1, &trials.iter().filter(|t| t.joint == j).collect::<Vec<_>>())).collect(),
+        joints: (0..6)
+            .map(|j| {
+                stats(
+                    j + 1,
+                    &trials.iter().filter(|t| t.joint == j).collect::<Vec<_>>(),
+                )
+            })
+            .collect(),
         trials: trials
             .iter()
             .map(|t| TrialOut {
@@ -561,13 +749,40 @@ pub fn bench_recover(robot: &Robot, angles_per_joint: usize, frames: usize, json
         "hand-eye ({}), from {} simulated samples, against the truth: camera {:.2} mm / {:.3} deg, tag {:.2} mm / {:.3} deg",
         out.calibration_method, 15, out.hand_eye_camera_error_mm, out.hand_eye_camera_error_deg, out.hand_eye_tag_error_mm, out.hand_eye_tag_error_deg
     );
-    println!("locked-angle recovery, {frames} frames per trial, {angles_per_joint} angles per joint:");
-    println!("{:<6} {:>7} {:>8} {:>11} {:>9} {:>9} {:>10} {:>8} {:>12} {:>8}", "joint", "trials", "no view", "median deg", "p95 deg", "max deg", "ci95 cover", "ranked", "eq.6 median", "secs");
+    println!(
+        "locked-angle recovery, {frames} frames per trial, {angles_per_joint} angles per joint:"
+    );
+    println!(
+        "{:<6} {:>7} {:>8} {:>11} {:>9} {:>9} {:>10} {:>8} {:>12} {:>8}",
+        "joint",
+        "trials",
+        "no view",
+        "median deg",
+        "p95 deg",
+        "max deg",
+        "ci95 cover",
+        "ranked",
+        "eq.6 median",
+        "secs"
+    );
     for s in out.joints.iter().chain(std::iter::once(&out.all)) {
-        let name = if s.joint == 0 { "all".to_string() } else { s.joint.to_string() };
+        let name = if s.joint == 0 {
+            "all".to_string()
+        } else {
+            s.joint.to_string()
+        };
         println!(
             "{:<6} {:>7} {:>8} {:>11.4} {:>9.4} {:>9.4} {:>9.0}% {:>7.0}% {:>12.4} {:>8.3}",
-            name, s.trials, s.no_view, s.median_error_deg, s.p95_error_deg, s.max_error_deg, s.ci95_coverage * 100.0, s.ranked_first * 100.0, s.paper_eq6_median_error_deg, s.median_secs
+            name,
+            s.trials,
+            s.no_view,
+            s.median_error_deg,
+            s.p95_error_deg,
+            s.max_error_deg,
+            s.ci95_coverage * 100.0,
+            s.ranked_first * 100.0,
+            s.paper_eq6_median_error_deg,
+            s.median_secs
         );
     }
     Ok(())
