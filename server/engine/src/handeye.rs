@@ -150,9 +150,46 @@ fn exp6(v: &[f64]) -> Isometry3<f64> {
     )
 }
 
+/// Number of calibration parameters an [`Uncertainty`] covers.
+pub const CALIBRATION_PARAMS: usize = 18;
+
+/// The uncertainty of a calibration: the covariance of an 18-vector of small corrections
+/// `[camera rotation vector, camera translation]` (applied on the left of `base_from_camera`),
+/// `[tag rotation vector, tag translation]` (on the right of `tool_from_tag`), `fx, fy, cx, cy`
+/// and `k1, k2`. Parameters that were not refined have zero variance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Uncertainty {
+    /// Row-major 18 x 18 covariance (rad, m, px).
+    pub covariance: Vec<f64>,
+}
+
+impl Uncertainty {
+    /// Entry (i, j).
+    pub fn get(&self, i: usize, j: usize) -> f64 {
+        self.covariance[i * CALIBRATION_PARAMS + j]
+    }
+}
+
+/// The calibration and intrinsics moved by a correction vector (see [`Uncertainty`]).
+pub fn apply_correction(he: &HandEye, k: &Intrinsics, delta: &[f64]) -> (HandEye, Intrinsics) {
+    let d = |i: usize| delta.get(i).copied().unwrap_or(0.0);
+    let he = HandEye {
+        base_from_camera: exp6(&[d(0), d(1), d(2), d(3), d(4), d(5)]) * he.base_from_camera,
+        tool_from_tag: he.tool_from_tag * exp6(&[d(6), d(7), d(8), d(9), d(10), d(11)]),
+    };
+    let mut kk = *k;
+    kk.fx += d(12);
+    kk.fy += d(13);
+    kk.cx += d(14);
+    kk.cy += d(15);
+    kk.dist[0] += d(16);
+    kk.dist[1] += d(17);
+    (he, kk)
+}
+
 /// The refined calibration, the intrinsics it used (refined when a prior was given), and the
 /// final RMS reprojection error, px.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Refined {
     /// The calibration.
     pub hand_eye: HandEye,
@@ -162,6 +199,8 @@ pub struct Refined {
     pub rms_px: f64,
     /// Iterations used.
     pub iterations: usize,
+    /// Its uncertainty, from the final Jacobian and the pixel residuals.
+    pub uncertainty: Uncertainty,
 }
 
 /// Refines `init` by Levenberg-Marquardt on every sample's corner pixels: both transforms (12
@@ -285,11 +324,34 @@ pub fn refine(
     let (hand_eye, intrinsics) = build(&p);
     let n_px = (samples.len() * 8).max(1) as f64;
     let px_sq: f64 = r.iter().take(samples.len() * 8).map(|v| v * v).sum();
+    // Covariance: sigma^2 (J^T J)^-1 at the solution, sigma^2 from the pixel residuals.
+    let mut jac = DMatrix::zeros(r.len(), n_params);
+    for c in 0..n_params {
+        let h = match c {
+            0..12 => 1e-7,
+            12..16 => 1e-4,
+            _ => 1e-7,
+        };
+        let mut pp = p.clone();
+        pp[c] += h;
+        jac.set_column(c, &((residual(&pp) - &r) / h));
+    }
+    let dof = (n_px - n_params as f64).max(1.0);
+    let sigma2 = px_sq / dof;
+    let mut covariance = vec![0.0; CALIBRATION_PARAMS * CALIBRATION_PARAMS];
+    if let Some(inv) = (jac.transpose() * &jac).try_inverse() {
+        for i in 0..n_params {
+            for j in 0..n_params {
+                covariance[i * CALIBRATION_PARAMS + j] = inv[(i, j)] * sigma2;
+            }
+        }
+    }
     Refined {
         hand_eye,
         intrinsics,
         rms_px: (px_sq / n_px).sqrt(),
         iterations,
+        uncertainty: Uncertainty { covariance },
     }
 }
 

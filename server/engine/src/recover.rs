@@ -12,14 +12,14 @@
 //!   back for every angle the broken joint may have.
 
 use crate::camera::{project_tag, Intrinsics};
-use crate::handeye::{tag_visible, HandEye};
+use crate::handeye::{apply_correction, tag_visible, HandEye, Uncertainty, CALIBRATION_PARAMS};
 use crate::rng::SplitMix64;
 use crate::robot::{wrap_pi, Joints, Robot, N_JOINTS};
 use nalgebra::{DMatrix, DVector, Isometry3, Vector2, Vector3};
 use std::f64::consts::PI;
 
 /// What the pipeline knows about the cell: the calibration, the intrinsics and the tag.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Cell {
     /// The hand-eye calibration.
     pub hand_eye: HandEye,
@@ -27,6 +27,8 @@ pub struct Cell {
     pub intrinsics: Intrinsics,
     /// Side of the tag's black square, m.
     pub tag_size_m: f64,
+    /// The calibration's uncertainty, propagated into the intervals when known.
+    pub uncertainty: Option<Uncertainty>,
 }
 
 /// One frame: the joint readings (a broken joint's reading is whatever its encoder says) and the
@@ -330,8 +332,44 @@ pub fn fit(
     // plain least-squares interval.
     let sigma2 = r.norm_squared() / ((r.len() - d).max(1)) as f64;
     let plain = &inv * sigma2;
+    // The calibration's own uncertainty, carried through: dp/dc = -(J^T J)^-1 J^T J_c.
+    let from_calibration = cell.uncertainty.as_ref().map(|u| {
+        let active: Vec<usize> = (0..CALIBRATION_PARAMS)
+            .filter(|&c| u.get(c, c) > 0.0)
+            .collect();
+        let n = used.len() * 8;
+        let mut jc = DMatrix::zeros(n, active.len());
+        for (col, &c) in active.iter().enumerate() {
+            let mut delta = [0.0; CALIBRATION_PARAMS];
+            let h = if (12..16).contains(&c) { 1e-4 } else { 1e-7 };
+            delta[c] = h;
+            let (he, k) = apply_correction(&cell.hand_eye, &cell.intrinsics, &delta);
+            let moved = Cell {
+                hand_eye: he,
+                intrinsics: k,
+                tag_size_m: cell.tag_size_m,
+                uncertainty: None,
+            };
+            let mut rr = [0.0; 8];
+            for (i, f) in used.iter().enumerate() {
+                frame_residuals(robot, &moved, &unknown, f, &p, &mut rr);
+                for (k, v) in rr.iter().enumerate() {
+                    jc[(i * 8 + k, col)] = (v - r[i * 8 + k]) / h;
+                }
+            }
+        }
+        let g = -(&inv * jac.transpose() * jc);
+        let sc = DMatrix::from_fn(active.len(), active.len(), |a, b| {
+            u.get(active[a], active[b])
+        });
+        &g * sc * g.transpose()
+    });
     let ci95 = (0..d)
-        .map(|i| 1.96 * cov[(i, i)].max(plain[(i, i)]).sqrt())
+        .map(|i| {
+            let noise = cov[(i, i)].max(plain[(i, i)]);
+            let calibration = from_calibration.as_ref().map_or(0.0, |c| c[(i, i)]);
+            1.96 * (noise + calibration).sqrt()
+        })
         .collect();
     let params = match unknown {
         Unknown::Offset(_) => p.iter().map(|&x| wrap_pi(x)).collect(),

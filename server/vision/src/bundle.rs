@@ -70,6 +70,11 @@ pub struct HandEyeFile {
     /// Intrinsics refined with it (the nominal ones stay in camera.yaml).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub intrinsics: Option<RefinedIntrinsics>,
+    /// Covariance of the 18 calibration corrections (camera rotation vector and translation on
+    /// the left of base_from_camera, tag rotation vector and translation on the right of
+    /// tool_from_tag, fx, fy, cx, cy, k1, k2), row-major; rad, m, px.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub covariance: Option<Vec<f64>>,
 }
 
 /// A 4 x 4 row-major matrix from a transform.
@@ -100,11 +105,17 @@ pub fn from_rows(rows: &[[f64; 4]; 4], what: &str) -> Result<Isometry3<f64>, Str
 
 impl HandEyeFile {
     /// From a calibration.
-    pub fn new(he: &HandEye, method: Option<String>, intrinsics: Option<&Intrinsics>) -> Self {
+    pub fn new(
+        he: &HandEye,
+        method: Option<String>,
+        intrinsics: Option<&Intrinsics>,
+        uncertainty: Option<&vlink_engine::handeye::Uncertainty>,
+    ) -> Self {
         Self {
             base_from_camera: to_rows(&he.base_from_camera),
             tool_from_tag: to_rows(&he.tool_from_tag),
             method,
+            covariance: uncertainty.map(|u| u.covariance.clone()),
             intrinsics: intrinsics.map(|k| RefinedIntrinsics {
                 fx: k.fx,
                 fy: k.fy,
@@ -136,6 +147,16 @@ impl HandEyeFile {
             base_from_camera: from_rows(&self.base_from_camera, "base_from_camera")?,
             tool_from_tag: from_rows(&self.tool_from_tag, "tool_from_tag")?,
         })
+    }
+
+    /// The calibration's uncertainty, when the file has a well-formed one.
+    pub fn uncertainty(&self) -> Option<vlink_engine::handeye::Uncertainty> {
+        let c = self.covariance.as_ref()?;
+        let n = vlink_engine::handeye::CALIBRATION_PARAMS;
+        (c.len() == n * n && c.iter().all(|v| v.is_finite()) && (0..n).all(|i| c[i * n + i] >= 0.0))
+            .then(|| vlink_engine::handeye::Uncertainty {
+                covariance: c.clone(),
+            })
     }
 
     /// The intrinsics to use with it: the nominal ones with the refined pinhole values applied.

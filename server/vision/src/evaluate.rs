@@ -122,6 +122,7 @@ pub fn trial(
         hand_eye: cal.hand_eye,
         intrinsics: cal.intrinsics,
         tag_size_m: cell.config.tag_size_m,
+        uncertainty: cal.uncertainty.clone(),
     };
     let sim = recovery_frames(
         cell,

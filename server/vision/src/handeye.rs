@@ -16,7 +16,7 @@ use crate::pose::{rotation_from_mat, vec3_from_mat};
 use nalgebra::{Isometry3, Translation3};
 use opencv::core::{Mat, Vector};
 use vlink_engine::camera::Intrinsics;
-use vlink_engine::handeye::{self, HandEye, IntrinsicsPrior, Residuals, Sample};
+use vlink_engine::handeye::{self, HandEye, IntrinsicsPrior, Residuals, Sample, Uncertainty};
 use vlink_engine::Robot;
 
 /// The solvers vlink runs.
@@ -45,6 +45,8 @@ pub struct MethodResult {
     pub refined_residuals: Option<Residuals>,
     /// The intrinsics the refinement ended with.
     pub refined_intrinsics: Option<Intrinsics>,
+    /// The refinement's uncertainty.
+    pub refined_uncertainty: Option<Uncertainty>,
     /// A warning about this method's answer (OpenCV 4.6's Tsai, for one).
     pub warning: Option<String>,
 }
@@ -62,6 +64,8 @@ pub struct Calibration {
     pub intrinsics: Intrinsics,
     /// Its residuals.
     pub residuals: Residuals,
+    /// Its uncertainty (from the pixel refinement).
+    pub uncertainty: Option<Uncertainty>,
 }
 
 fn mats(ts: &[Isometry3<f64>]) -> Result<(Vector<Mat>, Vector<Mat>), VisionError> {
@@ -197,6 +201,7 @@ pub fn calibrate(
             refined: None,
             refined_residuals: None,
             refined_intrinsics: None,
+            refined_uncertainty: None,
             warning: None,
         };
         if let Ok(he) = cf {
@@ -211,6 +216,7 @@ pub fn calibrate(
             ));
             r.refined = Some(refined.hand_eye);
             r.refined_intrinsics = Some(refined.intrinsics);
+            r.refined_uncertainty = Some(refined.uncertainty);
         }
         results.push(r);
     }
@@ -251,11 +257,13 @@ pub fn calibrate(
             ))
         }
     };
+    let uncertainty = chosen.refined_uncertainty.clone();
     Ok(Calibration {
         chosen: chosen.method.clone(),
         hand_eye,
         intrinsics,
         residuals,
+        uncertainty,
         methods: results,
     })
 }

@@ -332,5 +332,6 @@ pub fn cell_from(bundle: &Bundle, handeye: &HandEyeFile) -> Result<Cell, VisionE
         hand_eye: he,
         intrinsics: handeye.intrinsics(&bundle.camera),
         tag_size_m: bundle.tag.size_m,
+        uncertainty: handeye.uncertainty(),
     })
 }

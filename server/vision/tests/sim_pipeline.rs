@@ -196,6 +196,7 @@ fn locked_offset_and_two_locked_joints_are_recovered() {
         hand_eye: cal.hand_eye,
         intrinsics: cal.intrinsics,
         tag_size_m: 0.03,
+        uncertainty: cal.uncertainty.clone(),
     };
     let observe = |fault: &SimFault, seed: u64| {
         let frames = recovery_frames(&cell, fault, 30, seed, &det, Some(&pc)).expect("frames");
@@ -272,6 +273,7 @@ fn a_tag_out_of_view_gets_a_motion_that_brings_it_back() {
         hand_eye: cal.hand_eye,
         intrinsics: cal.intrinsics,
         tag_size_m: 0.03,
+        uncertainty: cal.uncertainty.clone(),
     };
     // Joint 4 stuck half a turn from home: the tag faces away.
     let mut q = cell.robot.home;

@@ -178,6 +178,7 @@ pub fn calibrate(
         &cal.hand_eye,
         Some(cal.chosen.clone()),
         Some(&cal.intrinsics),
+        cal.uncertainty.as_ref(),
     );
     file.write(&bundle.handeye_path())
         .map_err(|e| e.to_string())?;
