@@ -63,8 +63,8 @@ pub fn calibration_frames(cell: &SimCell, n: usize, seed: u64) -> Vec<SimFrame> 
 
 /// Frames of the faulty arm: it stopped at home with the fault; the healthy joints then visit
 /// three nearby configurations (the encoder-offset joint moves too). When the first frame shows
-/// no tag, the pipeline's view proposal (from the nominal model, for every angle the joint may
-/// have) moves the healthy joints first.
+/// no tag, the pipeline's view proposal (from the calibration, for every angle within 15 deg of
+/// the controller's last command to the joint) moves the healthy joints first.
 pub fn recovery_frames(
     cell: &SimCell,
     fault: &SimFault,
@@ -103,9 +103,17 @@ pub fn recovery_frames(
     if !seen {
         if let (Some(&j), Some(c)) = (locked.first(), calibration) {
             let reading = read(&base, &mut rng);
-            let range = robot.joints[j]
+            // The controller knows where it last commanded the joint: it locked within 15 deg
+            // of that (the arm had stopped at home with the joint where the fault left it).
+            let last_command = base[j];
+            let margin = 15f64.to_radians();
+            let (lo, hi) = robot.joints[j]
                 .limits
-                .unwrap_or((-std::f64::consts::PI, std::f64::consts::PI));
+                .unwrap_or((f64::NEG_INFINITY, f64::INFINITY));
+            let range = (
+                (last_command - margin).max(lo),
+                (last_command + margin).min(hi),
+            );
             if let Some(p) = propose_view(robot, c, &reading, j, range, seed) {
                 for (i, (b, pq)) in base.iter_mut().zip(p.q).enumerate() {
                     if !locked.contains(&i) {
