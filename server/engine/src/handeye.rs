@@ -524,3 +524,122 @@ pub fn difference(a: &Isometry3<f64>, b: &Isometry3<f64>) -> Vector6<f64> {
         d.translation.vector.z,
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::arms;
+    use crate::camera::project_tag;
+
+    fn cell() -> (Robot, Intrinsics, HandEye) {
+        let robot = arms::jaco2();
+        let k = Intrinsics {
+            width: 640,
+            height: 480,
+            fx: 600.0,
+            fy: 600.0,
+            cx: 320.0,
+            cy: 240.0,
+            dist: [-0.04, 0.06, 0.0, 0.0, 0.0],
+        };
+        let tool_from_tag = Isometry3::from_parts(
+            Translation3::new(0.0, 0.045, -0.10),
+            UnitQuaternion::identity(),
+        );
+        let reference = robot.fk(&robot.home) * tool_from_tag;
+        let centre = reference.translation.vector;
+        let eye = centre + reference.rotation * -Vector3::z() * 0.6 + Vector3::new(0.0, 0.1, 0.05);
+        let z = (centre - eye).normalize();
+        let x = z.cross(&Vector3::z()).normalize();
+        let y = z.cross(&x);
+        let r = nalgebra::Rotation3::from_basis_unchecked(&[x, y, z]);
+        let he = HandEye {
+            base_from_camera: Isometry3::from_parts(
+                Translation3::from(eye),
+                UnitQuaternion::from_rotation_matrix(&r),
+            ),
+            tool_from_tag,
+        };
+        (robot, k, he)
+    }
+
+    #[test]
+    fn chosen_poses_see_the_tag_and_differ() {
+        let (robot, k, he) = cell();
+        let poses = choose_poses(&robot, &k, &he, 0.03, &robot.home, 12, 3);
+        assert_eq!(poses.len(), 12);
+        for (i, q) in poses.iter().enumerate() {
+            assert!(tag_visible(
+                &robot,
+                &k,
+                &he,
+                0.03,
+                q,
+                40.0,
+                55f64.to_radians()
+            ));
+            assert!(check_new_sample(&robot, &poses[..i], q).is_ok());
+        }
+        let c = coverage(&robot, &k, &he, &poses);
+        assert!(c.max_pair_rotation_rad > 20f64.to_radians());
+        assert!(c.mean_tilt_rad > 15f64.to_radians());
+    }
+
+    #[test]
+    fn near_duplicates_are_refused() {
+        let robot = arms::jaco2();
+        let q = robot.home;
+        let mut near = q;
+        near[5] += 1f64.to_radians();
+        let err = check_new_sample(&robot, &[q], &near).unwrap_err();
+        assert!(
+            err.to_string().contains("near-duplicate of sample 0"),
+            "{err}"
+        );
+        let mut far = q;
+        far[5] += 20f64.to_radians();
+        assert!(check_new_sample(&robot, &[q], &far).is_ok());
+    }
+
+    #[test]
+    fn refinement_recovers_the_truth_from_exact_pixels() {
+        let (robot, k, truth) = cell();
+        let poses = choose_poses(&robot, &k, &truth, 0.03, &robot.home, 12, 5);
+        let samples: Vec<Sample> = poses
+            .iter()
+            .map(|q| {
+                let ct = truth.camera_from_tag(&robot, q);
+                Sample {
+                    q: *q,
+                    corners_px: project_tag(&k, &ct, 0.03).expect("in view"),
+                    camera_from_tag: ct,
+                }
+            })
+            .collect();
+        let start = HandEye {
+            base_from_camera: exp6(&[0.02, -0.01, 0.015, 0.01, -0.008, 0.005])
+                * truth.base_from_camera,
+            tool_from_tag: truth.tool_from_tag * exp6(&[0.01, 0.02, -0.01, 0.003, 0.002, -0.002]),
+        };
+        let r = refine(&robot, &samples, &start, &k, 0.03, None);
+        assert!(r.rms_px < 1e-6, "{}", r.rms_px);
+        assert!(
+            (r.hand_eye.base_from_camera.translation.vector
+                - truth.base_from_camera.translation.vector)
+                .norm()
+                < 1e-6
+        );
+        assert!(
+            r.hand_eye
+                .tool_from_tag
+                .rotation
+                .angle_to(&truth.tool_from_tag.rotation)
+                < 1e-6
+        );
+        let res = residuals(&robot, &k, 0.03, &samples, &r.hand_eye);
+        assert!(res.max_m < 1e-6 && res.max_rad < 1e-6);
+        // The averaged mounting from the true camera is the true mounting.
+        let t = tool_from_tag_given_camera(&robot, &samples, &truth.base_from_camera);
+        assert!((t.translation.vector - truth.tool_from_tag.translation.vector).norm() < 1e-9);
+    }
+}

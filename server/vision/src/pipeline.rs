@@ -189,9 +189,23 @@ pub fn calibrate_bundle(
     detector: &TagDetector,
     methods: &[&str],
     refine_intrinsics: bool,
-) -> Result<(Calibration, usize), VisionError> {
+) -> Result<(Calibration, CalibrationSamples), VisionError> {
     let observed = observe_bundle(bundle, detector, &bundle.camera, None)?;
-    let s = samples(&observed);
+    let mut s: Vec<Sample> = Vec::new();
+    let mut refused = Vec::new();
+    let mut undetected = 0;
+    for (i, o) in observed.iter().enumerate() {
+        match samples(std::slice::from_ref(o)).pop() {
+            None => undetected += 1,
+            Some(x) => {
+                let accepted: Vec<Joints> = s.iter().map(|a| a.q).collect();
+                match vlink_engine::handeye::check_new_sample(robot, &accepted, &x.q) {
+                    Ok(()) => s.push(x),
+                    Err(e) => refused.push(format!("sample {}: {e}", i + 1)),
+                }
+            }
+        }
+    }
     let prior = default_prior(&bundle.camera);
     let cal = calibrate(
         robot,
@@ -201,7 +215,30 @@ pub fn calibrate_bundle(
         refine_intrinsics.then_some(&prior),
         methods,
     )?;
-    Ok((cal, s.len()))
+    let qs: Vec<Joints> = s.iter().map(|x| x.q).collect();
+    let coverage = vlink_engine::handeye::coverage(robot, &cal.intrinsics, &cal.hand_eye, &qs);
+    Ok((
+        cal,
+        CalibrationSamples {
+            used: s.len(),
+            undetected,
+            refused,
+            coverage,
+        },
+    ))
+}
+
+/// What went into a calibration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationSamples {
+    /// Samples used.
+    pub used: usize,
+    /// Frames without a detection of the tag.
+    pub undetected: usize,
+    /// Near-duplicates refused, one sentence each.
+    pub refused: Vec<String>,
+    /// How well the samples cover rotations and the image.
+    pub coverage: vlink_engine::handeye::Coverage,
 }
 
 /// How a joint is broken.

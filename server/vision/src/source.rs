@@ -124,3 +124,50 @@ impl FrameSource for FolderSource {
         GrayImage::read(p).map(Some)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_folder_replays_its_images_in_order() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/testdata/dt-apriltags");
+        let mut src = FolderSource::new(&dir).expect("folder");
+        let mut n = 0;
+        while let Some(frame) = src.next_frame().expect("frame") {
+            assert!(frame.width >= 640 && frame.height >= 480);
+            n += 1;
+        }
+        assert!(n >= 26, "{n}");
+        assert!(FolderSource::new(std::path::Path::new("/nonexistent")).is_err());
+    }
+
+    #[test]
+    fn the_simulated_camera_renders_fresh_noise() {
+        let cell = SimCell::new(
+            vlink_engine::arms::jaco2(),
+            crate::sim::SimConfig::default(),
+        )
+        .expect("cell");
+        let mut src = SimSource::new(&cell, cell.robot.home, 1);
+        let a = src.next_frame().expect("frame").expect("some");
+        let b = src.next_frame().expect("frame").expect("some");
+        assert_eq!((a.width, a.height), (640, 480));
+        let differ = a.data.iter().zip(&b.data).filter(|(x, y)| x != y).count();
+        assert!(differ > 100_000, "noise changes most pixels: {differ}");
+        let mean_diff: f64 = a
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (*x as f64 - *y as f64).abs())
+            .sum::<f64>()
+            / a.data.len() as f64;
+        assert!(mean_diff < 4.0, "but only by the noise: {mean_diff}");
+    }
+
+    #[test]
+    fn a_missing_video_is_an_error() {
+        assert!(CaptureSource::file(std::path::Path::new("/nonexistent.avi")).is_err());
+    }
+}

@@ -144,8 +144,18 @@ struct MethodOut {
 }
 
 #[derive(Serialize)]
+struct CoverageOut {
+    max_pair_rotation_deg: f64,
+    mean_tilt_deg: f64,
+    image_coverage: f64,
+}
+
+#[derive(Serialize)]
 struct CalibrateOut {
     samples: usize,
+    undetected: usize,
+    refused: Vec<String>,
+    coverage: CoverageOut,
     chosen: String,
     base_from_camera: [[f64; 4]; 4],
     tool_from_tag: [[f64; 4]; 4],
@@ -172,7 +182,7 @@ pub fn calibrate(
     }
     let det = detector(&bundle.tag.family)?;
     let methods: Vec<&str> = method.into_iter().collect();
-    let (cal, n) = pipeline::calibrate_bundle(robot, &bundle, &det, &methods, true)
+    let (cal, used) = pipeline::calibrate_bundle(robot, &bundle, &det, &methods, true)
         .map_err(|e| e.to_string())?;
     let file = HandEyeFile::new(
         &cal.hand_eye,
@@ -183,7 +193,14 @@ pub fn calibrate(
     file.write(&bundle.handeye_path())
         .map_err(|e| e.to_string())?;
     let out = CalibrateOut {
-        samples: n,
+        samples: used.used,
+        undetected: used.undetected,
+        refused: used.refused.clone(),
+        coverage: CoverageOut {
+            max_pair_rotation_deg: used.coverage.max_pair_rotation_rad.to_degrees(),
+            mean_tilt_deg: used.coverage.mean_tilt_rad.to_degrees(),
+            image_coverage: used.coverage.image_coverage,
+        },
         chosen: cal.chosen.clone(),
         base_from_camera: file.base_from_camera,
         tool_from_tag: file.tool_from_tag,
@@ -206,9 +223,18 @@ pub fn calibrate(
         return crate::print_json(&out).map_err(|e| e.0);
     }
     println!(
-        "{} samples; residuals per method (closed form -> refined on the pixels):",
-        out.samples
+        "{} samples ({} without the tag, {} near-duplicates refused); coverage: poses up to {:.0} deg apart, tag tilted {:.0} deg on average, {:.0} % of the image",
+        out.samples,
+        out.undetected,
+        out.refused.len(),
+        out.coverage.max_pair_rotation_deg,
+        out.coverage.mean_tilt_deg,
+        out.coverage.image_coverage * 100.0
     );
+    for r in &out.refused {
+        println!("  refused {r}");
+    }
+    println!("residuals per method (closed form -> refined on the pixels):");
     println!(
         "{:<11} {:>22} {:>22} {:>9}",
         "method", "mean mm / deg", "refined mm / deg", "rms px"
