@@ -12,7 +12,7 @@ say "cargo test"
 log="$(mktemp)"
 trap 'rm -f "$log"' EXIT
 set +e
-cargo test --release --locked --workspace 2>&1 | tee "$log"
+cargo test --release --locked --workspace --no-fail-fast 2>&1 | tee "$log"
 status="${PIPESTATUS[0]}"
 set -e
 # One closing line over every suite, in the plain form CI reads.
