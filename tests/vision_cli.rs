@@ -133,6 +133,35 @@ fn simulate_calibrate_recover_matches_the_truth() {
 }
 
 #[test]
+fn a_tag_cube_round_trips_through_the_bundle() {
+    let out = scratch("cube");
+    let o = out.to_string_lossy().to_string();
+    let s = vlink(&[
+        "simulate", "--joint", "5", "--angle", "100", "--frames", "16", "--cube", &o,
+    ]);
+    assert!(s.status.success(), "{}", String::from_utf8_lossy(&s.stderr));
+    let tag: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("recovery/tag.json")).expect("tag.json"),
+    )
+    .expect("json");
+    assert_eq!(tag["cube"].as_array().expect("cube").len(), 4);
+    json(&["calibrate", &format!("{o}/calibration"), "--json"]);
+    let r = json(&[
+        "recover",
+        &format!("{o}/recovery"),
+        "--joint",
+        "5",
+        "--json",
+    ]);
+    let truth: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("truth.json")).expect("truth"))
+            .expect("json");
+    let err = (f(&r["angle_deg"]) - f(&truth["fault"]["joints"][0]["angle_deg"])).abs();
+    assert!(err < 0.15, "{r}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
 fn detect_reports_tags_and_poses_of_real_photos() {
     let v = json(&["detect", &testdata("test_image_rotation_50.png"), "--json"]);
     let d = &v["images"][0]["detections"];

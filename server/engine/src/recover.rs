@@ -12,7 +12,7 @@
 //!   back for every angle the broken joint may have.
 
 use crate::camera::{project_tag, Intrinsics};
-use crate::handeye::{apply_correction, tag_visible, HandEye, Uncertainty, CALIBRATION_PARAMS};
+use crate::handeye::{apply_correction, HandEye, Uncertainty, CALIBRATION_PARAMS};
 use crate::rng::SplitMix64;
 use crate::robot::{wrap_pi, Joints, Robot, N_JOINTS};
 use nalgebra::{DMatrix, DVector, Isometry3, Vector2, Vector3};
@@ -29,16 +29,92 @@ pub struct Cell {
     pub tag_size_m: f64,
     /// The calibration's uncertainty, propagated into the intervals when known.
     pub uncertainty: Option<Uncertainty>,
+    /// Further tags of known layout (a tag cube): `tag0_from_tag` for tags 1, 2, ... (the
+    /// calibrated `tool_from_tag` is tag 0's). Empty for a single tag.
+    pub layout: Vec<Isometry3<f64>>,
+}
+
+impl Cell {
+    /// `camera_from_tag` of tag `i` for joints `q`.
+    pub fn camera_from_tag(&self, robot: &Robot, q: &Joints, i: usize) -> Isometry3<f64> {
+        let t = self.hand_eye.camera_from_tag(robot, q);
+        match i {
+            0 => t,
+            _ => {
+                t * self
+                    .layout
+                    .get(i - 1)
+                    .copied()
+                    .unwrap_or_else(Isometry3::identity)
+            }
+        }
+    }
+
+    /// Whether any of the cell's tags is fully in view for joints `q` (see [`crate::handeye::tag_visible`]).
+    pub fn any_tag_visible(
+        &self,
+        robot: &Robot,
+        q: &Joints,
+        margin_px: f64,
+        max_tilt_rad: f64,
+    ) -> bool {
+        (0..=self.layout.len()).any(|i| {
+            let ct = self.camera_from_tag(robot, q, i);
+            crate::camera::tag_faces_camera(&ct, max_tilt_rad.cos())
+                && project_tag(&self.intrinsics, &ct, self.tag_size_m)
+                    .is_some_and(|px| px.iter().all(|p| self.intrinsics.contains(p, margin_px)))
+        })
+    }
+
+    /// The same cell with its calibration moved by a correction vector (see [`Uncertainty`]).
+    fn corrected(&self, delta: &[f64]) -> Cell {
+        let (hand_eye, intrinsics) = apply_correction(&self.hand_eye, &self.intrinsics, delta);
+        Cell {
+            hand_eye,
+            intrinsics,
+            tag_size_m: self.tag_size_m,
+            uncertainty: None,
+            layout: self.layout.clone(),
+        }
+    }
 }
 
 /// One frame: the joint readings (a broken joint's reading is whatever its encoder says) and the
-/// tag's corners if it was detected.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// corners of every tag detected in it.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
     /// Encoder readings, rad.
     pub q_reading: Joints,
-    /// Corners in AprilTag's order, OpenCV pixel convention; None when not detected.
-    pub corners_px: Option<[Vector2<f64>; 4]>,
+    /// (tag index in the cell's layout, corners in AprilTag's order, OpenCV pixel convention).
+    pub tags: Vec<(usize, [Vector2<f64>; 4])>,
+}
+
+impl Frame {
+    /// A frame of a single-tag cell.
+    pub fn single(q_reading: Joints, corners_px: Option<[Vector2<f64>; 4]>) -> Self {
+        Self {
+            q_reading,
+            tags: corners_px.map(|c| (0, c)).into_iter().collect(),
+        }
+    }
+
+    fn residual_len(&self) -> usize {
+        8 * self.tags.len()
+    }
+}
+
+/// Where each frame's residuals start in the stacked vector, and the total.
+fn offsets(frames: &[&Frame]) -> (Vec<usize>, usize) {
+    let mut at = 0;
+    let starts = frames
+        .iter()
+        .map(|f| {
+            let s = at;
+            at += f.residual_len();
+            s
+        })
+        .collect();
+    (starts, at)
 }
 
 /// What is unknown about the joints.
@@ -143,28 +219,27 @@ fn frame_residuals(
     p: &[f64],
     out: &mut [f64],
 ) {
-    let corners = frame
-        .corners_px
-        .as_ref()
-        .expect("only detected frames are fitted");
     let q = unknown.joints(&frame.q_reading, p);
-    let ct = cell.hand_eye.camera_from_tag(robot, &q);
-    match project_tag(&cell.intrinsics, &ct, cell.tag_size_m) {
-        Some(px) => {
-            for c in 0..4 {
-                out[2 * c] = px[c].x - corners[c].x;
-                out[2 * c + 1] = px[c].y - corners[c].y;
+    for (k, (tag, corners)) in frame.tags.iter().enumerate() {
+        let ct = cell.camera_from_tag(robot, &q, *tag);
+        let o = &mut out[8 * k..8 * k + 8];
+        match project_tag(&cell.intrinsics, &ct, cell.tag_size_m) {
+            Some(px) => {
+                for c in 0..4 {
+                    o[2 * c] = px[c].x - corners[c].x;
+                    o[2 * c + 1] = px[c].y - corners[c].y;
+                }
             }
+            None => o.iter_mut().for_each(|v| *v = 1e3),
         }
-        None => out.iter_mut().for_each(|v| *v = 1e3),
     }
 }
 
 fn cost(robot: &Robot, cell: &Cell, unknown: &Unknown, frames: &[&Frame], p: &[f64]) -> f64 {
-    let mut r = [0.0; 8];
     frames
         .iter()
         .map(|f| {
+            let mut r = vec![0.0; f.residual_len()];
             frame_residuals(robot, cell, unknown, f, p, &mut r);
             r.iter().map(|v| v * v).sum::<f64>()
         })
@@ -181,17 +256,17 @@ fn refine(
     p0: Vec<f64>,
 ) -> (Vec<f64>, DMatrix<f64>, DVector<f64>) {
     let d = unknown.dim();
-    let n = frames.len() * 8;
+    let (starts, n) = offsets(frames);
     let eval = |p: &[f64]| -> DVector<f64> {
         let mut r = DVector::zeros(n);
-        for (i, f) in frames.iter().enumerate() {
+        for (f, &at) in frames.iter().zip(&starts) {
             frame_residuals(
                 robot,
                 cell,
                 unknown,
                 f,
                 p,
-                &mut r.as_mut_slice()[i * 8..i * 8 + 8],
+                &mut r.as_mut_slice()[at..at + f.residual_len()],
             );
         }
         r
@@ -274,7 +349,7 @@ pub fn fit(
             }
         }
     }
-    let detected: Vec<&Frame> = frames.iter().filter(|f| f.corners_px.is_some()).collect();
+    let detected: Vec<&Frame> = frames.iter().filter(|f| !f.tags.is_empty()).collect();
     let d = unknown.dim();
     let needed = 2 * d;
     if detected.len() < needed {
@@ -296,8 +371,13 @@ pub fn fit(
     let (mut p, mut jac, mut r) = refine(robot, cell, &unknown, &detected, best.1);
     let mut used = detected.clone();
     // Drop outlying frames once.
-    let per_frame: Vec<f64> = (0..used.len())
-        .map(|i| (r.rows(i * 8, 8).norm_squared() / 8.0).sqrt())
+    let (starts, _) = offsets(&used);
+    let per_frame: Vec<f64> = used
+        .iter()
+        .zip(&starts)
+        .map(|(f, &at)| {
+            (r.rows(at, f.residual_len()).norm_squared() / f.residual_len() as f64).sqrt()
+        })
         .collect();
     let mut sorted = per_frame.clone();
     sorted.sort_by(f64::total_cmp);
@@ -322,8 +402,9 @@ pub fn fit(
         .try_inverse()
         .unwrap_or_else(|| DMatrix::from_element(d, d, f64::INFINITY));
     let mut meat = DMatrix::zeros(d, d);
-    for i in 0..used.len() {
-        let g = jac.rows(i * 8, 8).transpose() * r.rows(i * 8, 8);
+    let (starts, n) = offsets(&used);
+    for (f, &at) in used.iter().zip(&starts) {
+        let g = jac.rows(at, f.residual_len()).transpose() * r.rows(at, f.residual_len());
         meat += &g * g.transpose();
     }
     let m = used.len() as f64;
@@ -337,24 +418,17 @@ pub fn fit(
         let active: Vec<usize> = (0..CALIBRATION_PARAMS)
             .filter(|&c| u.get(c, c) > 0.0)
             .collect();
-        let n = used.len() * 8;
         let mut jc = DMatrix::zeros(n, active.len());
         for (col, &c) in active.iter().enumerate() {
             let mut delta = [0.0; CALIBRATION_PARAMS];
             let h = if (12..16).contains(&c) { 1e-4 } else { 1e-7 };
             delta[c] = h;
-            let (he, k) = apply_correction(&cell.hand_eye, &cell.intrinsics, &delta);
-            let moved = Cell {
-                hand_eye: he,
-                intrinsics: k,
-                tag_size_m: cell.tag_size_m,
-                uncertainty: None,
-            };
-            let mut rr = [0.0; 8];
-            for (i, f) in used.iter().enumerate() {
+            let moved = cell.corrected(&delta);
+            for (f, &at) in used.iter().zip(&starts) {
+                let mut rr = vec![0.0; f.residual_len()];
                 frame_residuals(robot, &moved, &unknown, f, &p, &mut rr);
                 for (k, v) in rr.iter().enumerate() {
-                    jc[(i * 8 + k, col)] = (v - r[i * 8 + k]) / h;
+                    jc[(at + k, col)] = (v - r[at + k]) / h;
                 }
             }
         }
@@ -480,15 +554,7 @@ pub fn propose_view(
                 let mut x = *c;
                 x[broken] = a;
                 robot.check_joints(&x).is_ok()
-                    && tag_visible(
-                        robot,
-                        &cell.intrinsics,
-                        &cell.hand_eye,
-                        cell.tag_size_m,
-                        &x,
-                        20.0,
-                        60f64.to_radians(),
-                    )
+                    && cell.any_tag_visible(robot, &x, 20.0, 60f64.to_radians())
             })
             .count();
         seen as f64 / samples.len() as f64

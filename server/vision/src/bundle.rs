@@ -31,6 +31,29 @@ pub struct TagSpec {
     pub id: u32,
     /// Side of the black square, m.
     pub size_m: f64,
+    /// Further tags of a tag cube, with their pose relative to the first tag. Absent for one tag.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cube: Vec<CubeTag>,
+}
+
+/// A further tag of a tag cube in `tag.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CubeTag {
+    /// Its id (same family and size).
+    pub id: u32,
+    /// Its pose in the first tag's frame, 4 x 4 row-major, metres.
+    pub tag0_from_tag: [[f64; 4]; 4],
+}
+
+impl TagSpec {
+    /// The cube's layout (`tag0_from_tag` of tags 1, 2, ...), checked.
+    pub fn layout(&self) -> Result<Vec<Isometry3<f64>>, String> {
+        self.cube
+            .iter()
+            .map(|c| from_rows(&c.tag0_from_tag, &format!("cube tag {}", c.id)))
+            .collect()
+    }
 }
 
 /// One line of `samples.jsonl`.
@@ -228,6 +251,10 @@ impl Bundle {
             detail: e.to_string(),
         })?;
         crate::tag::check_family(&tag.family)?;
+        tag.layout().map_err(|detail| VisionError::Format {
+            path: name("tag.json"),
+            detail,
+        })?;
         if !(tag.size_m.is_finite() && tag.size_m > 0.0 && tag.size_m < 2.0) {
             return Err(VisionError::Format {
                 path: name("tag.json"),

@@ -123,6 +123,7 @@ pub fn trial(
         intrinsics: cal.intrinsics,
         tag_size_m: cell.config.tag_size_m,
         uncertainty: cal.uncertainty.clone(),
+        layout: cell.layout().to_vec(),
     };
     let sim = recovery_frames(
         cell,
@@ -139,7 +140,8 @@ pub fn trial(
         cell.config.tag_id,
         cell.config.tag_size_m,
         None,
-    );
+    )
+    .with_cube(cell.cube_ids());
     let observed: Vec<_> = sim
         .iter()
         .map(|f| tracker.observe(&f.image, &f.q_reading, f.t_secs))

@@ -22,8 +22,10 @@ pub struct Observed {
     pub q_reading: Joints,
     /// Time, s.
     pub t_secs: f64,
-    /// The tag's detection, if any (the bundle's tag id only).
+    /// The primary tag's detection, if any.
     pub detection: Option<Detection>,
+    /// The other tags of a tag cube seen in the frame: (index in the layout, detection).
+    pub others: Vec<(usize, Detection)>,
     /// Its pose with the intrinsics used.
     pub pose: Option<TagPose>,
     /// Whether a search window sufficed.
@@ -37,8 +39,9 @@ pub struct Tracker<'a> {
     intrinsics: Intrinsics,
     tag_id: u32,
     tag_size_m: f64,
-    last: Option<[Vector2<f64>; 4]>,
+    last: Option<Vec<Vector2<f64>>>,
     predictor: Option<(&'a Robot, HandEye)>,
+    cube_ids: Vec<u32>,
 }
 
 impl<'a> Tracker<'a> {
@@ -57,7 +60,14 @@ impl<'a> Tracker<'a> {
             tag_size_m,
             last: None,
             predictor,
+            cube_ids: Vec::new(),
         }
+    }
+
+    /// Also looks for the other tags of a tag cube (their ids, in layout order from index 1).
+    pub fn with_cube(mut self, ids: Vec<u32>) -> Self {
+        self.cube_ids = ids;
+        self
     }
 
     /// Where the tag is expected in the next frame, as a window.
@@ -87,19 +97,35 @@ impl<'a> Tracker<'a> {
     ) -> Result<Observed, VisionError> {
         let window = self.window(q_reading);
         let (found, windowed) = self.detector.detect_in(image, window)?;
-        let detection = found
-            .into_iter()
-            .filter(|d| d.id == self.tag_id)
-            .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin));
+        let best = |id: u32| {
+            found
+                .iter()
+                .filter(|d| d.id == id)
+                .max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin))
+                .cloned()
+        };
+        let detection = best(self.tag_id);
+        let others: Vec<(usize, Detection)> = self
+            .cube_ids
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &id)| best(id).map(|d| (i + 1, d)))
+            .collect();
         let pose = match &detection {
             Some(d) => pose::solve(&self.intrinsics, &d.corners_opencv(), self.tag_size_m).ok(),
             None => None,
         };
-        self.last = detection.as_ref().map(|d| d.corners_opencv());
+        let seen: Vec<Vector2<f64>> = detection
+            .iter()
+            .chain(others.iter().map(|(_, d)| d))
+            .flat_map(|d| d.corners_opencv())
+            .collect();
+        self.last = (!seen.is_empty()).then_some(seen);
         Ok(Observed {
             q_reading: *q_reading,
             t_secs,
             detection,
+            others,
             pose,
             windowed,
         })
@@ -133,7 +159,8 @@ pub fn observe_bundle(
         bundle.tag.id,
         bundle.tag.size_m,
         predictor,
-    );
+    )
+    .with_cube(bundle.tag.cube.iter().map(|c| c.id).collect());
     bundle
         .samples
         .iter()
@@ -284,7 +311,12 @@ pub fn recover(
         .iter()
         .map(|o| Frame {
             q_reading: o.q_reading,
-            corners_px: o.detection.as_ref().map(|d| d.corners_opencv()),
+            tags: o
+                .detection
+                .iter()
+                .map(|d| (0, d.corners_opencv()))
+                .chain(o.others.iter().map(|(i, d)| (*i, d.corners_opencv())))
+                .collect(),
         })
         .collect();
     let ranking = recover::rank_joints(robot, cell, &frames);
@@ -329,7 +361,7 @@ pub fn recover(
     let detected: Vec<usize> = frames
         .iter()
         .enumerate()
-        .filter(|(_, f)| f.corners_px.is_some())
+        .filter(|(_, f)| !f.tags.is_empty())
         .map(|(i, _)| i)
         .collect();
     let step = 2usize.max(detected.len() / 15);
@@ -370,5 +402,9 @@ pub fn cell_from(bundle: &Bundle, handeye: &HandEyeFile) -> Result<Cell, VisionE
         intrinsics: handeye.intrinsics(&bundle.camera),
         tag_size_m: bundle.tag.size_m,
         uncertainty: handeye.uncertainty(),
+        layout: bundle.tag.layout().map_err(|detail| VisionError::Format {
+            path: bundle.dir.join("tag.json").to_string_lossy().into(),
+            detail,
+        })?,
     })
 }

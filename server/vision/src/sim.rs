@@ -44,6 +44,8 @@ pub struct SimConfig {
     pub family: String,
     /// Tag id.
     pub tag_id: u32,
+    /// A tag cube: four more tags (ids `tag_id + 1 ..`) on the sides around the first one.
+    pub cube: bool,
     /// Distance from the camera to the tag at the reference pose, m.
     pub camera_distance_m: f64,
     /// How far the camera looks at the tag from off its normal at the reference pose, rad.
@@ -65,6 +67,7 @@ impl Default for SimConfig {
             tag_size_m: 0.03,
             family: "tag36h11".into(),
             tag_id: 0,
+            cube: false,
             camera_distance_m: 0.6,
             camera_offset_rad: 25f64.to_radians(),
         }
@@ -89,7 +92,8 @@ pub struct SimCell {
     truth: CellModel,
     /// What the pipeline is told: the nominal intrinsics and mounting (off by realistic errors).
     pub nominal: CellModel,
-    pattern: TagPattern,
+    patterns: Vec<TagPattern>,
+    layout: Vec<Isometry3<f64>>,
     background: GrayImage,
     rays: Vec<[f64; 2]>,
 }
@@ -98,6 +102,27 @@ fn perturb(t: &Isometry3<f64>, rng: &mut SplitMix64, metres: f64, radians: f64) 
     let dt = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * (metres / 3f64.sqrt());
     let dr = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * (radians / 3f64.sqrt());
     Isometry3::from_parts(Translation3::from(dt), UnitQuaternion::from_scaled_axis(dr)) * t
+}
+
+/// A tag cube around the first tag: a cube of side 1.6 tag sizes behind it, its four sides
+/// carrying tags 1 to 4 (`tag0_from_tag`, each tag's z into the cube).
+pub fn cube_layout(tag_size_m: f64) -> Vec<Isometry3<f64>> {
+    let half = 0.8 * tag_size_m;
+    let centre = Translation3::new(0.0, 0.0, half);
+    [
+        (Vector3::y_axis(), 0.5),
+        (Vector3::y_axis(), -0.5),
+        (Vector3::x_axis(), 0.5),
+        (Vector3::x_axis(), -0.5),
+    ]
+    .iter()
+    .map(|(axis, turns)| {
+        Isometry3::from_parts(
+            centre,
+            UnitQuaternion::from_axis_angle(axis, turns * std::f64::consts::PI),
+        ) * Isometry3::from_parts(centre.inverse(), UnitQuaternion::identity())
+    })
+    .collect()
 }
 
 /// The camera pose that looks at `target` from `eye` with its x axis level (OpenCV frame).
@@ -122,7 +147,14 @@ impl SimCell {
     /// point and some distortion.
     pub fn new(robot: Robot, config: SimConfig) -> Result<Self, VisionError> {
         let mut rng = SplitMix64::new(config.seed ^ 0x51_u64);
-        let pattern = pattern(&config.family, config.tag_id)?;
+        let layout = if config.cube {
+            cube_layout(config.tag_size_m)
+        } else {
+            Vec::new()
+        };
+        let patterns = (0..=layout.len() as u32)
+            .map(|i| pattern(&config.family, config.tag_id + i))
+            .collect::<Result<Vec<_>, _>>()?;
         let (w, h) = (config.width, config.height);
         let nominal_k = Intrinsics {
             width: w,
@@ -189,10 +221,24 @@ impl SimCell {
             config,
             truth,
             nominal,
-            pattern,
+            patterns,
+            layout,
             background,
             rays,
         })
+    }
+
+    /// The tag cube's layout (`tag0_from_tag` of tags 1, 2, ...), empty for one tag. A cube is
+    /// made precisely: its layout is known, only its mounting is not.
+    pub fn layout(&self) -> &[Isometry3<f64>] {
+        &self.layout
+    }
+
+    /// The ids of the cube's further tags.
+    pub fn cube_ids(&self) -> Vec<u32> {
+        (1..=self.layout.len() as u32)
+            .map(|i| self.config.tag_id + i)
+            .collect()
     }
 
     /// The true cell. Only the simulator and `truth.json` may use it.
@@ -241,12 +287,58 @@ impl SimCell {
     pub fn render(&self, q: &Joints, rng: &mut SplitMix64) -> GrayImage {
         let (w, h) = (self.config.width as usize, self.config.height as usize);
         let mut scene: Vec<f64> = self.background.data.iter().map(|&v| v as f64).collect();
-        let ct = self.true_camera_from_tag(q);
+        let ct0 = self.true_camera_from_tag(q);
+        // Cards facing away first, so that faces towards the camera cover them (a convex cube's
+        // front faces never overlap one another).
+        let cards: Vec<(Isometry3<f64>, &TagPattern)> = self
+            .patterns
+            .iter()
+            .enumerate()
+            .map(|(i, pattern)| {
+                (
+                    if i == 0 {
+                        ct0
+                    } else {
+                        ct0 * self.layout[i - 1]
+                    },
+                    pattern,
+                )
+            })
+            .collect();
+        for front in [false, true] {
+            for (ct, pattern) in cards
+                .iter()
+                .filter(|(ct, _)| tag_faces_camera(ct, 0.0) == front)
+            {
+                self.draw_tag(&mut scene, ct, pattern);
+            }
+        }
+        for v in scene.iter_mut() {
+            *v *= self.config.exposure;
+        }
+        let blurred = gaussian_blur(&scene, w, h, self.config.blur_sigma);
+        let data = blurred
+            .iter()
+            .map(|&v| {
+                (v + self.config.noise_sigma * rng.normal())
+                    .round()
+                    .clamp(0.0, 255.0) as u8
+            })
+            .collect();
+        GrayImage {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    fn draw_tag(&self, scene: &mut [f64], ct: &Isometry3<f64>, pattern: &TagPattern) {
+        let (w, h) = (self.config.width as usize, self.config.height as usize);
         let k = &self.truth.intrinsics;
-        let cell = self.config.tag_size_m / self.pattern.black_cells as f64;
-        let half_pattern = self.pattern.size as f64 / 2.0;
-        let half_card = cell * (self.pattern.size as f64 / 2.0 + 1.0);
-        let faces = tag_faces_camera(&ct, 0.0);
+        let cell = self.config.tag_size_m / pattern.black_cells as f64;
+        let half_pattern = pattern.size as f64 / 2.0;
+        let half_card = cell * (pattern.size as f64 / 2.0 + 1.0);
+        let faces = tag_faces_camera(ct, 0.0);
         // Bounding box of the card in the image.
         let corners = [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]
             .map(|[a, b]| ct * nalgebra::Point3::new(a * half_card, b * half_card, 0.0));
@@ -319,11 +411,10 @@ impl SimCell {
                                 let row = p.y / cell + half_pattern;
                                 if col >= 0.0
                                     && row >= 0.0
-                                    && (col as usize) < self.pattern.size
-                                    && (row as usize) < self.pattern.size
+                                    && (col as usize) < pattern.size
+                                    && (row as usize) < pattern.size
                                 {
-                                    if self.pattern.cells
-                                        [row as usize * self.pattern.size + col as usize]
+                                    if pattern.cells[row as usize * pattern.size + col as usize]
                                         > 127
                                     {
                                         white
@@ -343,23 +434,6 @@ impl SimCell {
                     }
                 }
             }
-        }
-        for v in scene.iter_mut() {
-            *v *= self.config.exposure;
-        }
-        let blurred = gaussian_blur(&scene, w, h, self.config.blur_sigma);
-        let data = blurred
-            .iter()
-            .map(|&v| {
-                (v + self.config.noise_sigma * rng.normal())
-                    .round()
-                    .clamp(0.0, 255.0) as u8
-            })
-            .collect();
-        GrayImage {
-            width: w,
-            height: h,
-            data,
         }
     }
 

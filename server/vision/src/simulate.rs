@@ -99,7 +99,7 @@ pub fn recovery_frames(
     let seen = detector
         .detect(&first)?
         .iter()
-        .any(|d| d.id == cell.config.tag_id);
+        .any(|d| d.id == cell.config.tag_id || cell.cube_ids().contains(&d.id));
     if !seen {
         if let (Some(&j), Some(c)) = (locked.first(), calibration) {
             let reading = read(&base, &mut rng);
@@ -183,6 +183,15 @@ fn write_frames(dir: &Path, cell: &SimCell, frames: &[SimFrame]) -> Result<(), V
         family: cell.config.family.clone(),
         id: cell.config.tag_id,
         size_m: cell.config.tag_size_m,
+        cube: cell
+            .cube_ids()
+            .iter()
+            .zip(cell.layout())
+            .map(|(&id, t)| crate::bundle::CubeTag {
+                id,
+                tag0_from_tag: to_rows(t),
+            })
+            .collect(),
     };
     let mut w = BundleWriter::create(dir, &cell.nominal.intrinsics, &tag)?;
     for f in frames {

@@ -197,6 +197,7 @@ fn locked_offset_and_two_locked_joints_are_recovered() {
         intrinsics: cal.intrinsics,
         tag_size_m: 0.03,
         uncertainty: cal.uncertainty.clone(),
+        layout: Vec::new(),
     };
     let observe = |fault: &SimFault, seed: u64| {
         let frames = recovery_frames(&cell, fault, 30, seed, &det, Some(&pc)).expect("frames");
@@ -274,6 +275,7 @@ fn a_tag_out_of_view_gets_a_motion_that_brings_it_back() {
         intrinsics: cal.intrinsics,
         tag_size_m: 0.03,
         uncertainty: cal.uncertainty.clone(),
+        layout: Vec::new(),
     };
     // Joint 4 stuck half a turn from home: the tag faces away.
     let mut q = cell.robot.home;
@@ -289,4 +291,87 @@ fn a_tag_out_of_view_gets_a_motion_that_brings_it_back() {
         cell.truly_visible(&moved),
         "the proposal works in the true cell"
     );
+}
+
+#[test]
+fn a_tag_cube_shows_several_tags_and_all_of_them_feed_the_fit() {
+    let cell = SimCell::new(
+        arms::jaco2(),
+        SimConfig {
+            cube: true,
+            ..SimConfig::default()
+        },
+    )
+    .expect("cell");
+    let det = detector();
+    let image = cell.render(&cell.robot.home, &mut SplitMix64::new(2));
+    let ids: Vec<u32> = det
+        .detect(&image)
+        .expect("detect")
+        .iter()
+        .map(|d| d.id)
+        .collect();
+    assert!(ids.len() >= 2 && ids.contains(&0), "{ids:?}");
+    let (cal, _) = evaluate::calibrate_cell(&cell, &det, 15, 7, true).expect("calibrates");
+    let pc = Cell {
+        hand_eye: cal.hand_eye,
+        intrinsics: cal.intrinsics,
+        tag_size_m: 0.03,
+        uncertainty: cal.uncertainty.clone(),
+        layout: cell.layout().to_vec(),
+    };
+    // The layout predicts where the other tags are: with the true world their corners land
+    // where they are detected.
+    let truth = cell.truth();
+    let true_cell = Cell {
+        hand_eye: truth.hand_eye,
+        intrinsics: truth.intrinsics,
+        tag_size_m: 0.03,
+        uncertainty: None,
+        layout: cell.layout().to_vec(),
+    };
+    for d in det.detect(&image).expect("detect") {
+        let i = d.id as usize;
+        let px = project_tag(
+            &truth.intrinsics,
+            &true_cell.camera_from_tag(&cell.robot, &cell.robot.home, i),
+            0.03,
+        )
+        .expect("in front");
+        for (c, e) in d.corners_opencv().iter().zip(&px) {
+            assert!((c - e).norm() < 0.7, "tag {i}: {c:?} vs {e:?}");
+        }
+    }
+    let frames = recovery_frames(
+        &cell,
+        &SimFault::Locked(vec![(4, 60f64.to_radians())]),
+        24,
+        31,
+        &det,
+        Some(&pc),
+    )
+    .expect("frames");
+    let mut t = Tracker::new(&det, cal.intrinsics, 0, 0.03, None).with_cube(cell.cube_ids());
+    let obs: Vec<_> = frames
+        .iter()
+        .map(|f| {
+            t.observe(&f.image, &f.q_reading, f.t_secs)
+                .expect("observe")
+        })
+        .collect();
+    assert!(
+        obs.iter().any(|o| !o.others.is_empty()),
+        "side tags are seen"
+    );
+    let r = pipeline::recover(
+        &cell.robot,
+        &pc,
+        &obs,
+        &[4],
+        FaultKind::Locked,
+        0.05f64.to_radians(),
+    )
+    .expect("recovers");
+    let err = (r.fit.params[0] - 60f64.to_radians()).abs().to_degrees();
+    assert!(err < 0.15, "{err}");
 }

@@ -177,6 +177,9 @@ enum Command {
         /// Recover: angles per joint.
         #[arg(long, default_value_t = 7)]
         angles: usize,
+        /// Recover: a tag cube on the tool instead of one tag.
+        #[arg(long)]
+        cube: bool,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -254,6 +257,9 @@ enum Command {
         /// Seed of the simulated world.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// A tag cube on the tool (tags 0-4) instead of one tag.
+        #[arg(long)]
+        cube: bool,
         /// Output directory.
         out: PathBuf,
         #[command(flatten)]
@@ -517,6 +523,7 @@ fn run(command: Command) -> Result<(), Failure> {
             runs,
             frames,
             angles,
+            cube,
             json,
             arm,
         } => {
@@ -560,7 +567,9 @@ fn run(command: Command) -> Result<(), Failure> {
                     if frames < 4 {
                         return Err("--frames: at least 4 per trial".to_string().into());
                     }
-                    Ok(vision_cmd::bench_recover(&robot, angles, frames, json)?)
+                    Ok(vision_cmd::bench_recover(
+                        cube, &robot, angles, frames, json,
+                    )?)
                 }
                 BenchKind::Plan => {
                     let b = bench::plan(&robot, runs)?;
@@ -646,6 +655,7 @@ fn run(command: Command) -> Result<(), Failure> {
             frames,
             poses,
             seed,
+            cube,
             out,
             arm,
         } => {
@@ -675,7 +685,7 @@ fn run(command: Command) -> Result<(), Failure> {
                     .into());
             }
             Ok(vision_cmd::simulate(
-                &robot, &joints, &angles, offset, frames, poses, seed, &out,
+                cube, &robot, &joints, &angles, offset, frames, poses, seed, &out,
             )?)
         }
         Command::Demo => {

@@ -476,6 +476,7 @@ pub fn recover(
 /// `vlink simulate`.
 #[allow(clippy::too_many_arguments)]
 pub fn simulate(
+    cube: bool,
     robot: &Robot,
     joints: &[usize],
     angles_deg: &[f64],
@@ -495,6 +496,7 @@ pub fn simulate(
     }
     let config = sim::SimConfig {
         seed,
+        cube,
         ..sim::SimConfig::default()
     };
     let cell = sim::SimCell::new(robot.clone(), config).map_err(|e| e.to_string())?;
@@ -717,13 +719,17 @@ fn stats(joint: usize, trials: &[&evaluate::Trial]) -> JointStats {
 
 /// `vlink bench recover`: locked-angle accuracy on the simulated cell.
 pub fn bench_recover(
+    cube: bool,
     robot: &Robot,
     angles_per_joint: usize,
     frames: usize,
     json: bool,
 ) -> Result<(), String> {
-    let cell =
-        sim::SimCell::new(robot.clone(), sim::SimConfig::default()).map_err(|e| e.to_string())?;
+    let config = sim::SimConfig {
+        cube,
+        ..sim::SimConfig::default()
+    };
+    let cell = sim::SimCell::new(robot.clone(), config).map_err(|e| e.to_string())?;
     let det = detector("tag36h11")?;
     let (cal, acc) =
         evaluate::calibrate_cell(&cell, &det, 15, 7, true).map_err(|e| e.to_string())?;
