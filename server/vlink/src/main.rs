@@ -251,8 +251,8 @@ enum Command {
         /// Recovery frames.
         #[arg(long, default_value_t = 30)]
         frames: usize,
-        /// Calibration poses.
-        #[arg(long, default_value_t = 15)]
+        /// Calibration poses (25 pin the camera's rotation to about 0.1-0.2 deg; 15 to 0.1-0.3).
+        #[arg(long, default_value_t = 25)]
         poses: usize,
         /// Seed of the simulated world.
         #[arg(long, default_value_t = 1)]

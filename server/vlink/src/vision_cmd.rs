@@ -717,6 +717,10 @@ fn stats(joint: usize, trials: &[&evaluate::Trial]) -> JointStats {
     }
 }
 
+/// Calibration poses the recovery benchmark calibrates from (25: the camera's rotation needs
+/// them; see docs/BENCHMARKS.md).
+const CALIBRATION_POSES: usize = 25;
+
 /// `vlink bench recover`: locked-angle accuracy on the simulated cell.
 pub fn bench_recover(
     cube: bool,
@@ -731,8 +735,8 @@ pub fn bench_recover(
     };
     let cell = sim::SimCell::new(robot.clone(), config).map_err(|e| e.to_string())?;
     let det = detector("tag36h11")?;
-    let (cal, acc) =
-        evaluate::calibrate_cell(&cell, &det, 15, 7, true).map_err(|e| e.to_string())?;
+    let (cal, acc) = evaluate::calibrate_cell(&cell, &det, CALIBRATION_POSES, 7, true)
+        .map_err(|e| e.to_string())?;
     let mut trials = Vec::new();
     for j in 0..6 {
         for (i, a) in evaluate::trial_angles(&cell, j, angles_per_joint)
@@ -780,7 +784,7 @@ pub fn bench_recover(
     }
     println!(
         "hand-eye ({}), from {} simulated samples, against the truth: camera {:.2} mm / {:.3} deg, tag {:.2} mm / {:.3} deg",
-        out.calibration_method, 15, out.hand_eye_camera_error_mm, out.hand_eye_camera_error_deg, out.hand_eye_tag_error_mm, out.hand_eye_tag_error_deg
+        out.calibration_method, CALIBRATION_POSES, out.hand_eye_camera_error_mm, out.hand_eye_camera_error_deg, out.hand_eye_tag_error_mm, out.hand_eye_tag_error_deg
     );
     println!(
         "locked-angle recovery, {frames} frames per trial, {angles_per_joint} angles per joint:"
