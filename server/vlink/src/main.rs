@@ -5,6 +5,7 @@
 
 mod args;
 mod bench;
+mod server;
 mod vision_cmd;
 mod wire;
 
@@ -69,6 +70,21 @@ enum BenchKind {
 enum KindArg {
     Locked,
     EncoderOffset,
+}
+
+#[derive(Subcommand)]
+enum UserAction {
+    /// Add (or update) a user; the password is read from standard input.
+    Add {
+        /// User name.
+        name: String,
+        /// viewer, technician or trainer.
+        #[arg(long)]
+        role: String,
+        /// Data directory (default ./data).
+        #[arg(long, default_value = "data")]
+        data_dir: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -188,6 +204,32 @@ enum Command {
     },
     /// The paper's scenario: joint 3 stuck at 50 deg, pick at A, place at C, and the Table II sweep.
     Demo,
+    /// Serve the operator console (http://127.0.0.1:8080 by default).
+    Serve {
+        /// Address to listen on, host:port (env VLINK_ADDR).
+        #[arg(long)]
+        addr: Option<String>,
+        /// Data directory: the SQLite database (env VLINK_DATA_DIR; default ./data).
+        #[arg(long)]
+        data_dir: Option<PathBuf>,
+        /// Robot URDF (env VLINK_URDF; default the built-in Jaco2).
+        #[arg(long)]
+        urdf: Option<PathBuf>,
+        /// Camera source (env VLINK_CAMERA): sim.
+        #[arg(long)]
+        camera: Option<String>,
+        /// Simulated time per wall-clock second (env VLINK_TIME_SCALE; default 1).
+        #[arg(long)]
+        time_scale: Option<String>,
+        /// A TOML file with any of: addr, data_dir, urdf, camera, time_scale, allowed_origins.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Manage console users.
+    User {
+        #[command(subcommand)]
+        action: UserAction,
+    },
     /// Detect AprilTags in images (and their poses, with --camera and --tag-size).
     Detect {
         /// Image files.
@@ -585,6 +627,57 @@ fn run(command: Command) -> Result<(), Failure> {
                     Ok(())
                 }
             }
+        }
+        Command::Serve {
+            addr,
+            data_dir,
+            urdf,
+            camera,
+            time_scale,
+            config,
+        } => {
+            let time_scale = match time_scale {
+                Some(t) => Some(number("--time-scale", &t)?),
+                None => None,
+            };
+            let flags = server::ServeFlags {
+                addr,
+                data_dir,
+                urdf,
+                camera,
+                time_scale,
+                config,
+            };
+            let cfg = server::ServeConfig::resolve(&flags)?;
+            tracing_subscriber::fmt()
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| "vlink=info".into()),
+                )
+                .with_writer(std::io::stderr)
+                .init();
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| format!("cannot start the runtime: {e}"))?;
+            Ok(rt.block_on(server::run(cfg))?)
+        }
+        Command::User {
+            action:
+                UserAction::Add {
+                    name,
+                    role,
+                    data_dir,
+                },
+        } => {
+            let mut password = String::new();
+            std::io::stdin()
+                .read_line(&mut password)
+                .map_err(|e| format!("cannot read the password from standard input: {e}"))?;
+            let password = password.trim_end_matches(['\n', '\r']);
+            server::add_user(&data_dir, &name, &role, password)?;
+            println!("user {name} ({role}) saved in {}", data_dir.display());
+            Ok(())
         }
         Command::Detect {
             images,

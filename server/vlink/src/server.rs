@@ -1,0 +1,134 @@
+//! `vlink serve`: the operator console's server. A thin axum shell: the cell (simulated arm and
+//! camera), the workflow state machine, the SQLite store, sessions and roles, REST and
+//! WebSockets. The math is the engine's; the eyes are the vision crate's.
+
+mod api;
+mod auth;
+mod cell;
+mod config;
+mod db;
+mod error;
+mod workflow;
+mod ws;
+
+pub use api::add_user;
+pub use config::{ServeConfig, ServeFlags};
+
+use axum::routing::{get, post};
+use axum::Router;
+use std::sync::{Arc, Mutex};
+use vlink_engine::Robot;
+
+pub struct AppState {
+    pub config: ServeConfig,
+    pub robot: Robot,
+    pub db: db::Db,
+    pub cell: cell::CellHandle,
+    pub workflow: Mutex<workflow::Workflow>,
+}
+
+/// The router: one group per resource, merged.
+pub fn app(state: Arc<AppState>) -> Router {
+    let session = Router::new().route("/api/session", post(api::login).delete(api::logout));
+    let faults = Router::new()
+        .route(
+            "/api/faults",
+            post(api::stage_fault).delete(api::clear_fault),
+        )
+        .route("/api/fault/confirm", post(api::confirm_joint));
+    let calibration = Router::new().route("/api/calibration/hand-eye", post(api::hand_eye));
+    let recovery = Router::new()
+        .route(
+            "/api/recovery",
+            post(api::run_recovery).get(api::get_recovery),
+        )
+        .route("/api/recovery/accept", post(api::accept_recovery));
+    let plans = Router::new()
+        .route("/api/plans", post(api::create_plan))
+        .route("/api/plans/{id}", get(api::get_plan))
+        .route("/api/plans/{id}/approve", post(api::approve))
+        .route("/api/plans/{id}/execute", post(api::execute));
+    let misc = Router::new()
+        .route("/api/health", get(api::health))
+        .route("/api/state", get(api::get_state))
+        .route("/api/estop", post(api::estop))
+        .route("/api/audit", get(api::audit_log))
+        .route("/api/openapi.json", get(api::openapi))
+        .route("/ws/state", get(ws::state_ws))
+        .route("/ws/camera", get(ws::camera_ws));
+    Router::new()
+        .merge(session)
+        .merge(faults)
+        .merge(calibration)
+        .merge(recovery)
+        .merge(plans)
+        .merge(misc)
+        .fallback(|| async {
+            error::AppError::not_found("no such endpoint (see /api/openapi.json)")
+        })
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(64 * 1024))
+        .with_state(state)
+}
+
+/// Runs the server until interrupted.
+pub async fn run(config: ServeConfig) -> Result<(), String> {
+    let robot = match &config.urdf {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).map_err(|e| format!("--urdf {}: {e}", p.display()))?;
+            vlink_engine::urdf::from_urdf(&text)
+                .map_err(|e| format!("--urdf {}: {e}", p.display()))?
+        }
+        None => vlink_engine::arms::jaco2(),
+    };
+    let db = db::Db::open(&config.data_dir)?;
+    let interrupted = db.abort_interrupted()?;
+    if interrupted > 0 {
+        tracing::warn!(
+            interrupted,
+            "plans left executing by the last run were marked aborted; the cell starts stopped"
+        );
+        db.audit(
+            "server",
+            "system",
+            "restart",
+            &format!("{interrupted} interrupted plan(s) aborted"),
+            None,
+        )?;
+    }
+    let cell = cell::start(robot.clone(), config.time_scale)?;
+    let mut workflow = workflow::Workflow::new();
+    if let Some(text) = db.latest_calibration()? {
+        if let Ok(f) = serde_json::from_str::<vlink_vision::bundle::HandEyeFile>(&text) {
+            if let Ok(he) = f.hand_eye() {
+                workflow.calibration = Some(workflow::Calibration {
+                    hand_eye: he,
+                    intrinsics: f.intrinsics(&cell.sim.nominal.intrinsics),
+                    method: f.method.clone().unwrap_or_default(),
+                    rms_px: f64::NAN,
+                });
+            }
+        }
+    }
+    let listener = tokio::net::TcpListener::bind(config.addr)
+        .await
+        .map_err(|e| format!("cannot listen on {}: {e}", config.addr))?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    let state = Arc::new(AppState {
+        config,
+        robot,
+        db,
+        cell,
+        workflow: Mutex::new(workflow),
+    });
+    tokio::spawn(api::watch_cell(state.clone()));
+    // The address on stdout, for whoever started us (tests bind port 0).
+    println!("vlink serving on http://{addr}");
+    tracing::info!(%addr, "serving");
+    axum::serve(listener, app(state))
+        .with_graceful_shutdown(async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await
+        .map_err(|e| e.to_string())
+}

@@ -1,0 +1,993 @@
+//! REST handlers: a thin shell over the engine, the vision pipeline and the workflow.
+
+use super::auth::{hash_password, new_token, verify_password, Auth, Role, COOKIE};
+use super::cell::{CellEvent, Command, Fault};
+use super::error::{finite, ApiJson, AppError};
+use super::workflow::{Calibration, Phase, PlanRecord, Recovery};
+use super::AppState;
+use axum::extract::{Path, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+use sha2::Digest;
+use std::sync::Arc;
+use vlink_engine::plan::{compare, PlanOptions, Task};
+use vlink_engine::recover::{self, Cell, Frame, Unknown};
+use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
+use vlink_engine::Locks;
+
+type S = State<Arc<AppState>>;
+
+fn audit(
+    state: &AppState,
+    who: &Auth,
+    action: &str,
+    detail: &str,
+    hash: Option<&str>,
+) -> Result<(), AppError> {
+    state
+        .db
+        .audit(&who.user, who.role.name(), action, detail, hash)
+        .map_err(AppError::internal)
+}
+
+pub async fn health(State(state): S) -> Json<Value> {
+    Json(
+        json!({"status": "ok", "version": env!("CARGO_PKG_VERSION"), "camera": state.config.camera, "arm": state.robot.name}),
+    )
+}
+
+pub fn state_json(state: &AppState) -> Value {
+    let js = state.cell.state.borrow().clone();
+    let wf = state.workflow.lock().map(|w| {
+        json!({
+            "phase": w.phase,
+            "epoch": w.epoch,
+            "suspected_joint": w.suspected_joint,
+            "confirmed_joint": w.confirmed_joint,
+            "calibration": w.calibration.as_ref().map(|c| json!({"method": c.method, "rms_px": c.rms_px})),
+            "recovery": w.recovery,
+            "current_plan": w.current_plan,
+            "verification": w.verification,
+            "abort_reason": w.abort_reason,
+        })
+    });
+    json!({"workflow": wf.unwrap_or(Value::Null), "joints": js})
+}
+
+pub async fn get_state(State(state): S, _who: Auth) -> Json<Value> {
+    Json(state_json(&state))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Login {
+    user: String,
+    password: String,
+}
+
+pub async fn login(State(state): S, ApiJson(body): ApiJson<Login>) -> Result<Response, AppError> {
+    let refused = || {
+        AppError::new(
+            StatusCode::UNAUTHORIZED,
+            "bad_credentials",
+            "unknown user or wrong password",
+        )
+    };
+    let (role, hash) = state
+        .db
+        .user(&body.user)
+        .map_err(AppError::internal)?
+        .ok_or_else(refused)?;
+    if !verify_password(&body.password, &hash) {
+        return Err(refused());
+    }
+    let token = new_token().map_err(AppError::internal)?;
+    state
+        .db
+        .add_session(&token, &body.user)
+        .map_err(AppError::internal)?;
+    state
+        .db
+        .audit(&body.user, &role, "login", "", None)
+        .map_err(AppError::internal)?;
+    let cookie = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/");
+    Ok((
+        [(header::SET_COOKIE, cookie)],
+        Json(json!({"token": token, "user": body.user, "role": role})),
+    )
+        .into_response())
+}
+
+pub async fn logout(State(state): S, who: Auth) -> Result<Response, AppError> {
+    state
+        .db
+        .drop_session(&who.token)
+        .map_err(AppError::internal)?;
+    audit(&state, &who, "logout", "", None)?;
+    let cookie = format!("{COOKIE}=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0");
+    Ok(([(header::SET_COOKIE, cookie)], StatusCode::NO_CONTENT).into_response())
+}
+
+fn check_joint(j: i64) -> Result<usize, AppError> {
+    if (1..=N_JOINTS as i64).contains(&j) {
+        Ok(j as usize)
+    } else {
+        Err(AppError::bad_request(
+            "unknown_joint",
+            format!("unknown joint {j}: joints are numbered 1 to {N_JOINTS}"),
+        ))
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FaultBody {
+    joint: i64,
+    kind: String,
+    angle_deg: Option<f64>,
+    offset_deg: Option<f64>,
+}
+
+pub async fn stage_fault(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<FaultBody>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "staging a fault")?;
+    let j = check_joint(b.joint)?;
+    let robot = &state.robot;
+    let fault = match b.kind.as_str() {
+        "locked" => {
+            let a = b.angle_deg.ok_or_else(|| {
+                AppError::bad_request("missing_field", "a locked fault needs angle_deg")
+            })?;
+            finite("angle_deg", &[a])?;
+            Locks::one(robot, j, a.to_radians())
+                .map_err(|e| AppError::bad_request("outside_limits", e.to_string()))?;
+            Fault {
+                joint: j - 1,
+                locked_at: Some(a.to_radians()),
+                offset: None,
+            }
+        }
+        "encoder_offset" => {
+            let o = b.offset_deg.ok_or_else(|| {
+                AppError::bad_request("missing_field", "an encoder_offset fault needs offset_deg")
+            })?;
+            finite("offset_deg", &[o])?;
+            if o.abs() > 90.0 {
+                return Err(AppError::bad_request(
+                    "out_of_range",
+                    "offset_deg must be within +-90",
+                ));
+            }
+            Fault {
+                joint: j - 1,
+                locked_at: None,
+                offset: Some(o.to_radians()),
+            }
+        }
+        other => {
+            return Err(AppError::bad_request(
+                "unknown_kind",
+                format!("kind '{other}' is not locked or encoder_offset"),
+            ))
+        }
+    };
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.expect(
+            &[Phase::Normal, Phase::Verified, Phase::Aborted],
+            "staging a fault",
+        )?;
+        w.reset();
+        w.staged_fault = Some(fault);
+    }
+    let _ = state.cell.commands.send(Command::SetFault(Some(fault)));
+    audit(
+        &state,
+        &who,
+        "fault_staged",
+        &format!("joint {j} {}", b.kind),
+        None,
+    )?;
+    Ok(Json(json!({"staged": {"joint": j, "kind": b.kind}})))
+}
+
+pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "clearing a fault")?;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.expect(
+            &[
+                Phase::Normal,
+                Phase::FaultSuspected,
+                Phase::JointConfirmed,
+                Phase::Calibrated,
+                Phase::AngleRecovered,
+                Phase::AngleAccepted,
+                Phase::PlanPreviewed,
+                Phase::Approved,
+                Phase::Verified,
+                Phase::Aborted,
+            ],
+            "clearing the fault",
+        )?;
+        w.reset();
+        w.staged_fault = None;
+    }
+    let _ = state.cell.commands.send(Command::SetFault(None));
+    let _ = state.cell.commands.send(Command::ClearStop);
+    audit(&state, &who, "fault_cleared", "", None)?;
+    Ok(Json(json!({"phase": "normal"})))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointBody {
+    joint: i64,
+}
+
+pub async fn confirm_joint(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<JointBody>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "confirming the broken joint")?;
+    let j = check_joint(b.joint)?;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.expect(&[Phase::FaultSuspected], "confirming a joint")?;
+        w.confirmed_joint = Some(j);
+        w.phase = Phase::JointConfirmed;
+        w.bump();
+    }
+    audit(&state, &who, "joint_confirmed", &format!("joint {j}"), None)?;
+    Ok(Json(json!({"phase": "joint_confirmed", "joint": j})))
+}
+
+pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "hand-eye calibration")?;
+    let phase = state.workflow.lock().map_err(AppError::internal)?.phase;
+    match phase {
+        Phase::Normal | Phase::Verified | Phase::Aborted => {
+            // Run: the healthy arm's calibration poses, simulated off-line.
+            let sim = state.cell.sim.clone();
+            let result = tokio::task::spawn_blocking(move || {
+                let det = vlink_vision::detect::TagDetector::spawn(
+                    &vlink_vision::detect::DetectorConfig::default(),
+                )
+                .map_err(|e| e.to_string())?;
+                vlink_vision::evaluate::calibrate_cell(&sim, &det, 25, 7, true)
+                    .map_err(|e| e.to_string())
+            })
+            .await
+            .map_err(AppError::internal)?
+            .map_err(|e| AppError::conflict(format!("calibration failed: {e}")))?;
+            let (cal, _) = result;
+            let rec = Calibration {
+                hand_eye: cal.hand_eye,
+                intrinsics: cal.intrinsics,
+                method: cal.chosen.clone(),
+                rms_px: cal.residuals.rms_px,
+            };
+            let file = vlink_vision::bundle::HandEyeFile::new(
+                &cal.hand_eye,
+                Some(cal.chosen.clone()),
+                Some(&cal.intrinsics),
+                cal.uncertainty.as_ref(),
+            );
+            state
+                .db
+                .save_calibration(&serde_json::to_string(&file).map_err(AppError::internal)?)
+                .map_err(AppError::internal)?;
+            state
+                .workflow
+                .lock()
+                .map_err(AppError::internal)?
+                .calibration = Some(rec);
+            audit(
+                &state,
+                &who,
+                "calibrated",
+                &format!("{} rms {:.3} px", cal.chosen, cal.residuals.rms_px),
+                None,
+            )?;
+            Ok(Json(
+                json!({"ran": true, "method": cal.chosen, "rms_px": cal.residuals.rms_px, "phase": phase}),
+            ))
+        }
+        Phase::JointConfirmed => {
+            // Reuse the healthy arm's calibration: a broken joint cannot visit calibration poses.
+            let mut w = state.workflow.lock().map_err(AppError::internal)?;
+            let Some(c) = w.calibration.clone() else {
+                return Err(AppError::conflict("no calibration of the healthy arm to reuse: clear the fault, calibrate, then stage it again"));
+            };
+            w.phase = Phase::Calibrated;
+            drop(w);
+            audit(&state, &who, "calibration_reused", &c.method, None)?;
+            Ok(Json(
+                json!({"ran": false, "reused": c.method, "rms_px": c.rms_px, "phase": "calibrated"}),
+            ))
+        }
+        other => Err(AppError::conflict(format!(
+            "hand-eye calibration is not possible in state {other:?}"
+        ))),
+    }
+}
+
+fn pipeline_cell(c: &Calibration, sim: &vlink_vision::sim::SimCell) -> Cell {
+    Cell {
+        hand_eye: c.hand_eye,
+        intrinsics: c.intrinsics,
+        tag_size_m: sim.config.tag_size_m,
+        uncertainty: None,
+        layout: Vec::new(),
+    }
+}
+
+pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "recovering the angle")?;
+    let (joint, cal) = {
+        let w = state.workflow.lock().map_err(AppError::internal)?;
+        w.expect(
+            &[Phase::Calibrated, Phase::AngleRecovered],
+            "recovering the angle",
+        )?;
+        (
+            w.confirmed_joint
+                .ok_or_else(|| AppError::conflict("no confirmed joint"))?,
+            w.calibration
+                .clone()
+                .ok_or_else(|| AppError::conflict("no calibration"))?,
+        )
+    };
+    // 30 fresh frames from the camera.
+    let before = state.cell.observations.lock().map(|o| o.len()).unwrap_or(0);
+    let _ = before;
+    if let Ok(mut o) = state.cell.observations.lock() {
+        o.clear();
+    }
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    loop {
+        let n = state.cell.observations.lock().map(|o| o.len()).unwrap_or(0);
+        if n >= 30 || std::time::Instant::now() > deadline {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    let observed = state
+        .cell
+        .observations
+        .lock()
+        .map(|o| o.clone())
+        .map_err(AppError::internal)?;
+    let cell = pipeline_cell(&cal, &state.cell.sim);
+    let robot = state.robot.clone();
+    let fit = tokio::task::spawn_blocking(move || {
+        let frames: Vec<Frame> = observed
+            .iter()
+            .map(|o| {
+                Frame::single(
+                    o.q_reading,
+                    o.detection.as_ref().map(|d| d.corners_opencv()),
+                )
+            })
+            .collect();
+        let ranking = recover::rank_joints(&robot, &cell, &frames);
+        recover::fit(&robot, &cell, &frames, Unknown::Locked(joint - 1)).map(|f| (f, ranking))
+    })
+    .await
+    .map_err(AppError::internal)?
+    .map_err(|e| AppError::conflict(format!("no estimate: {e}")))?;
+    let (f, ranking) = fit;
+    // A continuous joint's angle on the turn the controller last commanded.
+    let mut angle = f.params[0];
+    if state.robot.joints[joint - 1].is_continuous() {
+        angle = nearest_turn(
+            angle,
+            state.cell.state.borrow().q_cmd_deg[joint - 1].to_radians(),
+        );
+    }
+    let rec = Recovery {
+        joint,
+        angle_deg: angle.to_degrees(),
+        ci95_deg: f.ci95[0].to_degrees(),
+        frames_used: f.frames_used,
+        ranking: ranking.iter().map(|h| json!({"joint": h.joint + 1, "score": h.rms_px, "angle_deg": h.angle.to_degrees()})).collect(),
+        accepted: false,
+    };
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.recovery = Some(rec.clone());
+        w.phase = Phase::AngleRecovered;
+        w.bump();
+    }
+    state
+        .db
+        .save_recovery(&serde_json::to_string(&rec).map_err(AppError::internal)?)
+        .map_err(AppError::internal)?;
+    audit(
+        &state,
+        &who,
+        "angle_recovered",
+        &format!(
+            "joint {joint}: {:.4} +- {:.4} deg",
+            rec.angle_deg, rec.ci95_deg
+        ),
+        None,
+    )?;
+    Ok(Json(
+        serde_json::to_value(&rec).map_err(AppError::internal)?,
+    ))
+}
+
+pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
+    let w = state.workflow.lock().map_err(AppError::internal)?;
+    match &w.recovery {
+        Some(r) => Ok(Json(serde_json::to_value(r).map_err(AppError::internal)?)),
+        None => Err(AppError::not_found("no recovery yet")),
+    }
+}
+
+pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "accepting the recovered angle")?;
+    let detail = {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.expect(&[Phase::AngleRecovered], "accepting the angle")?;
+        let r = w
+            .recovery
+            .as_mut()
+            .ok_or_else(|| AppError::conflict("no recovery"))?;
+        r.accepted = true;
+        let d = format!("joint {} at {:.4} deg", r.joint, r.angle_deg);
+        w.phase = Phase::AngleAccepted;
+        w.bump();
+        d
+    };
+    audit(&state, &who, "angle_accepted", &detail, None)?;
+    Ok(Json(json!({"phase": "angle_accepted"})))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanBody {
+    task: String,
+    pick_m: Option<[f64; 3]>,
+    place_m: Option<[f64; 3]>,
+    target_m: Option<[f64; 3]>,
+    speed_scale: Option<f64>,
+}
+
+/// Where the arm is, as the pipeline knows it: the encoder readings, the broken joint at its
+/// recovered angle.
+fn believed_joints(state: &AppState, joint: usize, angle: f64) -> Joints {
+    let m = state.cell.state.borrow().q_measured_deg;
+    let mut q: Joints = m.map(f64::to_radians);
+    q[joint - 1] = angle;
+    q
+}
+
+pub async fn create_plan(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<PlanBody>,
+) -> Result<(StatusCode, Json<Value>), AppError> {
+    who.require(&[Role::Technician], "planning")?;
+    let task = match b.task.as_str() {
+        "pick_and_place" => {
+            let (p, q) = (
+                b.pick_m
+                    .ok_or_else(|| AppError::bad_request("missing_field", "pick_m"))?,
+                b.place_m
+                    .ok_or_else(|| AppError::bad_request("missing_field", "place_m"))?,
+            );
+            finite("pick_m", &p)?;
+            finite("place_m", &q)?;
+            Task::PickAndPlace {
+                pick_m: p.into(),
+                place_m: q.into(),
+            }
+        }
+        "point_to_point" => {
+            let t = b
+                .target_m
+                .ok_or_else(|| AppError::bad_request("missing_field", "target_m"))?;
+            finite("target_m", &t)?;
+            Task::PointToPoint { target_m: t.into() }
+        }
+        other => {
+            return Err(AppError::bad_request(
+                "unknown_task",
+                format!("task '{other}' is not pick_and_place or point_to_point"),
+            ))
+        }
+    };
+    let speed_scale = b.speed_scale.unwrap_or(0.1);
+    finite("speed_scale", &[speed_scale])?;
+    if !(speed_scale > 0.0 && speed_scale <= 1.0) {
+        return Err(AppError::bad_request(
+            "out_of_range",
+            "speed_scale must be in (0, 1]",
+        ));
+    }
+    let (joint, angle, epoch) = {
+        let w = state.workflow.lock().map_err(AppError::internal)?;
+        w.expect(&[Phase::AngleAccepted, Phase::PlanPreviewed], "planning")?;
+        let r = w
+            .recovery
+            .as_ref()
+            .ok_or_else(|| AppError::conflict("no accepted angle"))?;
+        (r.joint, r.angle_deg.to_radians(), w.epoch)
+    };
+    let robot = state.robot.clone();
+    let start = believed_joints(&state, joint, angle);
+    let locks = Locks::one(&robot, joint, angle).map_err(|e| AppError::conflict(e.to_string()))?;
+    let opts = PlanOptions {
+        speed_scale,
+        ..PlanOptions::default()
+    };
+    let c = tokio::task::spawn_blocking(move || compare(&robot, &start, &task, &locks, &opts))
+        .await
+        .map_err(AppError::internal)?
+        .map_err(|e| AppError::bad_request("invalid_task", e.to_string()))?;
+    let wire = crate::wire::Comparison::new(&state.robot, &c);
+    let json = serde_json::to_value(&wire).map_err(AppError::internal)?;
+    let hash = format!(
+        "{:x}",
+        sha2::Sha256::digest(serde_json::to_vec(&json["adapted"]).map_err(AppError::internal)?)
+    );
+    let times: Vec<f64> = c.adapted.waypoints.iter().map(|w| w.t_secs).collect();
+    let qs: Vec<Joints> = c.adapted.waypoints.iter().map(|w| w.q).collect();
+    let target = c
+        .adapted
+        .waypoints
+        .last()
+        .map(|w| w.target_position_m.into())
+        .unwrap_or([0.0; 3]);
+    let id = {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        if w.epoch != epoch {
+            return Err(AppError::conflict(
+                "the state changed while planning: plan again",
+            ));
+        }
+        let id = format!("plan-{}", w.next_plan);
+        w.next_plan += 1;
+        w.plans.insert(
+            id.clone(),
+            PlanRecord {
+                id: id.clone(),
+                hash: hash.clone(),
+                json: json.clone(),
+                ok: c.adapted.report.ok,
+                times,
+                qs,
+                target_m: target,
+                epoch,
+                status: "previewed",
+            },
+        );
+        w.current_plan = Some(id.clone());
+        w.phase = Phase::PlanPreviewed;
+        id
+    };
+    state
+        .db
+        .save_plan(
+            &id,
+            &hash,
+            "previewed",
+            &serde_json::to_string(&json).map_err(AppError::internal)?,
+        )
+        .map_err(AppError::internal)?;
+    audit(
+        &state,
+        &who,
+        "plan_previewed",
+        &format!("{id} ok={}", c.adapted.report.ok),
+        Some(&hash),
+    )?;
+    Ok((
+        StatusCode::CREATED,
+        Json(json!({"id": id, "hash": hash, "ok": c.adapted.report.ok, "plans": json})),
+    ))
+}
+
+pub async fn get_plan(
+    State(state): S,
+    _who: Auth,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, AppError> {
+    if let Some(p) = state
+        .workflow
+        .lock()
+        .map_err(AppError::internal)?
+        .plans
+        .get(&id)
+    {
+        return Ok(Json(
+            json!({"id": p.id, "hash": p.hash, "ok": p.ok, "status": p.status, "plans": p.json}),
+        ));
+    }
+    match state.db.plan(&id).map_err(AppError::internal)? {
+        Some((hash, status, text)) => Ok(Json(
+            json!({"id": id, "hash": hash, "status": status, "plans": serde_json::from_str::<Value>(&text).unwrap_or(Value::Null)}),
+        )),
+        None => Err(AppError::not_found(format!("no plan {id}"))),
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ApproveBody {
+    hash: String,
+}
+
+pub async fn approve(
+    State(state): S,
+    who: Auth,
+    Path(id): Path<String>,
+    ApiJson(b): ApiJson<ApproveBody>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "approving a plan")?;
+    let hash = {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let epoch = w.epoch;
+        let p = w
+            .plans
+            .get(&id)
+            .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
+            .clone();
+        if w.current_plan.as_deref() != Some(id.as_str()) || w.phase != Phase::PlanPreviewed {
+            return Err(AppError::conflict(format!(
+                "{id} is not the plan being previewed (state {:?})",
+                w.phase
+            )));
+        }
+        if p.epoch != epoch {
+            return Err(AppError::conflict(format!(
+                "{id} is stale: the fault, the angle or the arm changed since it was previewed"
+            )));
+        }
+        if p.hash != b.hash {
+            return Err(AppError::conflict(format!(
+                "{id}'s content hash is {}, not the {} you approved: preview it again",
+                p.hash, b.hash
+            )));
+        }
+        if !p.ok {
+            return Err(AppError::conflict(format!(
+                "{id} failed validation; it cannot be approved"
+            )));
+        }
+        w.phase = Phase::Approved;
+        if let Some(x) = w.plans.get_mut(&id) {
+            x.status = "approved";
+        }
+        p.hash
+    };
+    state
+        .db
+        .set_plan_status(&id, "approved")
+        .map_err(AppError::internal)?;
+    audit(&state, &who, "plan_approved", &id, Some(&hash))?;
+    Ok(Json(json!({"phase": "approved", "id": id})))
+}
+
+pub async fn execute(
+    State(state): S,
+    who: Auth,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "executing a plan")?;
+    let (p, joint, angle) = {
+        let w = state.workflow.lock().map_err(AppError::internal)?;
+        let p = w
+            .plans
+            .get(&id)
+            .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
+            .clone();
+        if w.phase != Phase::Approved
+            || w.current_plan.as_deref() != Some(id.as_str())
+            || p.status != "approved"
+        {
+            return Err(AppError::conflict(format!(
+                "{id} is not approved (state {:?})",
+                w.phase
+            )));
+        }
+        if p.epoch != w.epoch {
+            return Err(AppError::conflict(format!(
+                "{id} is stale: the fault, the angle or the arm changed since it was previewed"
+            )));
+        }
+        let r = w
+            .recovery
+            .as_ref()
+            .ok_or_else(|| AppError::conflict("no accepted angle"))?;
+        (p, r.joint, r.angle_deg.to_radians())
+    };
+    // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.
+    let now = believed_joints(&state, joint, angle);
+    let start = p.qs.first().copied().unwrap_or(now);
+    for i in 0..N_JOINTS {
+        let d = if state.robot.joints[i].is_continuous() {
+            (nearest_turn(now[i], start[i]) - start[i]).abs()
+        } else {
+            (now[i] - start[i]).abs()
+        };
+        if d > 0.01 {
+            return Err(AppError::conflict(format!(
+                "the arm is {:.3} rad from the plan's start on joint {}: plan again",
+                d,
+                i + 1
+            )));
+        }
+    }
+    // Continuous joints: command the plan on the turn the arm is on.
+    let offsets: Joints = std::array::from_fn(|i| {
+        if state.robot.joints[i].is_continuous() {
+            nearest_turn(start[i], now[i]) - start[i]
+        } else {
+            0.0
+        }
+    });
+    let qs: Vec<Joints> =
+        p.qs.iter()
+            .map(|q| std::array::from_fn(|i| q[i] + offsets[i]))
+            .collect();
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.phase = Phase::Executing;
+        if let Some(x) = w.plans.get_mut(&id) {
+            x.status = "executing";
+        }
+    }
+    state
+        .db
+        .set_plan_status(&id, "executing")
+        .map_err(AppError::internal)?;
+    if let Ok(mut o) = state.cell.observations.lock() {
+        o.clear();
+    }
+    let _ = state.cell.commands.send(Command::Execute {
+        plan_id: id.clone(),
+        times: p.times.clone(),
+        qs,
+    });
+    audit(&state, &who, "plan_executing", &id, Some(&p.hash))?;
+    Ok(Json(
+        json!({"phase": "executing", "id": id, "duration_secs": p.times.last().copied().unwrap_or(0.0)}),
+    ))
+}
+
+pub async fn estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    // Never refused, for every logged-in role; answered once the cell has stopped.
+    let _ = state.cell.commands.send(Command::EStop);
+    let mut watch = state.cell.state.clone();
+    let _ = tokio::time::timeout(
+        std::time::Duration::from_millis(500),
+        watch.wait_for(|s| s.estopped),
+    )
+    .await;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        if w.phase == Phase::Executing || w.phase == Phase::Approved {
+            w.phase = Phase::Aborted;
+            w.abort_reason = Some(format!("e-stop by {}", who.user));
+        }
+        w.bump();
+    }
+    audit(&state, &who, "estop", "", None)?;
+    let stopped = state.cell.state.borrow().estopped;
+    Ok(Json(json!({"estopped": stopped})))
+}
+
+pub async fn audit_log(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
+    let rows = state.db.audit_log(500).map_err(AppError::internal)?;
+    Ok(Json(json!({"entries": rows})))
+}
+
+/// Reacts to the cell: suspicions, the end of an execution and its verification.
+pub async fn watch_cell(state: Arc<AppState>) {
+    let mut rx = state.cell.events.subscribe();
+    loop {
+        let ev = match rx.recv().await {
+            Ok(e) => e,
+            Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(_) => return,
+        };
+        match ev {
+            CellEvent::FaultSuspected(j) => {
+                if let Ok(mut w) = state.workflow.lock() {
+                    if matches!(
+                        w.phase,
+                        Phase::Normal | Phase::Verified | Phase::Executing | Phase::Approved
+                    ) {
+                        w.phase = Phase::FaultSuspected;
+                        w.suspected_joint = Some(j);
+                        w.bump();
+                    }
+                }
+                let _ = state.db.audit(
+                    "cell",
+                    "system",
+                    "fault_suspected",
+                    &format!("joint {j}"),
+                    None,
+                );
+            }
+            CellEvent::ExecutionStopped(id) => {
+                if let Ok(mut w) = state.workflow.lock() {
+                    if w.phase == Phase::Executing {
+                        w.phase = Phase::Aborted;
+                        w.abort_reason
+                            .get_or_insert_with(|| "the cell stopped the plan".into());
+                    }
+                }
+                let _ = state.db.set_plan_status(&id, "aborted");
+                let _ = state.db.audit("cell", "system", "plan_aborted", &id, None);
+            }
+            CellEvent::ExecutionDone(id) => {
+                tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+                let verdict = verify(&state, &id);
+                let ok = verdict
+                    .get("verified")
+                    .and_then(Value::as_bool)
+                    .unwrap_or(false);
+                if let Ok(mut w) = state.workflow.lock() {
+                    if w.phase == Phase::Executing {
+                        w.phase = if ok { Phase::Verified } else { Phase::Aborted };
+                        if !ok {
+                            w.abort_reason = verdict
+                                .get("reason")
+                                .and_then(Value::as_str)
+                                .map(str::to_string);
+                        }
+                        w.verification = Some(verdict.clone());
+                    }
+                    if let Some(p) = w.plans.get_mut(&id) {
+                        p.status = if ok { "verified" } else { "aborted" };
+                    }
+                }
+                let _ = state
+                    .db
+                    .set_plan_status(&id, if ok { "verified" } else { "aborted" });
+                let _ = state.db.audit(
+                    "cell",
+                    "system",
+                    if ok {
+                        "verified"
+                    } else {
+                        "verification_failed"
+                    },
+                    &verdict.to_string(),
+                    None,
+                );
+            }
+        }
+    }
+}
+
+/// The camera's word on the execution: every frame in which it saw the tag while the plan ran
+/// is compared with where the calibration and the recovered angle put the tag for the joints
+/// the encoders read then. If the arm did what the model says all along, it reached its targets.
+fn verify(state: &AppState, id: &str) -> Value {
+    let (cal, rec, plan) = match state.workflow.lock() {
+        Ok(w) => (
+            w.calibration.clone(),
+            w.recovery.clone(),
+            w.plans.get(id).cloned(),
+        ),
+        Err(_) => return json!({"verified": false, "reason": "internal"}),
+    };
+    let (Some(cal), Some(rec), Some(plan)) = (cal, rec, plan) else {
+        return json!({"verified": false, "reason": "missing calibration, recovery or plan"});
+    };
+    let obs = state
+        .cell
+        .observations
+        .lock()
+        .map(|o| o.clone())
+        .unwrap_or_default();
+    let cell = pipeline_cell(&cal, &state.cell.sim);
+    let mut errors: Vec<f64> = obs
+        .iter()
+        .filter_map(|o| {
+            let d = o.detection.as_ref()?;
+            let mut q = o.q_reading;
+            q[rec.joint - 1] = rec.angle_deg.to_radians();
+            let predicted = vlink_engine::camera::project_tag(
+                &cell.intrinsics,
+                &cell.camera_from_tag(&state.robot, &q, 0),
+                cell.tag_size_m,
+            )?;
+            Some(
+                (d.corners_opencv()
+                    .iter()
+                    .zip(&predicted)
+                    .map(|(a, b)| (a - b).norm_squared())
+                    .sum::<f64>()
+                    / 4.0)
+                    .sqrt(),
+            )
+        })
+        .collect();
+    if errors.len() < 5 {
+        return json!({"verified": false, "frames": errors.len(), "reason": "the camera saw the tag in fewer than 5 frames of the execution"});
+    }
+    errors.sort_by(f64::total_cmp);
+    let median = errors[errors.len() / 2];
+    let worst = errors[errors.len() - 1];
+    // 3 px at 0.6 m is about 3 mm of the tag's position.
+    let ok = median < 3.0;
+    json!({"verified": ok, "frames": errors.len(), "frames_total": obs.len(), "median_px": median, "max_px": worst, "reprojection_px": median,
+           "target_m": plan.target_m,
+           "reason": if ok { Value::Null } else { json!(format!("the tag was {median:.1} px (median) from where the model puts it")) }})
+}
+
+pub async fn openapi() -> Json<Value> {
+    let op = |summary: &str| json!({"summary": summary, "responses": {"200": {"description": "ok"}, "4XX": {"description": "{\"error\": code, \"detail\": text}"}}});
+    Json(json!({
+        "openapi": "3.0.3",
+        "info": {"title": "vlink console API", "version": env!("CARGO_PKG_VERSION")},
+        "paths": {
+            "/api/health": {"get": op("liveness")},
+            "/api/state": {"get": op("workflow state, joints, fault, calibration, recovery, current plan")},
+            "/api/session": {"post": op("log in: {user, password} -> cookie and {token}"), "delete": op("log out")},
+            "/api/faults": {"post": op("trainer: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}"), "delete": op("trainer: clear the fault")},
+            "/api/fault/confirm": {"post": op("technician: confirm the broken joint {joint}")},
+            "/api/calibration/hand-eye": {"post": op("technician: calibrate (healthy arm) or reuse (joint confirmed)")},
+            "/api/recovery": {"post": op("technician: recover the locked angle from 30 camera frames"), "get": op("the latest recovery")},
+            "/api/recovery/accept": {"post": op("technician: accept the recovered angle")},
+            "/api/plans": {"post": op("technician: plan {task: pick_and_place, pick_m, place_m} or {task: point_to_point, target_m}; speed_scale?")},
+            "/api/plans/{id}": {"get": op("a plan: the three plans and the validation report")},
+            "/api/plans/{id}/approve": {"post": op("technician: approve {hash}")},
+            "/api/plans/{id}/execute": {"post": op("technician: execute an approved plan")},
+            "/api/estop": {"post": op("every role: stop now; never refused")},
+            "/api/audit": {"get": op("the audit log, newest first")},
+            "/ws/state": {"get": op("WebSocket: joints at 25 Hz and the workflow (JSON)")},
+            "/ws/camera": {"get": op("WebSocket: each frame's overlay (JSON text) then its JPEG (binary)")}
+        }
+    }))
+}
+
+/// `vlink user add`: hashes a password read from standard input.
+pub fn add_user(
+    data_dir: &std::path::Path,
+    name: &str,
+    role: &str,
+    password: &str,
+) -> Result<(), String> {
+    if Role::parse(role).is_none() {
+        return Err(format!(
+            "--role: '{role}' is not viewer, technician or trainer"
+        ));
+    }
+    if name.is_empty()
+        || name.len() > 64
+        || !name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.')
+    {
+        return Err(format!(
+            "user name '{name}': 1-64 letters, digits, '_', '-' or '.'"
+        ));
+    }
+    if password.chars().count() < 8 {
+        return Err("the password must have at least 8 characters".into());
+    }
+    let db = super::db::Db::open(data_dir)?;
+    db.add_user(name, role, &hash_password(password)?)?;
+    db.audit(
+        "cli",
+        "system",
+        "user_added",
+        &format!("{name} as {role}"),
+        None,
+    )
+}

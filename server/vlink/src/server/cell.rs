@@ -1,0 +1,301 @@
+//! The simulated cell: the arm at 100 Hz (commanded and measured joints, the trainer's faults
+//! applied to the true joints, a commanded-versus-encoder watch that raises "fault suspected"),
+//! and the camera at 30 Hz (rendered from the true joints, detected and streamed). Only this
+//! module and the simulator see the true joints; the rest of the server sees encoder readings
+//! and camera frames.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::{broadcast, mpsc, watch};
+use vlink_engine::rng::SplitMix64;
+use vlink_engine::robot::{Joints, N_JOINTS};
+use vlink_engine::Robot;
+use vlink_vision::detect::{DetectorConfig, TagDetector};
+use vlink_vision::pipeline::{Observed, Tracker};
+use vlink_vision::sim::{SimCell, SimConfig};
+
+/// A fault the trainer staged.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Fault {
+    /// 0-based joint.
+    pub joint: usize,
+    /// Locked at this true angle (rad), its encoder dead.
+    pub locked_at: Option<f64>,
+    /// Or: moving, its encoder off by this much (rad).
+    pub offset: Option<f64>,
+}
+
+/// What the arm reports, 100 times a second.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct JointState {
+    pub t_secs: f64,
+    pub q_cmd_deg: [f64; 6],
+    pub q_measured_deg: [f64; 6],
+    pub moving: bool,
+    pub estopped: bool,
+    /// 1-based joint whose encoder disagrees with its command.
+    pub suspected_joint: Option<usize>,
+    pub executing: Option<Progress>,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Progress {
+    pub plan_id: String,
+    pub t_secs: f64,
+    pub duration_secs: f64,
+    pub fraction: f64,
+}
+
+/// What the cell tells the workflow.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CellEvent {
+    FaultSuspected(usize),
+    ExecutionDone(String),
+    ExecutionStopped(String),
+}
+
+pub enum Command {
+    SetFault(Option<Fault>),
+    Execute {
+        plan_id: String,
+        times: Vec<f64>,
+        qs: Vec<Joints>,
+    },
+    EStop,
+    ClearStop,
+}
+
+/// A camera frame for the stream: the JPEG and its overlay.
+#[derive(Debug, Clone)]
+pub struct CameraFrame {
+    pub jpeg: Arc<Vec<u8>>,
+    pub overlay: serde_json::Value,
+}
+
+pub struct CellHandle {
+    pub commands: mpsc::UnboundedSender<Command>,
+    pub state: watch::Receiver<JointState>,
+    pub events: broadcast::Sender<CellEvent>,
+    pub camera: broadcast::Sender<CameraFrame>,
+    /// The latest observations of the camera (for recovery and verification), newest last.
+    pub observations: Arc<Mutex<Vec<Observed>>>,
+    pub sim: Arc<SimCell>,
+}
+
+fn deg(q: &Joints) -> [f64; 6] {
+    q.map(f64::to_degrees)
+}
+
+/// Starts the cell's arm task and camera thread.
+pub fn start(robot: Robot, time_scale: f64) -> Result<CellHandle, String> {
+    let sim =
+        Arc::new(SimCell::new(robot.clone(), SimConfig::default()).map_err(|e| e.to_string())?);
+    let (cmd_tx, mut cmd_rx) = mpsc::unbounded_channel::<Command>();
+    let initial = JointState {
+        t_secs: 0.0,
+        q_cmd_deg: deg(&robot.home),
+        q_measured_deg: deg(&robot.home),
+        moving: false,
+        estopped: false,
+        suspected_joint: None,
+        executing: None,
+    };
+    let (state_tx, state_rx) = watch::channel(initial);
+    let (truth_tx, truth_rx) = watch::channel(robot.home);
+    let (events_tx, _) = broadcast::channel(64);
+    let (camera_tx, _) = broadcast::channel::<CameraFrame>(4);
+    let observations = Arc::new(Mutex::new(Vec::<Observed>::new()));
+    let events = events_tx.clone();
+    let arm_robot = robot.clone();
+    tokio::spawn(async move {
+        let robot = arm_robot;
+        let mut rng = SplitMix64::new(17);
+        let mut tick = tokio::time::interval(Duration::from_millis(10));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let dt = 0.01 * time_scale;
+        let mut t = 0.0f64;
+        let mut q_cmd = robot.home;
+        let mut fault: Option<Fault> = None;
+        let mut dead_reading = 0.0;
+        let mut executing: Option<(String, Vec<f64>, Vec<Joints>, f64)> = None;
+        let mut estopped = false;
+        let mut suspected: Option<usize> = None;
+        let mut mismatch_secs = [0.0f64; N_JOINTS];
+        // The production cycle the line runs until something is wrong: a gentle motion about
+        // the pose it stopped in, enough to expose a joint that does not follow.
+        let mut cycle_centre = robot.home;
+        loop {
+            tick.tick().await;
+            while let Ok(c) = cmd_rx.try_recv() {
+                match c {
+                    Command::SetFault(f) => {
+                        fault = f;
+                        suspected = None;
+                        mismatch_secs = [0.0; N_JOINTS];
+                        dead_reading = rng.range(-std::f64::consts::PI, std::f64::consts::PI);
+                        cycle_centre = q_cmd;
+                    }
+                    Command::Execute { plan_id, times, qs } => {
+                        if !estopped && !qs.is_empty() {
+                            executing = Some((plan_id, times, qs, t));
+                        }
+                    }
+                    Command::EStop => {
+                        estopped = true;
+                        if let Some((id, ..)) = executing.take() {
+                            let _ = events.send(CellEvent::ExecutionStopped(id));
+                        }
+                    }
+                    Command::ClearStop => estopped = false,
+                }
+            }
+            t += dt;
+            let mut progress = None;
+            if estopped {
+                // Hold.
+            } else if let Some((id, times, qs, t0)) = &executing {
+                let s = t - t0;
+                let duration = *times.last().unwrap_or(&0.0);
+                let k = times.partition_point(|&x| x <= s);
+                q_cmd = if k == 0 {
+                    qs[0]
+                } else if k >= qs.len() {
+                    qs[qs.len() - 1]
+                } else {
+                    let f = (s - times[k - 1]) / (times[k] - times[k - 1]).max(1e-9);
+                    std::array::from_fn(|i| qs[k - 1][i] + f * (qs[k][i] - qs[k - 1][i]))
+                };
+                progress = Some(Progress {
+                    plan_id: id.clone(),
+                    t_secs: s.min(duration),
+                    duration_secs: duration,
+                    fraction: (s / duration.max(1e-9)).min(1.0),
+                });
+                if s >= duration {
+                    let _ = events.send(CellEvent::ExecutionDone(id.clone()));
+                    executing = None;
+                }
+            } else if suspected.is_none() && fault.is_some() {
+                for (i, q) in q_cmd.iter_mut().enumerate() {
+                    *q = cycle_centre[i]
+                        + 0.8f64.to_radians()
+                            * (2.0 * std::f64::consts::PI * 0.25 * t + i as f64).sin();
+                }
+            }
+            // The true joints: healthy ones follow their commands; a locked one stays.
+            let mut q_true = q_cmd;
+            if let Some(Fault {
+                joint,
+                locked_at: Some(a),
+                ..
+            }) = fault
+            {
+                q_true[joint] = a;
+            }
+            let noise = 0.01f64.to_radians();
+            let mut measured: Joints = std::array::from_fn(|i| q_true[i] + noise * rng.normal());
+            match fault {
+                Some(Fault {
+                    joint,
+                    locked_at: Some(_),
+                    ..
+                }) => measured[joint] = dead_reading,
+                Some(Fault {
+                    joint,
+                    offset: Some(o),
+                    ..
+                }) => measured[joint] += o,
+                _ => {}
+            }
+            // Commanded versus encoder: 0.5 deg for 0.2 s raises a suspicion and holds the arm.
+            if suspected.is_none() {
+                for i in 0..N_JOINTS {
+                    let gap = vlink_engine::robot::wrap_pi(q_cmd[i] - measured[i]).abs();
+                    mismatch_secs[i] = if gap > 0.5f64.to_radians() {
+                        mismatch_secs[i] + dt
+                    } else {
+                        0.0
+                    };
+                }
+                if let Some(j) = (0..N_JOINTS)
+                    .filter(|&i| mismatch_secs[i] > 0.2)
+                    .max_by(|&a, &b| mismatch_secs[a].total_cmp(&mismatch_secs[b]))
+                {
+                    suspected = Some(j + 1);
+                    if let Some((id, ..)) = executing.take() {
+                        let _ = events.send(CellEvent::ExecutionStopped(id));
+                    }
+                    let _ = events.send(CellEvent::FaultSuspected(j + 1));
+                }
+            }
+            let _ = truth_tx.send(q_true);
+            let _ = state_tx.send(JointState {
+                t_secs: t,
+                q_cmd_deg: deg(&q_cmd),
+                q_measured_deg: deg(&measured),
+                moving: progress.is_some(),
+                estopped,
+                suspected_joint: suspected,
+                executing: progress,
+            });
+        }
+    });
+    // The camera: its own thread (rendering and detection are CPU work; the detector is not Send).
+    let cam_sim = sim.clone();
+    let cam_tx = camera_tx.clone();
+    let cam_obs = observations.clone();
+    let state_for_cam = state_rx.clone();
+    std::thread::Builder::new()
+        .name("camera".into())
+        .spawn(move || {
+            let Ok(det) = TagDetector::spawn(&DetectorConfig::default()) else {
+                tracing::error!("the camera's tag detector did not start");
+                return;
+            };
+            let k = cam_sim.nominal.intrinsics;
+            let mut tracker = Tracker::new(&det, k, 0, cam_sim.config.tag_size_m, None);
+            let mut rng = SplitMix64::new(23);
+            let mut seq = 0u64;
+            let period = Duration::from_secs_f64(1.0 / 30.0);
+            loop {
+                let start = std::time::Instant::now();
+                let q_true = *truth_rx.borrow();
+                let reading = state_for_cam.borrow().q_measured_deg.map(f64::to_radians);
+                let image = cam_sim.render(&q_true, &mut rng);
+                let Ok(obs) = tracker.observe(&image, &reading, seq as f64 / 30.0) else { break };
+                let overlay = serde_json::json!({
+                    "seq": seq,
+                    "width": image.width,
+                    "height": image.height,
+                    "tags": obs.detection.iter().map(|d| serde_json::json!({
+                        "id": d.id, "corners_px": d.corners_px, "decision_margin": d.decision_margin
+                    })).collect::<Vec<_>>(),
+                    "camera_from_tag": obs.pose.map(|p| vlink_vision::bundle::to_rows(&p.camera_from_tag)),
+                    "windowed": obs.windowed,
+                });
+                if let Ok(mut o) = cam_obs.lock() {
+                    o.push(obs);
+                    let n = o.len();
+                    if n > 3000 {
+                        o.drain(0..n - 3000);
+                    }
+                }
+                if let Ok(jpeg) = image.encode_jpeg(80) {
+                    let _ = cam_tx.send(CameraFrame { jpeg: Arc::new(jpeg), overlay });
+                }
+                seq += 1;
+                if let Some(rest) = period.checked_sub(start.elapsed()) {
+                    std::thread::sleep(rest);
+                }
+            }
+        })
+        .map_err(|e| e.to_string())?;
+    Ok(CellHandle {
+        commands: cmd_tx,
+        state: state_rx,
+        events: events_tx,
+        camera: camera_tx,
+        observations,
+        sim,
+    })
+}

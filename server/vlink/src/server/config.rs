@@ -1,0 +1,106 @@
+//! `vlink serve`'s settings: flags over environment over a TOML file over defaults.
+
+use serde::Deserialize;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// Where to listen.
+    pub addr: SocketAddr,
+    /// The SQLite database and everything else kept.
+    pub data_dir: PathBuf,
+    /// A URDF for the arm (default: the built-in Jaco2).
+    pub urdf: Option<PathBuf>,
+    /// "sim" (default). Real cameras plug in through the vision crate's sources.
+    pub camera: String,
+    /// Simulated time runs this many times faster than the wall clock (tests, demos).
+    pub time_scale: f64,
+    /// Extra Origins allowed to open WebSockets (the server's own is always allowed).
+    pub allowed_origins: Vec<String>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileConfig {
+    addr: Option<String>,
+    data_dir: Option<PathBuf>,
+    urdf: Option<PathBuf>,
+    camera: Option<String>,
+    time_scale: Option<f64>,
+    allowed_origins: Option<Vec<String>>,
+}
+
+/// What the command line gave.
+#[derive(Debug, Default, Clone)]
+pub struct ServeFlags {
+    pub addr: Option<String>,
+    pub data_dir: Option<PathBuf>,
+    pub urdf: Option<PathBuf>,
+    pub camera: Option<String>,
+    pub time_scale: Option<f64>,
+    pub config: Option<PathBuf>,
+}
+
+impl ServeConfig {
+    pub fn resolve(flags: &ServeFlags) -> Result<Self, String> {
+        let file: FileConfig = match &flags.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| format!("--config {}: {e}", p.display()))?;
+                toml::from_str(&text)
+                    .map_err(|e| format!("--config {}: {}", p.display(), e.message()))?
+            }
+            None => FileConfig::default(),
+        };
+        let env = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+        let addr = flags
+            .addr
+            .clone()
+            .or_else(|| env("VLINK_ADDR"))
+            .or(file.addr)
+            .unwrap_or_else(|| "127.0.0.1:8080".into());
+        let addr: SocketAddr = addr
+            .parse()
+            .map_err(|_| format!("address '{addr}' is not host:port such as 127.0.0.1:8080"))?;
+        let data_dir = flags
+            .data_dir
+            .clone()
+            .or_else(|| env("VLINK_DATA_DIR").map(PathBuf::from))
+            .or(file.data_dir)
+            .unwrap_or_else(|| PathBuf::from("data"));
+        let urdf = flags
+            .urdf
+            .clone()
+            .or_else(|| env("VLINK_URDF").map(PathBuf::from))
+            .or(file.urdf);
+        let camera = flags
+            .camera
+            .clone()
+            .or_else(|| env("VLINK_CAMERA"))
+            .or(file.camera)
+            .unwrap_or_else(|| "sim".into());
+        if camera != "sim" {
+            return Err(format!(
+                "camera '{camera}': only the simulated camera (sim) drives the console so far"
+            ));
+        }
+        let time_scale = match flags
+            .time_scale
+            .or(env("VLINK_TIME_SCALE").and_then(|v| v.parse().ok()))
+            .or(file.time_scale)
+        {
+            Some(t) if t.is_finite() && (0.1..=100.0).contains(&t) => t,
+            Some(t) => return Err(format!("time scale {t} must be in [0.1, 100]")),
+            None => 1.0,
+        };
+        Ok(Self {
+            addr,
+            data_dir,
+            urdf,
+            camera,
+            time_scale,
+            allowed_origins: file.allowed_origins.unwrap_or_default(),
+        })
+    }
+}

@@ -1,0 +1,638 @@
+//! Black-box tests of `vlink serve`: the real binary on a random port, real HTTP and WebSocket
+//! clients, a real SQLite file.
+
+use futures_util::StreamExt;
+use serde_json::{json, Value};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_vlink");
+
+struct Server {
+    child: Child,
+    base: String,
+    data: PathBuf,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn add_user(data: &Path, name: &str, role: &str) {
+    let mut c = Command::new(BIN)
+        .args([
+            "user",
+            "add",
+            name,
+            "--role",
+            role,
+            "--data-dir",
+            &data.to_string_lossy(),
+        ])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("vlink user add");
+    c.stdin
+        .take()
+        .expect("stdin")
+        .write_all(b"correct horse battery\n")
+        .expect("write");
+    assert!(c.wait().expect("wait").success());
+}
+
+fn start(data: &Path) -> Server {
+    let mut child = Command::new(BIN)
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--data-dir",
+            &data.to_string_lossy(),
+            "--time-scale",
+            "20",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("vlink serve");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().expect("stdout"))
+        .read_line(&mut line)
+        .expect("the address line");
+    let base = line
+        .trim()
+        .strip_prefix("vlink serving on ")
+        .expect("address line")
+        .to_string();
+    Server {
+        child,
+        base,
+        data: data.to_path_buf(),
+    }
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("vlink-server-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("dir");
+    d
+}
+
+fn setup(name: &str) -> Server {
+    let data = scratch(name);
+    add_user(&data, "tech", "technician");
+    add_user(&data, "view", "viewer");
+    add_user(&data, "train", "trainer");
+    start(&data)
+}
+
+struct Client {
+    http: reqwest::Client,
+    base: String,
+    token: String,
+}
+
+impl Client {
+    async fn login(base: &str, user: &str) -> Client {
+        let http = reqwest::Client::new();
+        let r = http
+            .post(format!("{base}/api/session"))
+            .json(&json!({"user": user, "password": "correct horse battery"}))
+            .send()
+            .await
+            .expect("login");
+        assert_eq!(r.status(), 200);
+        let cookie = r
+            .headers()
+            .get("set-cookie")
+            .expect("cookie")
+            .to_str()
+            .expect("ascii")
+            .to_string();
+        assert!(
+            cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
+            "{cookie}"
+        );
+        let v: Value = r.json().await.expect("json");
+        Client {
+            http,
+            base: base.to_string(),
+            token: v["token"].as_str().expect("token").to_string(),
+        }
+    }
+
+    async fn call(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> (u16, Value) {
+        let mut rq = self
+            .http
+            .request(method, format!("{}{path}", self.base))
+            .bearer_auth(&self.token);
+        if let Some(b) = body {
+            rq = rq.json(&b);
+        }
+        let r = rq.send().await.expect("request");
+        let status = r.status().as_u16();
+        let v = r.json().await.unwrap_or(Value::Null);
+        (status, v)
+    }
+
+    async fn post(&self, path: &str, body: Value) -> (u16, Value) {
+        self.call(reqwest::Method::POST, path, Some(body)).await
+    }
+
+    async fn get(&self, path: &str) -> (u16, Value) {
+        self.call(reqwest::Method::GET, path, None).await
+    }
+
+    async fn phase(&self) -> String {
+        self.get("/api/state").await.1["workflow"]["phase"]
+            .as_str()
+            .unwrap_or("")
+            .to_string()
+    }
+
+    async fn wait_phase(&self, want: &[&str], secs: u64) -> String {
+        let deadline = Instant::now() + Duration::from_secs(secs);
+        loop {
+            let p = self.phase().await;
+            if want.contains(&p.as_str()) || Instant::now() > deadline {
+                return p;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+}
+
+fn assert_error(status: u16, body: &Value, want_status: u16, needle: &str) {
+    assert_eq!(status, want_status, "{body}");
+    assert!(body["error"].is_string(), "{body}");
+    assert!(
+        body["detail"].as_str().unwrap_or("").contains(needle),
+        "{body} should mention {needle:?}"
+    );
+}
+
+/// The whole workflow: calibrate the healthy arm, lock a joint, detect, confirm, reuse the
+/// calibration, recover, accept, plan, approve, execute, verify.
+async fn drive_to_preview(
+    tech: &Client,
+    train: &Client,
+    joint: i64,
+    angle: f64,
+) -> (String, String, Value) {
+    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = train
+        .post(
+            "/api/faults",
+            json!({"joint": joint, "kind": "locked", "angle_deg": angle}),
+        )
+        .await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(
+        tech.wait_phase(&["fault_suspected"], 10).await,
+        "fault_suspected"
+    );
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(st["workflow"]["suspected_joint"], joint, "{st}");
+    let (s, v) = tech
+        .post("/api/fault/confirm", json!({"joint": joint}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    assert!(v["reused"].is_string(), "{v}");
+    let (s, rec) = tech.post("/api/recovery", json!({})).await;
+    assert_eq!(s, 200, "{rec}");
+    let err = ((rec["angle_deg"].as_f64().expect("angle") - angle + 540.0).rem_euclid(360.0)
+        - 180.0)
+        .abs();
+    assert!(err < 0.15, "recovered {} vs {angle}", rec["angle_deg"]);
+    assert_eq!(rec["ranking"][0]["joint"], joint);
+    let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let (s, plan) = tech
+        .post("/api/plans", json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.50, 0.03], "speed_scale": 1.0}))
+        .await;
+    assert_eq!(s, 201, "{plan}");
+    (
+        plan["id"].as_str().expect("id").to_string(),
+        plan["hash"].as_str().expect("hash").to_string(),
+        plan,
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_workflow_from_fault_to_verified_execution() {
+    let server = setup("flow");
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    let view = Client::login(&server.base, "view").await;
+    assert_eq!(tech.phase().await, "normal");
+    let (id, hash, plan) = drive_to_preview(&tech, &train, 4, 200.0).await;
+    assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
+    assert_eq!(plan["plans"]["unadapted"]["ok"], false);
+    // Refusals before approval.
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/execute"), json!({}))
+        .await;
+    assert_error(s, &v, 409, "not approved");
+    let (s, v) = view
+        .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))
+        .await;
+    assert_error(s, &v, 403, "technician");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/approve"), json!({"hash": "0000"}))
+        .await;
+    assert_error(s, &v, 409, "hash");
+    let (s, v) = tech
+        .post("/api/plans/plan-999/approve", json!({"hash": hash}))
+        .await;
+    assert_error(s, &v, 404, "plan-999");
+    // Approve what was seen, execute, and the camera verifies.
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/execute"), json!({}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let end = tech.wait_phase(&["verified", "aborted"], 60).await;
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(end, "verified", "{st}");
+    assert!(
+        st["workflow"]["verification"]["reprojection_px"]
+            .as_f64()
+            .expect("px")
+            < 3.0
+    );
+    // Everything is in the audit log, with who and the plan hash.
+    let audit = tech.get("/api/audit").await.1;
+    let actions: Vec<&str> = audit["entries"]
+        .as_array()
+        .expect("entries")
+        .iter()
+        .map(|e| e["action"].as_str().unwrap_or(""))
+        .collect();
+    for a in [
+        "calibrated",
+        "fault_staged",
+        "fault_suspected",
+        "joint_confirmed",
+        "calibration_reused",
+        "angle_recovered",
+        "angle_accepted",
+        "plan_previewed",
+        "plan_approved",
+        "plan_executing",
+        "verified",
+    ] {
+        assert!(actions.contains(&a), "{a} missing from {actions:?}");
+    }
+    let approved = audit["entries"]
+        .as_array()
+        .expect("entries")
+        .iter()
+        .find(|e| e["action"] == "plan_approved")
+        .expect("approval");
+    assert_eq!(approved["user"], "tech");
+    assert_eq!(approved["plan_hash"], hash.as_str());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_papers_case_plans_but_cannot_be_approved() {
+    // Joint 3 stuck at 50 deg: the place point is out of the locked arm's reach (docs/KINEMATICS.md).
+    let server = setup("paper");
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    let (id, hash, plan) = drive_to_preview(&tech, &train, 3, 50.0).await;
+    assert_eq!(plan["ok"], false);
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))
+        .await;
+    assert_error(s, &v, 409, "failed validation");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
+    let server = setup("estop");
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    let view = Client::login(&server.base, "view").await;
+    let (id, hash, _) = drive_to_preview(&tech, &train, 4, 200.0).await;
+    // A second preview makes the first one not current.
+    let (s, second) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "point_to_point", "target_m": [0.2, -0.45, 0.1], "speed_scale": 0.05}),
+        )
+        .await;
+    assert_eq!(s, 201, "{second}");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))
+        .await;
+    assert_error(s, &v, 409, "not the plan being previewed");
+    let id2 = second["id"].as_str().expect("id");
+    let (s, v) = tech
+        .post(
+            &format!("/api/plans/{id2}/approve"),
+            json!({"hash": second["hash"]}),
+        )
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id2}/execute"), json!({}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    // The viewer can stop it.
+    assert_eq!(tech.phase().await, "executing");
+    let (s, v) = view.post("/api/estop", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["estopped"], true);
+    assert_eq!(tech.wait_phase(&["aborted"], 5).await, "aborted");
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(st["joints"]["estopped"], true);
+    let q1 = st["joints"]["q_cmd_deg"].clone();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(
+        tech.get("/api/state").await.1["joints"]["q_cmd_deg"],
+        q1,
+        "the arm holds"
+    );
+    // Executing again is refused.
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id2}/execute"), json!({}))
+        .await;
+    assert_error(s, &v, 409, "not approved");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_and_roles_get_clear_4xx() {
+    let server = setup("bad");
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    let view = Client::login(&server.base, "view").await;
+    let http = reqwest::Client::new();
+    let b = &server.base;
+    // No session, wrong password, malformed JSON, oversized bodies.
+    let r = http.get(format!("{b}/api/state")).send().await.expect("r");
+    assert_eq!(r.status(), 401);
+    let r = http
+        .post(format!("{b}/api/session"))
+        .json(&json!({"user": "tech", "password": "nope"}))
+        .send()
+        .await
+        .expect("r");
+    assert_eq!(r.status(), 401);
+    let r = http
+        .post(format!("{b}/api/session"))
+        .header("content-type", "application/json")
+        .body("{not json")
+        .send()
+        .await
+        .expect("r");
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.expect("json");
+    assert_eq!(v["error"], "malformed_json");
+    let big = "x".repeat(100_000);
+    let r = http
+        .post(format!("{b}/api/session"))
+        .header("content-type", "application/json")
+        .body(format!("{{\"user\": \"{big}\", \"password\": \"p\"}}"))
+        .send()
+        .await
+        .expect("r");
+    assert_eq!(r.status(), 413);
+    // Wrong types, unknown joints, angles outside the limits, NaN, unknown fields.
+    let (s, v) = train
+        .post("/api/faults", json!({"joint": "three", "kind": "locked"}))
+        .await;
+    assert_error(s, &v, 400, "joint");
+    let (s, v) = train
+        .post(
+            "/api/faults",
+            json!({"joint": 9, "kind": "locked", "angle_deg": 10}),
+        )
+        .await;
+    assert_error(s, &v, 400, "unknown joint 9");
+    let (s, v) = train
+        .post(
+            "/api/faults",
+            json!({"joint": 2, "kind": "locked", "angle_deg": 10}),
+        )
+        .await;
+    assert_error(s, &v, 400, "outside its limits");
+    let (s, v) = train
+        .post("/api/faults", json!({"joint": 2, "kind": "melted"}))
+        .await;
+    assert_error(s, &v, 400, "melted");
+    let (s, v) = train
+        .post(
+            "/api/faults",
+            json!({"joint": 2, "kind": "locked", "angle_deg": 100, "extra": 1}),
+        )
+        .await;
+    assert_error(s, &v, 400, "extra");
+    let (s, v) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "pick_and_place", "pick_m": [0.1, 0.2], "place_m": [0, 0, 0]}),
+        )
+        .await;
+    assert_error(s, &v, 400, "pick_m");
+    // Roles.
+    let (s, v) = view
+        .post(
+            "/api/faults",
+            json!({"joint": 4, "kind": "locked", "angle_deg": 30}),
+        )
+        .await;
+    assert_error(s, &v, 403, "trainer");
+    let (s, v) = tech
+        .post(
+            "/api/faults",
+            json!({"joint": 4, "kind": "locked", "angle_deg": 30}),
+        )
+        .await;
+    assert_error(s, &v, 403, "trainer");
+    let (s, v) = view.post("/api/calibration/hand-eye", json!({})).await;
+    assert_error(s, &v, 403, "technician");
+    // Out of order.
+    let (s, v) = tech.post("/api/fault/confirm", json!({"joint": 4})).await;
+    assert_error(s, &v, 409, "not possible in state Normal");
+    let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
+    assert_error(s, &v, 409, "not possible");
+    let (s, v) = tech.get("/api/plans/nope").await;
+    assert_error(s, &v, 404, "nope");
+    let (s, v) = tech.get("/api/no/such/thing").await;
+    assert_error(s, &v, 404, "no such endpoint");
+    // The server still serves, and logging out ends the session.
+    assert_eq!(tech.get("/api/health").await.0, 200);
+    let (s, _) = tech
+        .call(reqwest::Method::DELETE, "/api/session", None)
+        .await;
+    assert_eq!(s, 204);
+    assert_eq!(tech.get("/api/state").await.0, 401);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn websockets_stream_state_and_camera_and_check_origin() {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    use tokio_tungstenite::tungstenite::Message;
+    let server = setup("ws");
+    let tech = Client::login(&server.base, "tech").await;
+    let ws_base = server.base.replacen("http://", "ws://", 1);
+    // Without a token: refused.
+    assert!(
+        tokio_tungstenite::connect_async(format!("{ws_base}/ws/state"))
+            .await
+            .is_err()
+    );
+    // From another Origin: refused.
+    let mut rq = format!("{ws_base}/ws/state?token={}", tech.token)
+        .into_client_request()
+        .expect("request");
+    rq.headers_mut()
+        .insert("origin", "http://evil.example".parse().expect("header"));
+    assert!(tokio_tungstenite::connect_async(rq).await.is_err());
+    // State at 20 Hz or more.
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(format!("{ws_base}/ws/state?token={}", tech.token))
+            .await
+            .expect("state socket");
+    let start = Instant::now();
+    let mut n = 0;
+    while n < 20 {
+        if let Message::Text(t) = ws.next().await.expect("message").expect("ok") {
+            let v: Value = serde_json::from_str(&t).expect("json");
+            assert_eq!(
+                v["joints"]["q_measured_deg"]
+                    .as_array()
+                    .expect("joints")
+                    .len(),
+                6
+            );
+            n += 1;
+        }
+    }
+    let rate = n as f64 / start.elapsed().as_secs_f64();
+    assert!(rate >= 20.0, "{rate} Hz");
+    // Camera: overlay then JPEG, frames that change.
+    let (mut cam, _) =
+        tokio_tungstenite::connect_async(format!("{ws_base}/ws/camera?token={}", tech.token))
+            .await
+            .expect("camera socket");
+    let mut jpegs = Vec::new();
+    let mut overlays = 0;
+    while jpegs.len() < 3 {
+        match cam.next().await.expect("message").expect("ok") {
+            Message::Text(t) => {
+                let v: Value = serde_json::from_str(&t).expect("overlay");
+                assert_eq!(v["width"], 640);
+                overlays += 1;
+            }
+            Message::Binary(b) => {
+                assert_eq!(&b[..2], &[0xFF, 0xD8], "a JPEG");
+                jpegs.push(b);
+            }
+            _ => {}
+        }
+    }
+    assert!(overlays >= 3);
+    assert_ne!(jpegs[0], jpegs[2], "frames change (noise at least)");
+    // A client that never reads does not slow the state stream of another.
+    let (_stalled, _) =
+        tokio_tungstenite::connect_async(format!("{ws_base}/ws/camera?token={}", tech.token))
+            .await
+            .expect("stalled socket");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let start = Instant::now();
+    let mut n = 0;
+    while n < 20 {
+        if let Message::Text(_) = ws.next().await.expect("message").expect("ok") {
+            n += 1;
+        }
+    }
+    assert!(
+        start.elapsed() < Duration::from_secs(3),
+        "{:?}",
+        start.elapsed()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn kill_9_mid_execution_restarts_stopped_with_history() {
+    let server = setup("kill");
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let (_, _, _) = (
+        train
+            .post(
+                "/api/faults",
+                json!({"joint": 4, "kind": "locked", "angle_deg": 200}),
+            )
+            .await,
+        (),
+        (),
+    );
+    assert_eq!(
+        tech.wait_phase(&["fault_suspected"], 10).await,
+        "fault_suspected"
+    );
+    tech.post("/api/fault/confirm", json!({"joint": 4})).await;
+    tech.post("/api/calibration/hand-eye", json!({})).await;
+    tech.post("/api/recovery", json!({})).await;
+    tech.post("/api/recovery/accept", json!({})).await;
+    let (_, plan) = tech.post("/api/plans", json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.50, 0.03], "speed_scale": 0.1})).await;
+    let id = plan["id"].as_str().expect("id").to_string();
+    tech.post(
+        &format!("/api/plans/{id}/approve"),
+        json!({"hash": plan["hash"]}),
+    )
+    .await;
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/execute"), json!({}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(tech.phase().await, "executing");
+    // kill -9
+    let data = server.data.clone();
+    let mut server = server;
+    server.child.kill().expect("kill");
+    server.child.wait().expect("wait");
+    let server = start(&data);
+    let tech = Client::login(&server.base, "tech").await;
+    assert_eq!(tech.phase().await, "normal", "comes up stopped");
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(st["joints"]["moving"], false);
+    let (s, p) = tech.get(&format!("/api/plans/{id}")).await;
+    assert_eq!(s, 200, "{p}");
+    assert_eq!(
+        p["status"], "aborted",
+        "the interrupted plan is recorded as aborted"
+    );
+    let audit = tech.get("/api/audit").await.1;
+    let actions: Vec<&str> = audit["entries"]
+        .as_array()
+        .expect("entries")
+        .iter()
+        .map(|e| e["action"].as_str().unwrap_or(""))
+        .collect();
+    for a in ["plan_approved", "plan_executing", "restart"] {
+        assert!(
+            actions.contains(&a),
+            "{a} missing after the restart: {actions:?}"
+        );
+    }
+    // The healthy arm's calibration survived too: it can be reused.
+    assert!(st["workflow"]["calibration"].is_object(), "{st}");
+}
