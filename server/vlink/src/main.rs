@@ -5,6 +5,7 @@
 
 mod args;
 mod bench;
+mod bench_serve;
 mod server;
 mod vision_cmd;
 mod wire;
@@ -64,6 +65,7 @@ enum BenchKind {
     Plan,
     Vision,
     Recover,
+    Serve,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -196,6 +198,12 @@ enum Command {
         /// Recover: a tag cube on the tool instead of one tag.
         #[arg(long)]
         cube: bool,
+        /// Serve: seconds of camera streaming to measure.
+        #[arg(long, default_value_t = 20.0)]
+        secs: f64,
+        /// Serve: camera viewers.
+        #[arg(long, default_value_t = 20)]
+        viewers: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -566,6 +574,8 @@ fn run(command: Command) -> Result<(), Failure> {
             frames,
             angles,
             cube,
+            secs,
+            viewers,
             json,
             arm,
         } => {
@@ -605,6 +615,24 @@ fn run(command: Command) -> Result<(), Failure> {
                     Ok(())
                 }
                 BenchKind::Vision => Ok(vision_cmd::bench_vision(&robot, frames, json)?),
+                BenchKind::Serve => {
+                    if !(secs.is_finite() && (1.0..=3600.0).contains(&secs))
+                        || viewers == 0
+                        || viewers > 500
+                    {
+                        return Err("--secs must be in [1, 3600] and --viewers in [1, 500]"
+                            .to_string()
+                            .into());
+                    }
+                    let b = bench_serve::run(viewers, secs, 200)?;
+                    if json {
+                        return print_json(&b);
+                    }
+                    println!("{} camera viewers (and one stalled) for {:.0} s: {:.1} fps each; frame age at the client p50 {:.1} ms, p95 {:.1} ms, max {:.1} ms", b.viewers, b.secs, b.fps_per_viewer, b.frame_age_p50_ms, b.frame_age_p95_ms, b.frame_age_max_ms);
+                    println!("server: {:.0} % CPU (of one core), RSS {:.1} MB at start, {:.1} MB at the end, {:.1} MB at most", b.server_cpu_pct, b.rss_start_mb, b.rss_end_mb, b.rss_max_mb);
+                    println!("GET /api/state, {} at once, {} requests: p50 {:.2} ms, p99 {:.2} ms, {} errors", b.state_concurrency, b.state_requests, b.state_p50_ms, b.state_p99_ms, b.state_errors);
+                    Ok(())
+                }
                 BenchKind::Recover => {
                     if frames < 4 {
                         return Err("--frames: at least 4 per trial".to_string().into());

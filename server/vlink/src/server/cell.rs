@@ -263,8 +263,10 @@ pub fn start(robot: Robot, time_scale: f64) -> Result<CellHandle, String> {
                 let reading = state_for_cam.borrow().q_measured_deg.map(f64::to_radians);
                 let image = cam_sim.render(&q_true, &mut rng);
                 let Ok(obs) = tracker.observe(&image, &reading, seq as f64 / 30.0) else { break };
+                let t_unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
                 let overlay = serde_json::json!({
                     "seq": seq,
+                    "t_unix": t_unix,
                     "width": image.width,
                     "height": image.height,
                     "tags": obs.detection.iter().map(|d| serde_json::json!({
