@@ -10,6 +10,10 @@ use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_vlink");
 
+/// One server at a time: each runs a camera at 30 fps, and a 2-core machine running six of them
+/// starves the camera that verifies an execution.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 struct Server {
     child: Child,
     base: String,
@@ -229,6 +233,7 @@ async fn drive_to_preview(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_workflow_from_fault_to_verified_execution() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let server = setup("flow");
     let tech = Client::login(&server.base, "tech").await;
     let train = Client::login(&server.base, "train").await;
@@ -308,6 +313,7 @@ async fn the_workflow_from_fault_to_verified_execution() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_papers_case_plans_but_cannot_be_approved() {
     // Joint 3 stuck at 50 deg: the place point is out of the locked arm's reach (docs/KINEMATICS.md).
+    let _one = ONE_AT_A_TIME.lock().await;
     let server = setup("paper");
     let tech = Client::login(&server.base, "tech").await;
     let train = Client::login(&server.base, "train").await;
@@ -321,6 +327,7 @@ async fn the_papers_case_plans_but_cannot_be_approved() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let server = setup("estop");
     let tech = Client::login(&server.base, "tech").await;
     let train = Client::login(&server.base, "train").await;
@@ -375,6 +382,7 @@ async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_and_roles_get_clear_4xx() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let server = setup("bad");
     let tech = Client::login(&server.base, "tech").await;
     let train = Client::login(&server.base, "train").await;
@@ -486,6 +494,7 @@ async fn bad_input_and_roles_get_clear_4xx() {
 async fn websockets_stream_state_and_camera_and_check_origin() {
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     use tokio_tungstenite::tungstenite::Message;
+    let _one = ONE_AT_A_TIME.lock().await;
     let server = setup("ws");
     let tech = Client::login(&server.base, "tech").await;
     let ws_base = server.base.replacen("http://", "ws://", 1);
@@ -569,6 +578,7 @@ async fn websockets_stream_state_and_camera_and_check_origin() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn kill_9_mid_execution_restarts_stopped_with_history() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let server = setup("kill");
     let tech = Client::login(&server.base, "tech").await;
     let train = Client::login(&server.base, "train").await;

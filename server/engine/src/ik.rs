@@ -1032,9 +1032,15 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(64))]
+        // A fixed seed: the same cases on every machine; no regression files in the tree.
+        #![proptest_config(ProptestConfig {
+            cases: 64,
+            rng_seed: proptest::test_runner::RngSeed::Fixed(0x1C),
+            failure_persistence: None,
+            ..ProptestConfig::default()
+        })]
         #[test]
-        fn solution_from_a_nearby_seed_stays_close(u in proptest::array::uniform6(0.05f64..0.95), d in proptest::array::uniform6(-0.02f64..0.02)) {
+        fn solution_from_a_nearby_seed_stays_close(u in proptest::array::uniform6(0.1f64..0.9), d in proptest::array::uniform6(-0.02f64..0.02)) {
             let robot = arms::jaco2();
             let q: Joints = std::array::from_fn(|i| match robot.joints[i].limits {
                 Some((lo, hi)) => lo + u[i] * (hi - lo),

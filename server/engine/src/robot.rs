@@ -268,6 +268,11 @@ mod tests {
     }
 
     proptest! {
+        #![proptest_config(ProptestConfig {
+            rng_seed: proptest::test_runner::RngSeed::Fixed(0x2D),
+            failure_persistence: None,
+            ..ProptestConfig::default()
+        })]
         #[test]
         fn jacobian_matches_finite_differences(u in proptest::array::uniform6(0.0f64..1.0)) {
             for robot in [arms::jaco2(), arms::ur5e()] {
