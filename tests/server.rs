@@ -59,7 +59,7 @@ fn start(data: &Path) -> Server {
             "--data-dir",
             &data.to_string_lossy(),
             "--time-scale",
-            "20",
+            "5",
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -277,6 +277,58 @@ async fn the_workflow_from_fault_to_verified_execution() {
             .expect("px")
             < 3.0
     );
+    // The recovery's frames come out as a bundle that `vlink recover` reproduces off-line.
+    let rec = tech.get("/api/recovery").await.1;
+    let recording = tech.get("/api/audit").await.1["entries"]
+        .as_array()
+        .expect("entries")
+        .iter()
+        .find(|e| e["action"] == "angle_recovered")
+        .and_then(|e| e["detail"].as_str())
+        .and_then(|d| d.split('(').nth(1))
+        .map(|d| d.trim_end_matches(')').to_string())
+        .expect("recording id in the audit");
+    let tarball = reqwest::Client::new()
+        .get(format!("{}/api/recordings/{recording}", server.base))
+        .bearer_auth(&tech.token)
+        .send()
+        .await
+        .expect("download");
+    assert_eq!(tarball.status(), 200);
+    let bytes = tarball.bytes().await.expect("bytes");
+    let out = server.data.join("export");
+    tar::Archive::new(&bytes[..]).unpack(&out).expect("untar");
+    let offline = Command::new(BIN)
+        .args([
+            "recover",
+            &out.join(&recording).to_string_lossy(),
+            "--joint",
+            "4",
+            "--json",
+        ])
+        .output()
+        .expect("vlink recover");
+    assert!(
+        offline.status.success(),
+        "{}",
+        String::from_utf8_lossy(&offline.stderr)
+    );
+    let v: Value = serde_json::from_slice(&offline.stdout).expect("json");
+    let d = ((v["angle_deg"].as_f64().expect("angle") - rec["angle_deg"].as_f64().expect("angle")
+        + 540.0)
+        .rem_euclid(360.0)
+        - 180.0)
+        .abs();
+    assert!(
+        d < 0.05,
+        "off-line {} vs server {}",
+        v["angle_deg"],
+        rec["angle_deg"]
+    );
+    let (s, v) = tech.get("/api/recordings/rec-999").await;
+    assert_error(s, &v, 404, "rec-999");
+    let (s, v) = tech.get("/api/recordings/..%2Fetc").await;
+    assert_eq!(s, 400, "{v}");
     // Everything is in the audit log, with who and the plan hash.
     let audit = tech.get("/api/audit").await.1;
     let actions: Vec<&str> = audit["entries"]

@@ -53,6 +53,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/state", get(api::get_state))
         .route("/api/estop", post(api::estop))
         .route("/api/audit", get(api::audit_log))
+        .route("/api/recordings/{id}", get(api::recording))
         .route("/api/openapi.json", get(api::openapi))
         .route("/ws/state", get(ws::state_ws))
         .route("/ws/camera", get(ws::camera_ws));

@@ -406,23 +406,95 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         w.phase = Phase::AngleRecovered;
         w.bump();
     }
-    state
+    let rec_id = state
         .db
         .save_recovery(&serde_json::to_string(&rec).map_err(AppError::internal)?)
+        .map_err(AppError::internal)?;
+    let recording = format!("rec-{rec_id}");
+    let frames: Vec<_> = state
+        .cell
+        .recent
+        .lock()
+        .map(|r| r.iter().rev().take(30).rev().cloned().collect())
+        .map_err(AppError::internal)?;
+    let dir = state.config.data_dir.join("recordings").join(&recording);
+    let sim = state.cell.sim.clone();
+    let file = vlink_vision::bundle::HandEyeFile::new(
+        &cal.hand_eye,
+        Some(cal.method.clone()),
+        Some(&cal.intrinsics),
+        None,
+    );
+    tokio::task::spawn_blocking(move || write_recording(&dir, &sim, &frames, &file))
+        .await
+        .map_err(AppError::internal)?
         .map_err(AppError::internal)?;
     audit(
         &state,
         &who,
         "angle_recovered",
         &format!(
-            "joint {joint}: {:.4} +- {:.4} deg",
+            "joint {joint}: {:.4} +- {:.4} deg ({recording})",
             rec.angle_deg, rec.ci95_deg
         ),
         None,
     )?;
-    Ok(Json(
-        serde_json::to_value(&rec).map_err(AppError::internal)?,
-    ))
+    let mut v = serde_json::to_value(&rec).map_err(AppError::internal)?;
+    v["recording"] = json!(recording);
+    Ok(Json(v))
+}
+
+/// A recording: a recovery bundle (the vision issue's format) of the frames the recovery saw,
+/// with the calibration it used, so that `vlink recover` reproduces it off-line.
+fn write_recording(
+    dir: &std::path::Path,
+    sim: &vlink_vision::sim::SimCell,
+    frames: &[super::cell::RecentFrame],
+    handeye: &vlink_vision::bundle::HandEyeFile,
+) -> Result<(), String> {
+    let tag = vlink_vision::bundle::TagSpec {
+        family: sim.config.family.clone(),
+        id: sim.config.tag_id,
+        size_m: sim.config.tag_size_m,
+        cube: Vec::new(),
+    };
+    let mut w = vlink_vision::bundle::BundleWriter::create(dir, &sim.nominal.intrinsics, &tag)
+        .map_err(|e| e.to_string())?;
+    for (image, q_deg, t) in frames {
+        w.push(image, *t, *q_deg).map_err(|e| e.to_string())?;
+    }
+    handeye
+        .write(&dir.join("handeye.json"))
+        .map_err(|e| e.to_string())
+}
+
+pub async fn recording(
+    State(state): S,
+    _who: Auth,
+    Path(id): Path<String>,
+) -> Result<Response, AppError> {
+    let valid = id
+        .strip_prefix("rec-")
+        .is_some_and(|n| !n.is_empty() && n.chars().all(|c| c.is_ascii_digit()));
+    if !valid {
+        return Err(AppError::bad_request(
+            "bad_id",
+            format!("'{id}' is not a recording id such as rec-1"),
+        ));
+    }
+    let dir = state.config.data_dir.join("recordings").join(&id);
+    if !dir.is_dir() {
+        return Err(AppError::not_found(format!("no recording {id}")));
+    }
+    let tar = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, String> {
+        let mut b = tar::Builder::new(Vec::new());
+        b.append_dir_all(&id, &dir).map_err(|e| e.to_string())?;
+        b.into_inner().map_err(|e| e.to_string())
+    })
+    .await
+    .map_err(AppError::internal)?
+    .map_err(AppError::internal)?;
+    Ok(([(header::CONTENT_TYPE, "application/x-tar")], tar).into_response())
 }
 
 pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
@@ -950,6 +1022,7 @@ pub async fn openapi() -> Json<Value> {
             "/api/plans/{id}/execute": {"post": op("technician: execute an approved plan")},
             "/api/estop": {"post": op("every role: stop now; never refused")},
             "/api/audit": {"get": op("the audit log, newest first")},
+            "/api/recordings/{id}": {"get": op("a recovery's frames and readings as a bundle (tar)")},
             "/ws/state": {"get": op("WebSocket: joints at 25 Hz and the workflow (JSON)")},
             "/ws/camera": {"get": op("WebSocket: each frame's overlay (JSON text) then its JPEG (binary)")}
         }

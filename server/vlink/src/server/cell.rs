@@ -72,6 +72,9 @@ pub struct CameraFrame {
     pub overlay: serde_json::Value,
 }
 
+/// A camera frame kept for recordings: the image, the encoder readings (deg), the time (s).
+pub type RecentFrame = (vlink_vision::image::GrayImage, [f64; 6], f64);
+
 pub struct CellHandle {
     pub commands: mpsc::UnboundedSender<Command>,
     pub state: watch::Receiver<JointState>,
@@ -79,6 +82,9 @@ pub struct CellHandle {
     pub camera: broadcast::Sender<CameraFrame>,
     /// The latest observations of the camera (for recovery and verification), newest last.
     pub observations: Arc<Mutex<Vec<Observed>>>,
+    /// The latest frames themselves with the encoder readings (deg) and time, newest last, for
+    /// recordings.
+    pub recent: Arc<Mutex<std::collections::VecDeque<RecentFrame>>>,
     pub sim: Arc<SimCell>,
 }
 
@@ -105,6 +111,8 @@ pub fn start(robot: Robot, time_scale: f64) -> Result<CellHandle, String> {
     let (events_tx, _) = broadcast::channel(64);
     let (camera_tx, _) = broadcast::channel::<CameraFrame>(4);
     let observations = Arc::new(Mutex::new(Vec::<Observed>::new()));
+    let recent = Arc::new(Mutex::new(std::collections::VecDeque::new()));
+    let cam_recent = recent.clone();
     let events = events_tx.clone();
     let arm_robot = robot.clone();
     tokio::spawn(async move {
@@ -282,6 +290,12 @@ pub fn start(robot: Robot, time_scale: f64) -> Result<CellHandle, String> {
                         o.drain(0..n - 3000);
                     }
                 }
+                if let Ok(mut r) = cam_recent.lock() {
+                    r.push_back((image.clone(), reading.map(f64::to_degrees), seq as f64 / 30.0));
+                    while r.len() > 45 {
+                        r.pop_front();
+                    }
+                }
                 if let Ok(jpeg) = image.encode_jpeg(80) {
                     let _ = cam_tx.send(CameraFrame { jpeg: Arc::new(jpeg), overlay });
                 }
@@ -298,6 +312,7 @@ pub fn start(robot: Robot, time_scale: f64) -> Result<CellHandle, String> {
         events: events_tx,
         camera: camera_tx,
         observations,
+        recent,
         sim,
     })
 }

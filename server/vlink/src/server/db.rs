@@ -140,13 +140,13 @@ impl Db {
         })
     }
 
-    pub fn save_recovery(&self, json: &str) -> Result<(), String> {
+    pub fn save_recovery(&self, json: &str) -> Result<i64, String> {
         self.with(|c| {
             c.execute(
                 "INSERT INTO recoveries (t, json) VALUES (?1, ?2)",
                 params![now(), json],
-            )
-            .map(|_| ())
+            )?;
+            Ok(c.last_insert_rowid())
         })
     }
 
