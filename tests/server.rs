@@ -375,6 +375,23 @@ async fn the_papers_case_plans_but_cannot_be_approved() {
         .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))
         .await;
     assert_error(s, &v, 409, "failed validation");
+    // An e-stop after the preview makes any plan stale: preview again before approving.
+    let (s, plan) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "point_to_point", "target_m": [0.2, -0.45, 0.1]}),
+        )
+        .await;
+    assert_eq!(s, 201, "{plan}");
+    let (s, _) = tech.post("/api/estop", json!({})).await;
+    assert_eq!(s, 200);
+    let (s, v) = tech
+        .post(
+            &format!("/api/plans/{}/approve", plan["id"].as_str().expect("id")),
+            json!({"hash": plan["hash"]}),
+        )
+        .await;
+    assert_error(s, &v, 409, "stale");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -489,6 +506,15 @@ async fn bad_input_and_roles_get_clear_4xx() {
         )
         .await;
     assert_error(s, &v, 400, "outside its limits");
+    let r = http
+        .post(format!("{b}/api/faults"))
+        .bearer_auth(&train.token)
+        .header("content-type", "application/json")
+        .body(r#"{"joint": 4, "kind": "locked", "angle_deg": 1e999}"#)
+        .send()
+        .await
+        .expect("r");
+    assert_eq!(r.status(), 400, "an infinite number is refused");
     let (s, v) = train
         .post("/api/faults", json!({"joint": 2, "kind": "melted"}))
         .await;
