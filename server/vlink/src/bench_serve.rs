@@ -22,6 +22,8 @@ pub struct ServeBench {
     pub rss_start_mb: f64,
     pub rss_end_mb: f64,
     pub rss_max_mb: f64,
+    /// RSS every 30 s of the run, MB.
+    pub rss_every_30s_mb: Vec<f64>,
     pub state_requests: usize,
     pub state_concurrency: usize,
     pub state_p50_ms: f64,
@@ -175,10 +177,17 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
             }));
         }
         let mut rss_max = rss0;
+        let mut series = vec![rss0];
         let sampler_end = Instant::now() + Duration::from_secs_f64(secs);
+        let mut next_sample = Instant::now() + Duration::from_secs(30);
         while Instant::now() < sampler_end {
             tokio::time::sleep(Duration::from_millis(500)).await;
-            rss_max = rss_max.max(proc_rss_mb(pid));
+            let rss = proc_rss_mb(pid);
+            rss_max = rss_max.max(rss);
+            if Instant::now() >= next_sample {
+                series.push(rss);
+                next_sample += Duration::from_secs(30);
+            }
         }
         let mut ages = Vec::new();
         for t in tasks {
@@ -227,6 +236,7 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
             rss_start_mb: rss0,
             rss_end_mb: rss1,
             rss_max_mb: rss_max,
+            rss_every_30s_mb: series,
             state_requests: lat.len() + errors,
             state_concurrency: concurrency,
             state_p50_ms: pct(&mut lat.clone(), 0.5),

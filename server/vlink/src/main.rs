@@ -630,6 +630,14 @@ fn run(command: Command) -> Result<(), Failure> {
                     }
                     println!("{} camera viewers (and one stalled) for {:.0} s: {:.1} fps each; frame age at the client p50 {:.1} ms, p95 {:.1} ms, max {:.1} ms", b.viewers, b.secs, b.fps_per_viewer, b.frame_age_p50_ms, b.frame_age_p95_ms, b.frame_age_max_ms);
                     println!("server: {:.0} % CPU (of one core), RSS {:.1} MB at start, {:.1} MB at the end, {:.1} MB at most", b.server_cpu_pct, b.rss_start_mb, b.rss_end_mb, b.rss_max_mb);
+                    println!(
+                        "server RSS every 30 s: {}",
+                        b.rss_every_30s_mb
+                            .iter()
+                            .map(|m| format!("{m:.1}"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
                     println!("GET /api/state, {} at once, {} requests: p50 {:.2} ms, p99 {:.2} ms, {} errors", b.state_concurrency, b.state_requests, b.state_p50_ms, b.state_p99_ms, b.state_errors);
                     Ok(())
                 }
