@@ -272,6 +272,17 @@ pub fn refine(
         }
         r
     };
+    // Forward differences: 1e-7 for the transforms (rad, m) and k1, k2; 1e-4 px for fx..cy.
+    let jacobian = |p: &DVector<f64>, r: &DVector<f64>| -> DMatrix<f64> {
+        let mut jac = DMatrix::zeros(r.len(), n_params);
+        for c in 0..n_params {
+            let h = if (12..16).contains(&c) { 1e-4 } else { 1e-7 };
+            let mut pp = p.clone();
+            pp[c] += h;
+            jac.set_column(c, &((residual(&pp) - r) / h));
+        }
+        jac
+    };
     let mut p = DVector::zeros(n_params);
     let mut r = residual(&p);
     let mut cost = r.norm_squared();
@@ -279,18 +290,7 @@ pub fn refine(
     let mut iterations = 0;
     for _ in 0..50 {
         iterations += 1;
-        let mut jac = DMatrix::zeros(r.len(), n_params);
-        for c in 0..n_params {
-            let h = match c {
-                0..12 => 1e-7,
-                12..16 => 1e-4,
-                _ => 1e-7,
-            };
-            let mut pp = p.clone();
-            pp[c] += h;
-            let rp = residual(&pp);
-            jac.set_column(c, &((rp - &r) / h));
-        }
+        let jac = jacobian(&p, &r);
         let jtj = jac.transpose() * &jac;
         let g = jac.transpose() * &r;
         let mut improved = false;
@@ -325,17 +325,7 @@ pub fn refine(
     let n_px = (samples.len() * 8).max(1) as f64;
     let px_sq: f64 = r.iter().take(samples.len() * 8).map(|v| v * v).sum();
     // Covariance: sigma^2 (J^T J)^-1 at the solution, sigma^2 from the pixel residuals.
-    let mut jac = DMatrix::zeros(r.len(), n_params);
-    for c in 0..n_params {
-        let h = match c {
-            0..12 => 1e-7,
-            12..16 => 1e-4,
-            _ => 1e-7,
-        };
-        let mut pp = p.clone();
-        pp[c] += h;
-        jac.set_column(c, &((residual(&pp) - &r) / h));
-    }
+    let jac = jacobian(&p, &r);
     let dof = (n_px - n_params as f64).max(1.0);
     let sigma2 = px_sq / dof;
     let mut covariance = vec![0.0; CALIBRATION_PARAMS * CALIBRATION_PARAMS];
