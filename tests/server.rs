@@ -724,3 +724,89 @@ async fn kill_9_mid_execution_restarts_stopped_with_history() {
     // The healthy arm's calibration survived too: it can be reused.
     assert!(st["workflow"]["calibration"].is_object(), "{st}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_folder_replays_as_the_camera() {
+    use tokio_tungstenite::tungstenite::Message;
+    let _one = ONE_AT_A_TIME.lock().await;
+    let data = scratch("folder");
+    add_user(&data, "view", "viewer");
+    let photos =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/testdata/dt-apriltags");
+    let camera = format!("folder:{}", photos.display());
+    let server = {
+        let mut child = Command::new(BIN)
+            .args([
+                "serve",
+                "--addr",
+                "127.0.0.1:0",
+                "--data-dir",
+                &data.to_string_lossy(),
+                "--camera",
+                &camera,
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("vlink serve");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("stdout"))
+            .read_line(&mut line)
+            .expect("address");
+        let base = line
+            .trim()
+            .strip_prefix("vlink serving on ")
+            .expect("address line")
+            .to_string();
+        Server {
+            child,
+            base,
+            data: data.clone(),
+        }
+    };
+    let view = Client::login(&server.base, "view").await;
+    assert_eq!(view.get("/api/health").await.1["camera"], camera.as_str());
+    let ws = server.base.replacen("http://", "ws://", 1);
+    let (mut cam, _) =
+        tokio_tungstenite::connect_async(format!("{ws}/ws/camera?token={}", view.token))
+            .await
+            .expect("socket");
+    let mut ids = std::collections::BTreeSet::new();
+    let mut sizes = std::collections::BTreeSet::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while ids.len() < 3 && Instant::now() < deadline {
+        if let Message::Text(t) = cam.next().await.expect("message").expect("ok") {
+            let v: Value = serde_json::from_str(&t).expect("overlay");
+            sizes.insert(v["width"].as_u64().expect("width"));
+            for tag in v["tags"].as_array().expect("tags") {
+                ids.insert(tag["id"].as_u64().expect("id"));
+            }
+        }
+    }
+    assert!(ids.len() >= 3, "the photos' tags are seen: {ids:?}");
+    assert!(sizes.contains(&640) || sizes.contains(&1056), "{sizes:?}");
+    // A source that does not exist is refused at start, in one line.
+    let out = Command::new(BIN)
+        .args([
+            "serve",
+            "--camera",
+            "folder:/nonexistent",
+            "--data-dir",
+            &data.to_string_lossy(),
+        ])
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no directory /nonexistent"));
+    let out = Command::new(BIN)
+        .args([
+            "serve",
+            "--camera",
+            "webcam",
+            "--data-dir",
+            &data.to_string_lossy(),
+        ])
+        .output()
+        .expect("run");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("give sim, device:N"));
+}

@@ -97,7 +97,7 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
             None,
         )?;
     }
-    let cell = cell::start(robot.clone(), config.time_scale)?;
+    let cell = cell::start(robot.clone(), config.time_scale, &config.camera)?;
     let mut workflow = workflow::Workflow::new();
     if let Some(text) = db.latest_calibration()? {
         if let Ok(f) = serde_json::from_str::<vlink_vision::bundle::HandEyeFile>(&text) {

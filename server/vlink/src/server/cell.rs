@@ -13,6 +13,7 @@ use vlink_engine::Robot;
 use vlink_vision::detect::{DetectorConfig, TagDetector};
 use vlink_vision::pipeline::{Observed, Tracker};
 use vlink_vision::sim::{SimCell, SimConfig};
+use vlink_vision::source::{CaptureSource, FolderSource, FrameSource};
 
 /// A fault the trainer staged.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -93,7 +94,8 @@ fn deg(q: &Joints) -> [f64; 6] {
 }
 
 /// Starts the cell's arm task and camera thread.
-pub fn start(robot: Robot, time_scale: f64) -> Result<CellHandle, String> {
+pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, String> {
+    let camera = camera.to_string();
     let sim =
         Arc::new(SimCell::new(robot.clone(), SimConfig::default()).map_err(|e| e.to_string())?);
     let (cmd_tx, mut cmd_rx) = mpsc::unbounded_channel::<Command>();
@@ -265,19 +267,55 @@ pub fn start(robot: Robot, time_scale: f64) -> Result<CellHandle, String> {
             let mut rng = SplitMix64::new(23);
             let mut seq = 0u64;
             let period = Duration::from_secs_f64(1.0 / 30.0);
+            // A real source replaces the rendering (a folder or a video loops).
+            let open = |spec: &str| -> Option<Box<dyn FrameSource>> {
+                let r: Result<Box<dyn FrameSource>, vlink_vision::VisionError> = match spec.split_once(':') {
+                    Some(("device", n)) => CaptureSource::device(n.parse().unwrap_or(0)).map(|s| Box::new(s) as Box<dyn FrameSource>),
+                    Some(("video", f)) => CaptureSource::file(std::path::Path::new(f)).map(|s| Box::new(s) as Box<dyn FrameSource>),
+                    Some(("folder", d)) => FolderSource::new(std::path::Path::new(d)).map(|s| Box::new(s) as Box<dyn FrameSource>),
+                    _ => return None,
+                };
+                r.map_err(|e| tracing::error!(error = %e, "camera source")).ok()
+            };
+            let mut source = open(&camera);
+            let mut sized = false;
             loop {
                 let start = std::time::Instant::now();
                 let q_true = *truth_rx.borrow();
                 let reading = state_for_cam.borrow().q_measured_deg.map(f64::to_radians);
-                let image = cam_sim.render(&q_true, &mut rng);
+                let image = if camera == "sim" {
+                    cam_sim.render(&q_true, &mut rng)
+                } else {
+                    match source.as_mut().map(|s| s.next_frame()) {
+                        Some(Ok(Some(i))) => i,
+                        _ => {
+                            // Ended or failed: start the replay over, after a pause.
+                            std::thread::sleep(Duration::from_millis(100));
+                            source = open(&camera);
+                            continue;
+                        }
+                    }
+                };
+                if camera != "sim" && !sized {
+                    // An unknown camera: a nominal pinhole of the frames' size (no camera_info yet).
+                    let (w, h) = (image.width as u32, image.height as u32);
+                    tracker = Tracker::new(&det, vlink_engine::camera::Intrinsics::pinhole(w, h, w as f64, w as f64, w as f64 / 2.0, h as f64 / 2.0), 0, cam_sim.config.tag_size_m, None);
+                    sized = true;
+                }
                 let Ok(obs) = tracker.observe(&image, &reading, seq as f64 / 30.0) else { break };
+                // The overlay shows the cell's tag; a replayed or real camera shows every tag it sees.
+                let shown: Vec<vlink_vision::detect::Detection> = if camera == "sim" {
+                    obs.detection.iter().cloned().collect()
+                } else {
+                    det.detect(&image).unwrap_or_default()
+                };
                 let t_unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
                 let overlay = serde_json::json!({
                     "seq": seq,
                     "t_unix": t_unix,
                     "width": image.width,
                     "height": image.height,
-                    "tags": obs.detection.iter().map(|d| serde_json::json!({
+                    "tags": shown.iter().map(|d| serde_json::json!({
                         "id": d.id, "corners_px": d.corners_px, "decision_margin": d.decision_margin
                     })).collect::<Vec<_>>(),
                     "camera_from_tag": obs.pose.map(|p| vlink_vision::bundle::to_rows(&p.camera_from_tag)),

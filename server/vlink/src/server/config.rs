@@ -12,7 +12,8 @@ pub struct ServeConfig {
     pub data_dir: PathBuf,
     /// A URDF for the arm (default: the built-in Jaco2).
     pub urdf: Option<PathBuf>,
-    /// "sim" (default). Real cameras plug in through the vision crate's sources.
+    /// "sim" (default), "device:N" (V4L2 /dev/videoN), "video:FILE" or "folder:DIR" (replayed
+    /// in a loop).
     pub camera: String,
     /// Simulated time runs this many times faster than the wall clock (tests, demos).
     pub time_scale: f64,
@@ -80,11 +81,7 @@ impl ServeConfig {
             .or_else(|| env("VLINK_CAMERA"))
             .or(file.camera)
             .unwrap_or_else(|| "sim".into());
-        if camera != "sim" {
-            return Err(format!(
-                "camera '{camera}': only the simulated camera (sim) drives the console so far"
-            ));
-        }
+        check_camera(&camera)?;
         let time_scale = match flags
             .time_scale
             .or(env("VLINK_TIME_SCALE").and_then(|v| v.parse().ok()))
@@ -102,5 +99,19 @@ impl ServeConfig {
             time_scale,
             allowed_origins: file.allowed_origins.unwrap_or_default(),
         })
+    }
+}
+
+/// Checks a camera source: sim, device:N, video:FILE or folder:DIR.
+pub fn check_camera(camera: &str) -> Result<(), String> {
+    let bad = || format!("camera '{camera}': give sim, device:N, video:FILE or folder:DIR");
+    match camera.split_once(':') {
+        None if camera == "sim" => Ok(()),
+        Some(("device", n)) => n.parse::<u16>().map(|_| ()).map_err(|_| bad()),
+        Some(("video", f)) if std::path::Path::new(f).is_file() => Ok(()),
+        Some(("video", f)) => Err(format!("camera '{camera}': no file {f}")),
+        Some(("folder", d)) if std::path::Path::new(d).is_dir() => Ok(()),
+        Some(("folder", d)) => Err(format!("camera '{camera}': no directory {d}")),
+        _ => Err(bad()),
     }
 }
