@@ -420,7 +420,7 @@ fn levenberg_marquardt(
     opts: &IkOptions,
 ) -> (Joints, usize) {
     let rotation = goal.rotation.unwrap_or_else(UnitQuaternion::identity);
-    let (mut t, mut jac) = robot.jacobian(&q);
+    let (t, mut jac) = robot.jacobian(&q);
     zero_locked_columns(&mut jac, locks);
     let mut e = Vector6::from(pose_error(&t, &goal.position, &rotation));
     let mut cost = e.norm_squared();
@@ -459,7 +459,6 @@ fn levenberg_marquardt(
         let cost_try = e_try.norm_squared();
         if cost_try < cost {
             q = q_try;
-            t = t_try;
             zero_locked_columns(&mut jac_try, locks);
             jac = jac_try;
             e = e_try;
@@ -472,7 +471,6 @@ fn levenberg_marquardt(
             }
         }
     }
-    let _ = t;
     (q, its)
 }
 

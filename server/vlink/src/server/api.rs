@@ -346,8 +346,6 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         )
     };
     // 30 fresh frames from the camera.
-    let before = state.cell.observations.lock().map(|o| o.len()).unwrap_or(0);
-    let _ = before;
     if let Ok(mut o) = state.cell.observations.lock() {
         o.clear();
     }
