@@ -51,6 +51,12 @@ fn add_user(data: &Path, name: &str, role: &str) {
 }
 
 fn start(data: &Path) -> Server {
+    start_with(data, &["--time-scale", "5"])
+}
+
+/// The real binary serving on a random port with `extra` flags; its first stdout line names
+/// the address.
+fn start_with(data: &Path, extra: &[&str]) -> Server {
     let mut child = Command::new(BIN)
         .args([
             "serve",
@@ -58,9 +64,8 @@ fn start(data: &Path) -> Server {
             "127.0.0.1:0",
             "--data-dir",
             &data.to_string_lossy(),
-            "--time-scale",
-            "5",
         ])
+        .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -734,36 +739,7 @@ async fn a_folder_replays_as_the_camera() {
     let photos =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/testdata/dt-apriltags");
     let camera = format!("folder:{}", photos.display());
-    let server = {
-        let mut child = Command::new(BIN)
-            .args([
-                "serve",
-                "--addr",
-                "127.0.0.1:0",
-                "--data-dir",
-                &data.to_string_lossy(),
-                "--camera",
-                &camera,
-            ])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("vlink serve");
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().expect("stdout"))
-            .read_line(&mut line)
-            .expect("address");
-        let base = line
-            .trim()
-            .strip_prefix("vlink serving on ")
-            .expect("address line")
-            .to_string();
-        Server {
-            child,
-            base,
-            data: data.clone(),
-        }
-    };
+    let server = start_with(&data, &["--camera", &camera]);
     let view = Client::login(&server.base, "view").await;
     assert_eq!(view.get("/api/health").await.1["camera"], camera.as_str());
     let ws = server.base.replacen("http://", "ws://", 1);

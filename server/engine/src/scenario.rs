@@ -59,40 +59,35 @@ pub fn sweep(
     let mut cells = Vec::new();
     for &joint in joints {
         for &angle in angles {
-            let cell = match Locks::one(robot, joint, angle) {
-                Err(e) => SweepCell {
+            let failed = |reason: String| SweepCell {
+                joint,
+                angle,
+                success: false,
+                reason,
+                task_position_error_m: f64::NAN,
+                max_axis_error_rad: f64::NAN,
+                duration_secs: 0.0,
+            };
+            let planned = Locks::one(robot, joint, angle)
+                .map_err(|e| e.to_string())
+                .and_then(|locks| {
+                    plan(robot, &robot.home, &task, &locks, opts).map_err(|e| e.to_string())
+                });
+            let cell = match planned {
+                Err(reason) => failed(reason),
+                Ok(p) => SweepCell {
                     joint,
                     angle,
-                    success: false,
-                    reason: e.to_string(),
-                    task_position_error_m: f64::NAN,
-                    max_axis_error_rad: f64::NAN,
-                    duration_secs: 0.0,
-                },
-                Ok(locks) => match plan(robot, &robot.home, &task, &locks, opts) {
-                    Err(e) => SweepCell {
-                        joint,
-                        angle,
-                        success: false,
-                        reason: e.to_string(),
-                        task_position_error_m: f64::NAN,
-                        max_axis_error_rad: f64::NAN,
-                        duration_secs: 0.0,
-                    },
-                    Ok(p) => SweepCell {
-                        joint,
-                        angle,
-                        success: p.report.ok,
-                        reason: p
-                            .report
-                            .reasons
-                            .first()
-                            .cloned()
-                            .unwrap_or_else(|| "ok".into()),
-                        task_position_error_m: p.report.task_position_error_m,
-                        max_axis_error_rad: p.report.max_axis_error_rad,
-                        duration_secs: p.report.duration_secs,
-                    },
+                    success: p.report.ok,
+                    reason: p
+                        .report
+                        .reasons
+                        .first()
+                        .cloned()
+                        .unwrap_or_else(|| "ok".into()),
+                    task_position_error_m: p.report.task_position_error_m,
+                    max_axis_error_rad: p.report.max_axis_error_rad,
+                    duration_secs: p.report.duration_secs,
                 },
             };
             cells.push(cell);
