@@ -278,7 +278,6 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
                 r.map_err(|e| tracing::error!(error = %e, "camera source")).ok()
             };
             let mut source = open(&camera);
-            let mut sized = false;
             loop {
                 let start = std::time::Instant::now();
                 let q_true = *truth_rx.borrow();
@@ -296,18 +295,23 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
                         }
                     }
                 };
-                if camera != "sim" && !sized {
-                    // An unknown camera: a nominal pinhole of the frames' size (no camera_info yet).
-                    let (w, h) = (image.width as u32, image.height as u32);
-                    tracker = Tracker::new(&det, vlink_engine::camera::Intrinsics::pinhole(w, h, w as f64, w as f64, w as f64 / 2.0, h as f64 / 2.0), 0, cam_sim.config.tag_size_m, None);
-                    sized = true;
-                }
-                let Ok(obs) = tracker.observe(&image, &reading, seq as f64 / 30.0) else { break };
-                // The overlay shows the cell's tag; a replayed or real camera shows every tag it sees.
-                let shown: Vec<vlink_vision::detect::Detection> = if camera == "sim" {
-                    obs.detection.iter().cloned().collect()
+                // The sim camera is tracked (search window, pose); another source is detected once
+                // over the whole frame and shows every tag it sees (no camera_info: no pose).
+                let (obs, shown) = if camera == "sim" {
+                    let Ok(obs) = tracker.observe(&image, &reading, seq as f64 / 30.0) else { break };
+                    let shown: Vec<vlink_vision::detect::Detection> = obs.detection.iter().cloned().collect();
+                    (obs, shown)
                 } else {
-                    det.detect(&image).unwrap_or_default()
+                    let shown = det.detect(&image).unwrap_or_default();
+                    let obs = Observed {
+                        q_reading: reading,
+                        t_secs: seq as f64 / 30.0,
+                        detection: shown.iter().find(|d| d.id == cam_sim.config.tag_id).cloned(),
+                        others: Vec::new(),
+                        pose: None,
+                        windowed: false,
+                    };
+                    (obs, shown)
                 };
                 let t_unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
                 let overlay = serde_json::json!({
