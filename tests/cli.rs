@@ -1,48 +1,12 @@
 //! Black-box tests of the `vlink` binary: real processes, real arguments, JSON parsed back.
 
 use serde_json::Value;
-use std::process::{Command, Output};
 
-fn vlink(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vlink"))
-        .args(args)
-        .output()
-        .expect("the vlink binary runs")
-}
-
-fn json(args: &[&str]) -> Value {
-    let out = vlink(args);
-    assert!(
-        out.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("valid JSON on stdout")
-}
-
-fn f(v: &Value) -> f64 {
-    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
-}
+mod common;
+use common::{assert_refused, f, json, vlink};
 
 fn vec3(v: &Value) -> [f64; 3] {
     [f(&v[0]), f(&v[1]), f(&v[2])]
-}
-
-/// One line on stderr naming the problem, non-zero exit, nothing on stdout.
-fn assert_refused(args: &[&str], needle: &str) {
-    let out = vlink(args);
-    assert!(!out.status.success(), "{args:?} should fail");
-    assert!(out.stdout.is_empty(), "{args:?} printed to stdout");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(
-        err.trim_end().lines().count(),
-        1,
-        "{args:?}: one line expected, got {err:?}"
-    );
-    assert!(
-        err.contains(needle),
-        "{args:?}: {err:?} should mention {needle:?}"
-    );
 }
 
 #[test]

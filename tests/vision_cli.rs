@@ -3,43 +3,9 @@
 
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn vlink(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vlink"))
-        .args(args)
-        .output()
-        .expect("the vlink binary runs")
-}
-
-fn json(args: &[&str]) -> Value {
-    let out = vlink(args);
-    assert!(
-        out.status.success(),
-        "{args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("valid JSON on stdout")
-}
-
-fn f(v: &Value) -> f64 {
-    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
-}
-
-fn assert_refused(args: &[&str], needle: &str) {
-    let out = vlink(args);
-    assert!(!out.status.success(), "{args:?} should fail");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(
-        err.trim_end().lines().count(),
-        1,
-        "{args:?}: one line expected, got {err:?}"
-    );
-    assert!(
-        err.contains(needle),
-        "{args:?}: {err:?} should mention {needle:?}"
-    );
-}
+mod common;
+use common::{assert_refused, f, json, vlink};
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("vlink-test-{name}-{}", std::process::id()));
