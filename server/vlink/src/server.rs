@@ -107,6 +107,7 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
                     intrinsics: f.intrinsics(&cell.sim.nominal.intrinsics),
                     method: f.method.clone().unwrap_or_default(),
                     rms_px: f64::NAN,
+                    uncertainty: f.uncertainty(),
                 });
             }
         }

@@ -273,6 +273,7 @@ pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppErro
                 intrinsics: cal.intrinsics,
                 method: cal.chosen.clone(),
                 rms_px: cal.residuals.rms_px,
+                uncertainty: cal.uncertainty.clone(),
             };
             let file = vlink_vision::bundle::HandEyeFile::new(
                 &cal.hand_eye,
@@ -324,7 +325,7 @@ fn pipeline_cell(c: &Calibration, sim: &vlink_vision::sim::SimCell) -> Cell {
         hand_eye: c.hand_eye,
         intrinsics: c.intrinsics,
         tag_size_m: sim.config.tag_size_m,
-        uncertainty: None,
+        uncertainty: c.uncertainty.clone(),
         layout: Vec::new(),
     }
 }
@@ -421,7 +422,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         &cal.hand_eye,
         Some(cal.method.clone()),
         Some(&cal.intrinsics),
-        None,
+        cal.uncertainty.as_ref(),
     );
     tokio::task::spawn_blocking(move || write_recording(&dir, &sim, &frames, &file))
         .await

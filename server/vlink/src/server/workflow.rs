@@ -30,6 +30,8 @@ pub struct Calibration {
     pub intrinsics: Intrinsics,
     pub method: String,
     pub rms_px: f64,
+    /// Its covariance, carried into the recovery's interval.
+    pub uncertainty: Option<vlink_engine::handeye::Uncertainty>,
 }
 
 #[derive(Debug, Clone, Serialize)]
