@@ -223,13 +223,17 @@ enum Command {
         /// Robot URDF (env VLINK_URDF; default the built-in Jaco2).
         #[arg(long)]
         urdf: Option<PathBuf>,
-        /// Camera source (env VLINK_CAMERA): sim.
+        /// Camera source (env VLINK_CAMERA): sim, device:N, video:FILE or folder:DIR.
         #[arg(long)]
         camera: Option<String>,
         /// Simulated time per wall-clock second (env VLINK_TIME_SCALE; default 1).
         #[arg(long)]
         time_scale: Option<String>,
-        /// A TOML file with any of: addr, data_dir, urdf, camera, time_scale, allowed_origins.
+        /// The built web console (env VLINK_WEB_DIR; default ./web/dist).
+        #[arg(long)]
+        web_dir: Option<PathBuf>,
+        /// A TOML file with any of: addr, data_dir, urdf, camera, time_scale, web_dir,
+        /// allowed_origins.
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -670,6 +674,7 @@ fn run(command: Command) -> Result<(), Failure> {
             urdf,
             camera,
             time_scale,
+            web_dir,
             config,
         } => {
             let time_scale = match time_scale {
@@ -682,6 +687,7 @@ fn run(command: Command) -> Result<(), Failure> {
                 urdf,
                 camera,
                 time_scale,
+                web_dir,
                 config,
             };
             let cfg = server::ServeConfig::resolve(&flags)?;

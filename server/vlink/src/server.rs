@@ -14,9 +14,12 @@ mod ws;
 pub use api::add_user;
 pub use config::{ServeConfig, ServeFlags};
 
+use axum::http::{header, HeaderValue};
 use axum::routing::{get, post};
 use axum::Router;
 use std::sync::{Arc, Mutex};
+use tower_http::services::ServeDir;
+use tower_http::set_header::SetResponseHeaderLayer;
 use vlink_engine::Robot;
 
 pub struct AppState {
@@ -29,13 +32,17 @@ pub struct AppState {
 
 /// The router: one group per resource, merged.
 pub fn app(state: Arc<AppState>) -> Router {
-    let session = Router::new().route("/api/session", post(api::login).delete(api::logout));
+    let session = Router::new().route(
+        "/api/session",
+        post(api::login).get(api::whoami).delete(api::logout),
+    );
     let faults = Router::new()
         .route(
             "/api/faults",
             post(api::stage_fault).delete(api::clear_fault),
         )
-        .route("/api/fault/confirm", post(api::confirm_joint));
+        .route("/api/fault/confirm", post(api::confirm_joint))
+        .route("/api/sim/reset", post(api::reset_sim));
     let calibration = Router::new().route("/api/calibration/hand-eye", post(api::hand_eye));
     let recovery = Router::new()
         .route(
@@ -55,6 +62,9 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/audit", get(api::audit_log))
         .route("/api/recordings/{id}", get(api::recording))
         .route("/api/openapi.json", get(api::openapi))
+        .route("/api/robot.urdf", get(api::robot_urdf))
+        .route("/api/scenarios", get(api::scenarios))
+        .route("/api/sweep", post(api::sweep))
         .route("/ws/state", get(ws::state_ws))
         .route("/ws/camera", get(ws::camera_ws));
     Router::new()
@@ -64,11 +74,58 @@ pub fn app(state: Arc<AppState>) -> Router {
         .merge(recovery)
         .merge(plans)
         .merge(misc)
-        .fallback(|| async {
-            error::AppError::not_found("no such endpoint (see /api/openapi.json)")
-        })
+        .fallback_service(web(&state.config.web_dir))
         .layer(tower_http::limit::RequestBodyLimitLayer::new(64 * 1024))
+        .layer(SetResponseHeaderLayer::if_not_present(
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static(CSP),
+        ))
+        .layer(SetResponseHeaderLayer::if_not_present(
+            header::X_CONTENT_TYPE_OPTIONS,
+            HeaderValue::from_static("nosniff"),
+        ))
         .with_state(state)
+}
+
+/// The page may load only its own files and talk only to its own server (WebSockets included).
+const CSP: &str = "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; \
+                   connect-src 'self'; frame-ancestors 'none'; base-uri 'none'";
+
+/// The web console's files; anything else is the API's JSON 404.
+fn web(dir: &std::path::Path) -> ServeDir<axum::routing::MethodRouter> {
+    ServeDir::new(dir)
+        .append_index_html_on_directories(true)
+        .fallback(axum::routing::any(|uri: axum::http::Uri| async move {
+            if uri.path() == "/" {
+                error::AppError::not_found(
+                    "the web console is not built: run ./scripts/run.sh (it builds web/dist)",
+                )
+            } else {
+                error::AppError::not_found("no such endpoint (see /api/openapi.json)")
+            }
+        }))
+}
+
+/// Keeps the camera's overlay prediction in step with the workflow (its calibration and the
+/// recovered angle of the confirmed joint), ten times a second.
+async fn sync_prediction(state: Arc<AppState>) {
+    let mut tick = tokio::time::interval(std::time::Duration::from_millis(100));
+    loop {
+        tick.tick().await;
+        let p = match state.workflow.lock() {
+            Ok(w) => w.calibration.as_ref().map(|c| cell::Prediction {
+                hand_eye: c.hand_eye,
+                intrinsics: c.intrinsics,
+                lock: w
+                    .recovery
+                    .as_ref()
+                    .filter(|r| Some(r.joint) == w.confirmed_joint)
+                    .map(|r| (r.joint - 1, r.angle_deg.to_radians())),
+            }),
+            Err(_) => return,
+        };
+        state.cell.prediction.send_replace(p);
+    }
 }
 
 /// Runs the server until interrupted.
@@ -124,6 +181,7 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         workflow: Mutex::new(workflow),
     });
     tokio::spawn(api::watch_cell(state.clone()));
+    tokio::spawn(sync_prediction(state.clone()));
     // The address on stdout, for whoever started us (tests bind port 0).
     println!("vlink serving on http://{addr}");
     tracing::info!(%addr, "serving");

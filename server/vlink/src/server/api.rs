@@ -101,6 +101,20 @@ pub async fn login(State(state): S, ApiJson(body): ApiJson<Login>) -> Result<Res
         .into_response())
 }
 
+/// Who this session is: `{"user", "role"}`, or `{"user": null, "role": null}` without a valid
+/// session (the console asks on load; an answer, not a 401, for a page that is not logged in yet).
+pub async fn whoami(State(state): S, req: axum::extract::Request) -> Result<Json<Value>, AppError> {
+    let (parts, _) = req.into_parts();
+    let who = match super::auth::token_of(&parts) {
+        Some(t) => state.db.session(&t).map_err(AppError::internal)?,
+        None => None,
+    };
+    Ok(Json(match who {
+        Some((user, role)) => json!({"user": user, "role": role}),
+        None => json!({"user": null, "role": null}),
+    }))
+}
+
 pub async fn logout(State(state): S, who: Auth) -> Result<Response, AppError> {
     state
         .db
@@ -195,6 +209,27 @@ pub async fn stage_fault(
         None,
     )?;
     Ok(Json(json!({"staged": {"joint": j, "kind": b.kind}})))
+}
+
+/// Trainer, simulation only: clears any fault and puts the simulated arm back at home, so that
+/// a scenario starts where the paper's do. Refused while a plan is approved or executing.
+pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "resetting the simulation")?;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        if matches!(w.phase, Phase::Approved | Phase::Executing) {
+            return Err(AppError::conflict(
+                "a plan is approved or executing: e-stop or let it finish first",
+            ));
+        }
+        w.reset();
+        w.staged_fault = None;
+    }
+    let _ = state.cell.commands.send(Command::SetFault(None));
+    let _ = state.cell.commands.send(Command::ResetHome);
+    let _ = state.cell.commands.send(Command::ClearStop);
+    audit(&state, &who, "sim_reset", "arm at home, no fault", None)?;
+    Ok(Json(json!({"phase": "normal"})))
 }
 
 pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
@@ -377,26 +412,42 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
             })
             .collect();
         let ranking = recover::rank_joints(&robot, &cell, &frames);
-        recover::fit(&robot, &cell, &frames, Unknown::Locked(joint - 1)).map(|f| (f, ranking))
+        let unknown = Unknown::Locked(joint - 1);
+        // How the estimate converges as frames come in (the paper's Fig. 4): the same fit on the
+        // first 3, 6, 9, ... frames.
+        let history: Vec<(usize, f64, f64)> = (3..frames.len())
+            .step_by(3)
+            .filter_map(|n| recover::fit(&robot, &cell, &frames[..n], unknown).ok())
+            .map(|f| (f.frames_used, f.params[0], f.ci95[0]))
+            .collect();
+        recover::fit(&robot, &cell, &frames, unknown).map(|f| (f, ranking, history))
     })
     .await
     .map_err(AppError::internal)?
     .map_err(|e| AppError::conflict(format!("no estimate: {e}")))?;
-    let (f, ranking) = fit;
+    let (f, ranking, history) = fit;
     // A continuous joint's angle on the turn the controller last commanded.
-    let mut angle = f.params[0];
-    if state.robot.joints[joint - 1].is_continuous() {
-        angle = nearest_turn(
-            angle,
-            state.cell.state.borrow().q_cmd_deg[joint - 1].to_radians(),
-        );
-    }
+    let commanded = state.cell.state.borrow().q_cmd_deg[joint - 1].to_radians();
+    let on_turn = |a: f64| {
+        if state.robot.joints[joint - 1].is_continuous() {
+            nearest_turn(a, commanded)
+        } else {
+            a
+        }
+    };
+    let angle = on_turn(f.params[0]);
+    let history = history
+        .iter()
+        .map(|&(n, a, ci)| json!({"frames": n, "angle_deg": on_turn(a).to_degrees(), "ci95_deg": ci.to_degrees()}))
+        .chain(std::iter::once(json!({"frames": f.frames_used, "angle_deg": angle.to_degrees(), "ci95_deg": f.ci95[0].to_degrees()})))
+        .collect();
     let rec = Recovery {
         joint,
         angle_deg: angle.to_degrees(),
         ci95_deg: f.ci95[0].to_degrees(),
         frames_used: f.frames_used,
         ranking: ranking.iter().map(|h| json!({"joint": h.joint + 1, "score": h.rms_px, "angle_deg": h.angle.to_degrees()})).collect(),
+        history,
         accepted: false,
     };
     {
@@ -999,6 +1050,63 @@ fn verify(state: &AppState, id: &str) -> Value {
     json!({"verified": ok, "frames": errors.len(), "frames_total": obs.len(), "median_px": median, "max_px": worst, "reprojection_px": median,
            "target_m": plan.target_m,
            "reason": if ok { Value::Null } else { json!(format!("the tag was {median:.1} px (median) from where the model puts it")) }})
+}
+
+/// The arm the server runs, as URDF (joint positions are actuator angles, rad): what the web
+/// console draws.
+pub async fn robot_urdf(State(state): S, _who: Auth) -> Response {
+    (
+        [(header::CONTENT_TYPE, "application/xml")],
+        vlink_engine::urdf::to_urdf(&state.robot),
+    )
+        .into_response()
+}
+
+/// The paper's scenarios, for the trainer: which joint to lock where, and the task.
+pub async fn scenarios(_who: Auth) -> Json<Value> {
+    use vlink_engine::scenario::{P2P_END, POINT_A, POINT_C};
+    let v = |p: nalgebra::Vector3<f64>| [p.x, p.y, p.z];
+    Json(json!({
+        "points_m": {"A": v(POINT_A), "B": v(vlink_engine::scenario::POINT_B), "C": v(POINT_C)},
+        "scenarios": [
+            {"id": "fig6", "title": "Fig. 6: joint 3 locked at 50 deg, pick at A, place at C",
+             "fault": {"joint": 3, "kind": "locked", "angle_deg": 50.0},
+             "task": {"task": "pick_and_place", "pick_m": v(POINT_A), "place_m": v(POINT_C)}},
+            {"id": "fig7", "title": "Figs. 7-9: joint 3 locked at 70 deg, home to (0.20, -0.45, 0.02)",
+             "fault": {"joint": 3, "kind": "locked", "angle_deg": 70.0},
+             "task": {"task": "point_to_point", "target_m": v(P2P_END)}},
+            {"id": "j4", "title": "Joint 4 locked at 200 deg, pick at A, place at C",
+             "fault": {"joint": 4, "kind": "locked", "angle_deg": 200.0},
+             "task": {"task": "pick_and_place", "pick_m": v(POINT_A), "place_m": v(POINT_C)}},
+            {"id": "offset", "title": "Encoder of joint 2 reads 3 deg off",
+             "fault": {"joint": 2, "kind": "encoder_offset", "offset_deg": 3.0},
+             "task": {"task": "point_to_point", "target_m": v(P2P_END)}}
+        ]
+    }))
+}
+
+/// The Table II sweep (technician or trainer): planning only, nothing moves.
+pub async fn sweep(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician, Role::Trainer], "running the sweep")?;
+    let robot = state.robot.clone();
+    let joints: Vec<usize> = (1..=N_JOINTS).collect();
+    let angles: Vec<f64> = vlink_engine::scenario::TABLE2_ANGLES_DEG
+        .iter()
+        .map(|a| a.to_radians())
+        .collect();
+    let started = std::time::Instant::now();
+    let cells = tokio::task::spawn_blocking(move || {
+        vlink_engine::scenario::sweep(&robot, &joints, &angles, &PlanOptions::default())
+    })
+    .await
+    .map_err(AppError::internal)?;
+    let out = crate::wire::Sweep {
+        cells: cells.iter().map(Into::into).collect(),
+    };
+    let mut v = serde_json::to_value(&out).map_err(AppError::internal)?;
+    v["angles_deg"] = json!(vlink_engine::scenario::TABLE2_ANGLES_DEG);
+    v["secs"] = json!(started.elapsed().as_secs_f64());
+    Ok(Json(v))
 }
 
 pub async fn openapi() -> Json<Value> {

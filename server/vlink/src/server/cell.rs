@@ -64,6 +64,17 @@ pub enum Command {
     },
     EStop,
     ClearStop,
+    /// Simulation only (the trainer's reset): the arm is put back at home at once.
+    ResetHome,
+}
+
+/// What the pipeline believes, for the overlay's predicted tag: the calibration, and the locked
+/// joint's recovered angle (0-based joint, rad) once there is one. Never the truth.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    pub hand_eye: vlink_engine::handeye::HandEye,
+    pub intrinsics: vlink_engine::camera::Intrinsics,
+    pub lock: Option<(usize, f64)>,
 }
 
 /// A camera frame for the stream: the JPEG and its overlay.
@@ -87,6 +98,8 @@ pub struct CellHandle {
     /// recordings.
     pub recent: Arc<Mutex<std::collections::VecDeque<RecentFrame>>>,
     pub sim: Arc<SimCell>,
+    /// Set by the server from the workflow; read by the camera for each frame's overlay.
+    pub prediction: watch::Sender<Option<Prediction>>,
 }
 
 fn deg(q: &Joints) -> [f64; 6] {
@@ -112,6 +125,8 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
     let (truth_tx, truth_rx) = watch::channel(robot.home);
     let (events_tx, _) = broadcast::channel(64);
     let (camera_tx, _) = broadcast::channel::<CameraFrame>(4);
+    let (prediction_tx, prediction_rx) = watch::channel::<Option<Prediction>>(None);
+    let cam_robot = robot.clone();
     let observations = Arc::new(Mutex::new(Vec::<Observed>::new()));
     let recent = Arc::new(Mutex::new(std::collections::VecDeque::new()));
     let cam_recent = recent.clone();
@@ -157,6 +172,12 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
                         }
                     }
                     Command::ClearStop => estopped = false,
+                    Command::ResetHome => {
+                        if executing.is_none() {
+                            q_cmd = robot.home;
+                            cycle_centre = q_cmd;
+                        }
+                    }
                 }
             }
             t += dt;
@@ -313,6 +334,7 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
                     };
                     (obs, shown)
                 };
+                let (axes_px, predicted_px) = overlay_geometry(&cam_robot, &cam_sim, &obs, &reading, prediction_rx.borrow().as_ref());
                 let t_unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
                 let overlay = serde_json::json!({
                     "seq": seq,
@@ -324,6 +346,8 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
                     })).collect::<Vec<_>>(),
                     "camera_from_tag": obs.pose.map(|p| vlink_vision::bundle::to_rows(&p.camera_from_tag)),
                     "windowed": obs.windowed,
+                    "axes_px": axes_px,
+                    "predicted_corners_px": predicted_px,
                 });
                 if let Ok(mut o) = cam_obs.lock() {
                     o.push(obs);
@@ -356,5 +380,45 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
         observations,
         recent,
         sim,
+        prediction: prediction_tx,
     })
+}
+
+/// The overlay's geometry, in pixels: the measured tag pose's axes (origin, x, y, z tips, one tag
+/// side long) and where the pipeline predicts the tag's corners from the calibration and the joints
+/// it believes (the readings, the locked joint at its recovered angle).
+#[allow(clippy::type_complexity)]
+fn overlay_geometry(
+    robot: &Robot,
+    sim: &SimCell,
+    obs: &Observed,
+    reading: &Joints,
+    prediction: Option<&Prediction>,
+) -> (Option<[[f64; 2]; 4]>, Option<[[f64; 2]; 4]>) {
+    let size = sim.config.tag_size_m;
+    let px = |v: nalgebra::Vector2<f64>| [v.x, v.y];
+    let axes = obs.pose.as_ref().and_then(|p| {
+        let k = &sim.nominal.intrinsics;
+        let pts = [
+            [0.0, 0.0, 0.0],
+            [size, 0.0, 0.0],
+            [0.0, size, 0.0],
+            [0.0, 0.0, size],
+        ];
+        let mut out = [[0.0; 2]; 4];
+        for (o, q) in out.iter_mut().zip(pts) {
+            let p_in_camera = p.camera_from_tag * nalgebra::Point3::from(q);
+            *o = px(k.project(&p_in_camera.coords)?);
+        }
+        Some(out)
+    });
+    let predicted = prediction.and_then(|pr| {
+        let mut q = *reading;
+        if let Some((j, a)) = pr.lock {
+            q[j] = a;
+        }
+        let camera_from_tag = pr.hand_eye.camera_from_tag(robot, &q);
+        vlink_engine::camera::project_tag(&pr.intrinsics, &camera_from_tag, size).map(|c| c.map(px))
+    });
+    (axes, predicted)
 }

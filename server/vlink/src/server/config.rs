@@ -19,6 +19,8 @@ pub struct ServeConfig {
     pub time_scale: f64,
     /// Extra Origins allowed to open WebSockets (the server's own is always allowed).
     pub allowed_origins: Vec<String>,
+    /// The built web console (`web/dist`), served at `/`.
+    pub web_dir: PathBuf,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -30,6 +32,7 @@ struct FileConfig {
     camera: Option<String>,
     time_scale: Option<f64>,
     allowed_origins: Option<Vec<String>>,
+    web_dir: Option<PathBuf>,
 }
 
 /// What the command line gave.
@@ -40,6 +43,7 @@ pub struct ServeFlags {
     pub urdf: Option<PathBuf>,
     pub camera: Option<String>,
     pub time_scale: Option<f64>,
+    pub web_dir: Option<PathBuf>,
     pub config: Option<PathBuf>,
 }
 
@@ -91,7 +95,14 @@ impl ServeConfig {
             Some(t) => return Err(format!("time scale {t} must be in [0.1, 100]")),
             None => 1.0,
         };
+        let web_dir = flags
+            .web_dir
+            .clone()
+            .or_else(|| env("VLINK_WEB_DIR").map(PathBuf::from))
+            .or(file.web_dir)
+            .unwrap_or_else(default_web_dir);
         Ok(Self {
+            web_dir,
             addr,
             data_dir,
             urdf,
@@ -100,6 +111,16 @@ impl ServeConfig {
             allowed_origins: file.allowed_origins.unwrap_or_default(),
         })
     }
+}
+
+/// `web/dist` under the working directory when it is there (the README's commands run from the
+/// repository), else the one beside the sources this binary was built from.
+fn default_web_dir() -> PathBuf {
+    let here = PathBuf::from("web/dist");
+    if here.is_dir() {
+        return here;
+    }
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../web/dist"))
 }
 
 /// Checks a camera source: sim, device:N, video:FILE or folder:DIR.

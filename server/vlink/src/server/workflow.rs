@@ -42,6 +42,9 @@ pub struct Recovery {
     pub ci95_deg: f64,
     pub frames_used: usize,
     pub ranking: Vec<serde_json::Value>,
+    /// The estimate on the first frames, then more (the paper's Fig. 4): `{frames, angle_deg,
+    /// ci95_deg}`, the last one the estimate itself.
+    pub history: Vec<serde_json::Value>,
     pub accepted: bool,
 }
 

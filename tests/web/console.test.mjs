@@ -1,0 +1,285 @@
+// The web console in a real browser (Debian's Chromium, headless, through playwright-core)
+// against the real `vlink serve` binary. Screenshots of each step go to test-artifacts/web/.
+import { after, before, test } from 'node:test';
+import assert from 'node:assert/strict';
+import { launch, openAs, phase, shot, startServer } from './harness.mjs';
+
+let server;
+let browser;
+let tech;
+let trainer;
+let viewer;
+
+before(async () => {
+  server = await startServer({ timeScale: 10 });
+  browser = await launch();
+});
+
+after(async () => {
+  await browser?.close();
+  server?.stop();
+});
+
+/** Pixels of the 3D canvas that are the arm's dark body (not background, not grid). */
+async function armPixels(page) {
+  return page.evaluate(() => {
+    const src = document.querySelector('#scene');
+    const c = document.createElement('canvas');
+    c.width = src.width;
+    c.height = src.height;
+    const g = c.getContext('2d');
+    g.drawImage(src, 0, 0);
+    const d = g.getImageData(0, 0, c.width, c.height).data;
+    let n = 0;
+    for (let i = 0; i < d.length; i += 4) if (d[i] < 150 && d[i + 1] < 150 && d[i + 2] < 170) n += 1;
+    return { n, total: c.width * c.height };
+  });
+}
+
+/** A fingerprint of the camera canvas's pixels. */
+async function cameraHash(page) {
+  return page.evaluate(() => {
+    const c = document.querySelector('#camera');
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+    let h = 0;
+    for (let i = 0; i < d.length; i += 16) h = (h * 31 + d[i]) >>> 0;
+    return h;
+  });
+}
+
+const stateOf = (page) => page.evaluate(() => window.vlink.S.state);
+
+test('the page loads, logs in and shows no console errors', async () => {
+  tech = await openAs(browser, server.url, 'tech');
+  await tech.waitForFunction(() => window.vlink.camera?.stats.drawn > 0 && window.vlink.scene?.robot);
+  await tech.waitForTimeout(500);
+  assert.deepEqual(tech.errors, [], 'console errors on load');
+  assert.equal(await tech.textContent('#who'), 'tech · technician');
+  assert.equal(await tech.isVisible('#estop'), true);
+  await shot(tech, '01-loaded');
+});
+
+test('a wrong password is refused with the reason, and nothing logs in', async () => {
+  const context = await browser.newContext();
+  const page = await context.newPage();
+  await page.goto(server.url);
+  await page.fill('#login-user', 'tech');
+  await page.fill('#login-password', 'not the password');
+  await page.click('#login-form button[type=submit]');
+  await page.waitForFunction(() => document.querySelector('#login-error').textContent.length > 0);
+  assert.match(await page.textContent('#login-error'), /wrong password/);
+  assert.equal(await page.isHidden('#console'), true);
+  await context.close();
+});
+
+test('the 3D canvas draws the arm, and the arm follows the joints', async () => {
+  const { n, total } = await armPixels(tech);
+  // The arm's body covers a few percent of the view; an empty scene has none of these pixels.
+  assert.ok(n > total * 0.01, `only ${n} of ${total} pixels look like the arm`);
+  assert.ok(n < total * 0.5, `${n} of ${total} pixels dark: the view is not a picture of the arm`);
+  // The drawn arm is the reported one: joint 2 of the loaded model carries the reading.
+  const q2 = await tech.evaluate(() => window.vlink.scene.joints(window.vlink.scene.robot)[1].angle);
+  const reported = (await stateOf(tech)).joints.q_measured_deg[1];
+  assert.ok(Math.abs((q2 * 180) / Math.PI - reported) < 0.5, `model joint 2 ${q2} rad vs reading ${reported} deg`);
+});
+
+test('camera frames arrive and change', async () => {
+  const s0 = await tech.evaluate(() => ({ ...window.vlink.camera.stats }));
+  const h0 = await cameraHash(tech);
+  await tech.waitForTimeout(1500);
+  const s1 = await tech.evaluate(() => ({ ...window.vlink.camera.stats }));
+  const h1 = await cameraHash(tech);
+  assert.ok(s1.drawn >= s0.drawn + 5, `frames drawn ${s0.drawn} -> ${s1.drawn}`);
+  assert.ok(s1.lastSeq > s0.lastSeq, `frame seq ${s0.lastSeq} -> ${s1.lastSeq}`);
+  assert.notEqual(h0, h1, 'the picture did not change');
+  assert.match(await tech.textContent('#cam-fps'), /\d+ fps/);
+});
+
+/** Technician: from a staged fault to a previewed plan, through the UI. Returns the recovery. */
+async function recoverAndPlan(page, joint, trueAngle, speedPct) {
+  try {
+    await phase(page, 'fault_suspected');
+  } catch (e) {
+    await shot(page, 'failed-fault-suspected');
+    const info = await page.evaluate(() => JSON.stringify({ phase: window.vlink.S.state?.workflow?.phase, n: window.vlink.stats.stateMessages, links: window.vlink.S.links, est: window.vlink.S.state?.joints?.estopped }));
+    throw new Error(`${info}: ${e.message}`);
+  }
+  await page.click('[data-tab=workflow]');
+  assert.equal(await page.getAttribute('#do-confirm', 'data-joint'), String(joint), 'suspected joint');
+  await page.click('#do-confirm');
+  await phase(page, 'joint_confirmed');
+  await page.click('#do-calibrate');
+  await phase(page, 'calibrated');
+  await page.click('#do-recover');
+  await phase(page, 'angle_recovered');
+  const r = (await stateOf(page)).workflow.recovery;
+  assert.equal(r.joint, joint);
+  assert.ok(Math.abs(r.angle_deg - trueAngle) < 0.15, `recovered ${r.angle_deg} deg, truth ${trueAngle}`);
+  // The page says it, and draws the convergence (Fig. 4).
+  assert.match(await page.textContent('#action h2'), new RegExp(`Joint ${joint}: ${r.angle_deg.toFixed(3)}`));
+  await page.waitForSelector('#action .recovery-chart canvas');
+  assert.ok(r.history.length >= 5, `history of ${r.history.length}`);
+  await shot(page, `recovered-joint${joint}`);
+  await page.click('#do-accept');
+  await phase(page, 'angle_accepted');
+  await page.fill('#plan-speed', String(speedPct));
+  await page.click('#do-plan');
+  await phase(page, 'plan_previewed');
+  await page.waitForFunction(() => window.vlink.S.plan && window.vlink.S.plan.id === window.vlink.S.state.workflow.current_plan);
+  await page.waitForFunction(() => document.querySelector('#action h2')?.textContent.includes('previewed') && !document.querySelector('#action').textContent.includes('Loading'));
+  return r;
+}
+
+async function stage(scenarioId) {
+  if (!trainer) {
+    trainer = await openAs(browser, server.url, 'train');
+  }
+  await trainer.click('[data-tab=trainer]');
+  await trainer.click('#fault-clear');
+  await phase(trainer, 'normal');
+  await trainer.click(`[data-scenario=${scenarioId}]`);
+  try {
+    await phase(trainer, 'fault_suspected', 10000);
+  } catch (e) {
+    throw new Error(`staging ${scenarioId}: the trainer's page says "${await trainer.textContent('#toast').catch(() => '')}" (${e.message})`);
+  }
+}
+
+test('the paper scenario (joint 3 at 50 deg, A to C): recovered, planned, and refused as out of reach', async () => {
+  await tech.click('#do-calibrate');
+  await tech.waitForFunction(() => window.vlink.S.state.workflow.calibration !== null, null, { timeout: 60000 });
+  await stage('fig6');
+  await recoverAndPlan(tech, 3, 50, 10);
+  const text = await tech.textContent('#action');
+  assert.match(text, /fails validation/);
+  assert.match(text, /cannot be approved/);
+  assert.match(text, /place point/);
+  assert.equal(await tech.$('#do-approve'), null, 'an approve button for a failed plan');
+  // The three paths are in the 3D view.
+  assert.equal(await tech.evaluate(() => window.vlink.scene.paths.children.length), 3);
+  await shot(tech, '02-paper-case-refused');
+});
+
+test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, verified', async () => {
+  await stage('j4');
+  await recoverAndPlan(tech, 4, 200, 50);
+  await tech.click('[data-tab=plan]');
+  await tech.waitForSelector('#chart-joints canvas');
+  await tech.waitForSelector('#chart-rpy canvas');
+  // Scrubbing moves the ghost arm.
+  await tech.fill('#scrub-t', '600');
+  await tech.dispatchEvent('#scrub-t', 'input');
+  const ghost = await tech.evaluate(() => window.vlink.scene.ghost.visible);
+  assert.equal(ghost, true);
+  await shot(tech, '03-plan-preview');
+  await tech.click('[data-tab=workflow]');
+
+  // A viewer sees the plan but has no approve button, and the server refuses one anyway.
+  viewer = await openAs(browser, server.url, 'view');
+  await phase(viewer, 'plan_previewed');
+  await viewer.waitForFunction(() => window.vlink.S.plan !== null);
+  assert.equal(await viewer.$('#do-approve'), null);
+  assert.match(await viewer.textContent('#action'), /technician approves/);
+  const { id, hash } = await viewer.evaluate(() => window.vlink.S.plan);
+  const status = await viewer.evaluate(async ([i, h]) => (await fetch(`/api/plans/${i}/approve`, {
+    method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ hash: h }),
+  })).status, [id, hash]);
+  assert.equal(status, 403);
+  await shot(viewer, '04-viewer-cannot-approve');
+
+  // Hold-to-confirm: a short press approves nothing; 1.5 s of pressure does.
+  const box = await tech.locator('#do-approve').boundingBox();
+  await tech.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+  await tech.mouse.down();
+  await tech.waitForTimeout(400);
+  await tech.mouse.up();
+  await tech.waitForTimeout(1500);
+  assert.equal((await stateOf(tech)).workflow.phase, 'plan_previewed', 'a short press approved');
+  assert.match(await tech.textContent('#do-approve'), new RegExp(`Hold to approve ${id} .*${hash.slice(0, 12)}`));
+  await tech.mouse.down();
+  await tech.waitForTimeout(1800);
+  await tech.mouse.up();
+  await phase(tech, 'approved');
+  await tech.click('#do-execute');
+  await phase(tech, 'executing');
+  await shot(tech, '05-executing');
+  await phase(tech, 'verified', 90000);
+  const v = (await stateOf(tech)).workflow.verification;
+  assert.equal(v.verified, true);
+  assert.match(await tech.textContent('#action'), /Verified/);
+  await shot(tech, '06-verified');
+});
+
+test('e-stop halts a running plan', async () => {
+  await stage('j4');
+  await recoverAndPlan(tech, 4, 200, 10);
+  const box = await tech.locator('#do-approve').boundingBox();
+  await tech.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+  await tech.mouse.down();
+  await tech.waitForTimeout(1800);
+  await tech.mouse.up();
+  await phase(tech, 'approved');
+  await tech.click('#do-execute');
+  await phase(tech, 'executing');
+  await tech.waitForFunction(() => (window.vlink.S.state.joints.executing?.fraction ?? 0) > 0.05);
+  await tech.tap('#estop');
+  await phase(tech, 'aborted', 5000);
+  const a = (await stateOf(tech)).joints;
+  await tech.waitForTimeout(600);
+  const b = (await stateOf(tech)).joints;
+  assert.equal(b.estopped, true);
+  assert.equal(b.executing, null);
+  for (let i = 0; i < 6; i++) assert.ok(Math.abs(a.q_cmd_deg[i] - b.q_cmd_deg[i]) < 0.01, `joint ${i + 1} still moving`);
+  assert.match(await tech.textContent('#phase'), /E-STOPPED/);
+  await shot(tech, '07-estopped');
+});
+
+test('the trainer runs the Table II sweep and sees it as a heat map', async () => {
+  await trainer.click('[data-tab=trainer]');
+  await trainer.click('#sweep-run');
+  await trainer.waitForSelector('.heat td.ok');
+  const cells = await trainer.$$eval('.heat td', (tds) => tds.map((t) => t.className));
+  assert.equal(cells.length, 42);
+  assert.ok(cells.includes('ok') && cells.includes('fail'));
+  await trainer.click('.heat td[data-joint="3"][data-angle="50"]');
+  assert.match(await trainer.textContent('.sweep-detail'), /Joint 3 at 50°/);
+  await shot(trainer, '08-sweep');
+});
+
+test('the audit log shows who did what', async () => {
+  await tech.click('[data-tab=audit]');
+  await tech.waitForFunction(() => document.querySelectorAll('#audit-rows tr').length > 5);
+  const text = await tech.textContent('#audit-rows');
+  for (const action of ['joint_confirmed', 'angle_recovered', 'approved', 'estop']) assert.ok(text.includes(action), `no ${action} in the audit`);
+  assert.match(text, /tech \(technician\)/);
+  await shot(tech, '09-audit');
+});
+
+for (const [name, viewport] of [['landscape', { width: 1024, height: 768 }], ['portrait', { width: 768, height: 1024 }]]) {
+  test(`tablet ${name} ${viewport.width}x${viewport.height}: everything fits, e-stop on screen, large targets`, async () => {
+    const page = await openAs(browser, server.url, 'tech', viewport);
+    await page.waitForFunction(() => window.vlink.camera?.stats.drawn > 0);
+    const m = await page.evaluate(() => {
+      const r = (s) => document.querySelector(s).getBoundingClientRect();
+      return {
+        scrollW: document.documentElement.scrollWidth,
+        estop: r('#estop').toJSON(),
+        scene: r('#scene').toJSON(),
+        camera: r('#camera').toJSON(),
+        panel: r('.panel').toJSON(),
+        small: [...document.querySelectorAll('button')].filter((b) => b.offsetParent && b.getBoundingClientRect().height < 44).map((b) => b.textContent),
+      };
+    });
+    assert.ok(m.scrollW <= viewport.width, `page scrolls sideways: ${m.scrollW}`);
+    assert.ok(m.estop.top >= 0 && m.estop.bottom <= viewport.height && m.estop.right <= viewport.width, 'e-stop off screen');
+    assert.ok(m.estop.width >= 88 && m.estop.height >= 56, 'e-stop too small to hit');
+    for (const k of ['scene', 'camera', 'panel']) {
+      assert.ok(m[k].width > 250 && m[k].height > 180, `${k} is ${m[k].width}x${m[k].height}`);
+      assert.ok(m[k].bottom <= viewport.height + 1 && m[k].right <= viewport.width + 1, `${k} leaves the screen`);
+    }
+    assert.deepEqual(m.small, [], 'buttons under 44 px');
+    assert.deepEqual(page.errors, []);
+    await shot(page, `10-tablet-${name}`);
+    await page.context().close();
+  });
+}

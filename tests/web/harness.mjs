@@ -1,0 +1,83 @@
+// The browser tests' harness: the real `vlink serve` binary on a random port with a fresh data
+// directory and three users, and Debian's Chromium driven by playwright-core.
+import { spawn, spawnSync } from 'node:child_process';
+import { mkdirSync, mkdtempSync, rmSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { dirname, join, resolve } from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from '../../web/node_modules/playwright-core/index.mjs';
+
+const root = resolve(dirname(fileURLToPath(import.meta.url)), '../..');
+export const BIN = process.env.VLINK_BIN || join(root, 'target/release/vlink');
+export const ARTIFACTS = join(root, 'test-artifacts/web');
+export const PASSWORD = 'correct horse';
+export const USERS = { tech: 'technician', view: 'viewer', train: 'trainer' };
+
+/** Starts the server; resolves to {url, stop()}. */
+export async function startServer({ timeScale = 10 } = {}) {
+  const dataDir = mkdtempSync(join(tmpdir(), 'vlink-web-'));
+  for (const [user, role] of Object.entries(USERS)) {
+    const r = spawnSync(BIN, ['user', 'add', user, '--role', role, '--data-dir', dataDir], { input: `${PASSWORD}\n` });
+    if (r.status !== 0) throw new Error(`vlink user add ${user}: ${r.stderr}`);
+  }
+  const child = spawn(BIN, ['serve', '--addr', '127.0.0.1:0', '--data-dir', dataDir, '--time-scale', String(timeScale),
+    '--web-dir', join(root, 'web/dist')], { stdio: ['ignore', 'pipe', 'pipe'] });
+  let log = '';
+  child.stderr.on('data', (d) => (log += d));
+  const url = await new Promise((ok, fail) => {
+    let out = '';
+    const timer = setTimeout(() => fail(new Error(`vlink serve did not start in 20 s: ${log}`)), 20000);
+    child.stdout.on('data', (d) => {
+      out += d;
+      const m = out.match(/vlink serving on (http:\/\/\S+)/);
+      if (m) {
+        clearTimeout(timer);
+        ok(m[1]);
+      }
+    });
+    child.on('exit', (code) => fail(new Error(`vlink serve exited (${code}): ${log}`)));
+  });
+  return {
+    url,
+    log: () => log,
+    stop() {
+      child.kill('SIGKILL');
+      rmSync(dataDir, { recursive: true, force: true });
+    },
+  };
+}
+
+export async function launch() {
+  mkdirSync(ARTIFACTS, { recursive: true });
+  return chromium.launch({
+    executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+    args: ['--no-sandbox', '--disable-gpu', '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--disable-quic',
+      '--no-first-run', '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+  });
+}
+
+/** A page logged in as `user`, its console errors collected in `page.errors`. */
+export async function openAs(browser, url, user, viewport = { width: 1024, height: 768 }) {
+  const context = await browser.newContext({ viewport, hasTouch: true });
+  const page = await context.newPage();
+  page.errors = [];
+  page.on('console', (m) => {
+    if (m.type() === 'error') page.errors.push(m.text());
+  });
+  page.on('pageerror', (e) => page.errors.push(e.message));
+  await page.goto(url);
+  await page.fill('#login-user', user);
+  await page.fill('#login-password', PASSWORD);
+  await page.click('#login-form button[type=submit]');
+  await page.waitForSelector('#console:not([hidden])');
+  return page;
+}
+
+export async function shot(page, name) {
+  await page.screenshot({ path: join(ARTIFACTS, `${name}.png`) });
+}
+
+/** Waits until the page shows the workflow phase `phase` (the server's word, from /ws/state). */
+export async function phase(page, want, timeout = 30000) {
+  await page.waitForFunction((p) => window.vlink?.S.state?.workflow?.phase === p, want, { timeout });
+}

@@ -1,0 +1,691 @@
+// vlink's operator console. It speaks only the server's public API (docs/API.md): the server
+// owns the workflow and refuses what is not allowed; this page shows the state, asks for the
+// technician's decisions and never decides for the server.
+
+import { api, ApiError, Socket } from './net.js';
+import { CameraView } from './camera.js';
+import { ArmScene } from './scene.js';
+import { jointsChart, recoveryChart, rpyChart } from './charts.js';
+
+const $ = (sel) => document.querySelector(sel);
+const PHASES = [
+  ['normal', 'Normal'],
+  ['fault_suspected', 'Fault suspected'],
+  ['joint_confirmed', 'Joint confirmed'],
+  ['calibrated', 'Calibration valid'],
+  ['angle_recovered', 'Angle recovered'],
+  ['angle_accepted', 'Angle accepted'],
+  ['plan_previewed', 'Plan previewed'],
+  ['approved', 'Approved'],
+  ['executing', 'Executing'],
+  ['verified', 'Verified'],
+];
+const HOLD_MS = 1500;
+
+// What the page knows; the server's word is `state` (the /ws/state document).
+const S = {
+  me: null,
+  state: null,
+  shownKey: null,
+  plan: null,
+  planId: null,
+  scenarios: null,
+  task: null,
+  links: { state: false, camera: false },
+  sockets: [],
+};
+// For tests and for curious operators: counters of what arrived.
+window.vlink = { S, stats: { stateMessages: 0, errors: [] } };
+
+let scene = null;
+let camera = null;
+
+// ---------- small DOM helpers ----------
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === 'class') e.className = v;
+    else if (k === 'on') for (const [ev, f] of Object.entries(v)) e.addEventListener(ev, f);
+    else if (k === 'dataset') Object.assign(e.dataset, v);
+    else if (v !== undefined && v !== null && v !== false) e.setAttribute(k, v === true ? '' : v);
+  }
+  for (const c of children.flat()) if (c !== null && c !== undefined && c !== false) e.append(c);
+  return e;
+}
+const fmt = (x, d = 2) => (x === null || x === undefined || Number.isNaN(x) ? '-' : Number(x).toFixed(d));
+const isTech = () => S.me?.role === 'technician';
+const isTrainer = () => S.me?.role === 'trainer';
+
+let toastTimer = null;
+function toast(message, kind = 'error') {
+  let t = $('#toast');
+  if (!t) {
+    t = el('div', { id: 'toast', role: 'alert' });
+    document.body.append(t);
+  }
+  t.className = `toast ${kind}`;
+  t.textContent = message;
+  t.hidden = false;
+  clearTimeout(toastTimer);
+  toastTimer = setTimeout(() => (t.hidden = true), kind === 'error' ? 8000 : 3500);
+}
+
+/** Runs an API call from a button: disables it meanwhile, says the server's refusal in words. */
+async function act(button, f, success) {
+  if (button) button.disabled = true;
+  try {
+    const r = await f();
+    if (success) toast(success, 'ok');
+    return r;
+  } catch (e) {
+    if (e instanceof ApiError && e.status === 401) return showLogin('Your session ended: log in again.');
+    toast(e instanceof ApiError ? `${e.message}` : String(e));
+    return undefined;
+  } finally {
+    if (button) button.disabled = false;
+  }
+}
+
+// ---------- login ----------
+function showLogin(message = '') {
+  for (const s of S.sockets) s.close();
+  S.sockets = [];
+  S.me = null;
+  $('#console').hidden = true;
+  $('#login').hidden = false;
+  $('#login-error').textContent = message;
+  $('#login-user').focus();
+}
+
+async function startConsole(me) {
+  S.me = me;
+  document.body.dataset.role = me.role;
+  $('#login').hidden = true;
+  $('#console').hidden = false;
+  $('#who').textContent = `${me.user} · ${me.role}`;
+  // Streams first: the camera's first frame should not wait for anything else.
+  camera = new CameraView($('#camera'), $('#cam-fps'), { onLink: (up) => link('camera', up) });
+  S.sockets.push(camera.socket);
+  S.sockets.push(new Socket('/ws/state', { onLink: (up) => link('state', up), onMessage: onStateMessage }));
+  window.vlink.camera = camera;
+  if (!scene) scene = new ArmScene($('#scene'));
+  window.vlink.scene = scene;
+  try {
+    const [urdf, scen] = await Promise.all([
+      fetch('/api/robot.urdf', { credentials: 'same-origin' }).then((r) => {
+        if (!r.ok) throw new ApiError(r.status, 'urdf', 'the arm description did not load');
+        return r.text();
+      }),
+      api('GET', '/api/scenarios'),
+    ]);
+    if (!scene.robot) scene.load(urdf);
+    S.scenarios = scen;
+    scene.setPoints(scen.points_m);
+    renderScenarios();
+    if (S.state) onState(S.state, true);
+  } catch (e) {
+    toast(`Could not load the arm: ${e.message}`);
+  }
+}
+
+$('#login-form').addEventListener('submit', async (ev) => {
+  ev.preventDefault();
+  const user = $('#login-user').value.trim();
+  const password = $('#login-password').value;
+  try {
+    const r = await api('POST', '/api/session', { user, password });
+    $('#login-password').value = '';
+    await startConsole({ user: r.user, role: r.role });
+  } catch (e) {
+    $('#login-error').textContent = e.message;
+  }
+});
+
+$('#logout').addEventListener('click', async () => {
+  await api('DELETE', '/api/session').catch(() => {});
+  showLogin('Logged out.');
+});
+
+// ---------- e-stop: every role, every state, one tap ----------
+$('#estop').addEventListener('click', async () => {
+  try {
+    await api('POST', '/api/estop');
+    toast('E-stop: the arm is stopped and holds.', 'ok');
+  } catch (e) {
+    toast(`E-STOP NOT CONFIRMED by the server: ${e.message}. Use the cell's hardware stop.`);
+  }
+});
+
+// ---------- the link ----------
+function link(which, up) {
+  S.links[which] = up;
+  const all = S.links.state && S.links.camera;
+  const l = $('#link');
+  l.dataset.up = String(all);
+  l.textContent = all ? 'live' : 'reconnecting';
+  const b = $('#banner');
+  if (!all && S.me) {
+    b.hidden = false;
+    b.textContent = `Link to the server lost (${[!S.links.state && 'state', !S.links.camera && 'camera']
+      .filter(Boolean)
+      .join(', ')}): reconnecting by itself. What you see may be old.`;
+    checkSession();
+  } else b.hidden = true;
+}
+
+let checking = false;
+async function checkSession() {
+  if (checking) return;
+  checking = true;
+  try {
+    const me = await api('GET', '/api/session');
+    if (!me.user) showLogin('Your session ended: log in again.');
+  } catch {
+    // The server is away: the sockets keep retrying.
+  } finally {
+    checking = false;
+  }
+}
+
+// ---------- state ----------
+function onStateMessage(data) {
+  let doc;
+  try {
+    doc = JSON.parse(data);
+  } catch {
+    return;
+  }
+  window.vlink.stats.stateMessages += 1;
+  onState(doc, false);
+}
+
+/** The joints as the pipeline believes them: the readings, the broken joint at its recovered angle. */
+function believedJoints(doc) {
+  const q = [...doc.joints.q_measured_deg];
+  const r = doc.workflow?.recovery;
+  if (r && r.joint === doc.workflow.confirmed_joint) q[r.joint - 1] = r.angle_deg;
+  return q;
+}
+
+function onState(doc, force) {
+  S.state = doc;
+  const wf = doc.workflow || {};
+  const phaseEl = $('#phase');
+  phaseEl.dataset.phase = wf.phase || '';
+  phaseEl.textContent = (PHASES.find(([p]) => p === wf.phase)?.[1] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
+  if (scene?.robot) {
+    scene.setArm(believedJoints(doc));
+    scene.markJoint(wf.confirmed_joint || wf.suspected_joint || null);
+  }
+  renderJoints(doc);
+  renderProgress(doc);
+  const key = `${wf.phase}|${wf.epoch}|${wf.current_plan}|${S.me?.role}|${doc.joints.estopped}`;
+  if (force || key !== S.shownKey) {
+    S.shownKey = key;
+    renderSteps(wf);
+    renderAction(doc);
+    if (wf.current_plan !== S.planId) loadPlan(wf.current_plan);
+    if (!$('.tab[data-tab="audit"]').hidden) loadAudit();
+  }
+}
+
+function renderSteps(wf) {
+  const idx = PHASES.findIndex(([p]) => p === wf.phase);
+  $('#steps').replaceChildren(
+    ...PHASES.map(([p, name], i) =>
+      el('li', { class: i < idx ? 'done' : i === idx ? 'now' : '' }, name),
+    ),
+    ...(wf.phase === 'aborted' ? [el('li', { class: 'now aborted' }, 'Aborted')] : []),
+  );
+}
+
+let jointRowsBuilt = false;
+function renderJoints(doc) {
+  const tbody = $('#joint-rows');
+  const wf = doc.workflow || {};
+  const j = doc.joints;
+  if (!jointRowsBuilt) {
+    tbody.replaceChildren(
+      ...j.q_cmd_deg.map((_, i) =>
+        el('tr', { dataset: { joint: String(i + 1) } },
+          el('td', {}, `${i + 1}`), el('td', { class: 'mono' }), el('td', { class: 'mono' }), el('td', { class: 'mono' }), el('td')),
+      ),
+    );
+    jointRowsBuilt = true;
+  }
+  [...tbody.children].forEach((tr, i) => {
+    const c = tr.children;
+    const diff = j.q_cmd_deg[i] - j.q_measured_deg[i];
+    c[1].textContent = `${fmt(j.q_cmd_deg[i], 2)}°`;
+    c[2].textContent = `${fmt(j.q_measured_deg[i], 2)}°`;
+    c[3].textContent = `${fmt(diff, 2)}°`;
+    const suspected = wf.suspected_joint === i + 1;
+    const confirmed = wf.confirmed_joint === i + 1;
+    tr.className = confirmed ? 'confirmed' : suspected ? 'suspected' : '';
+    c[4].textContent = confirmed ? 'confirmed broken' : suspected ? 'suspected' : '';
+  });
+}
+
+// ---------- the workflow card ----------
+function button(label, attrs, onClick) {
+  return el('button', { type: 'button', ...attrs, on: { click: onClick } }, label);
+}
+
+function techOnly(node) {
+  return isTech() ? node : el('p', { class: 'muted' }, 'A technician acts here; you are watching.');
+}
+
+function renderAction(doc) {
+  const wf = doc.workflow || {};
+  const box = $('#action');
+  const parts = [];
+  const cal = wf.calibration;
+  const calText = cal ? `hand-eye calibration ${cal.method}${Number.isFinite(cal.rms_px) ? ` (${fmt(cal.rms_px)} px rms)` : ''}` : 'no hand-eye calibration yet';
+  if (doc.joints.estopped) parts.push(el('p', { class: 'warn' }, 'The arm was e-stopped and holds where it is.'));
+  switch (wf.phase) {
+    case 'normal':
+      parts.push(el('h2', {}, 'The arm is healthy'), el('p', {}, `The cell compares commanded and encoder angles. ${calText[0].toUpperCase()}${calText.slice(1)}.`));
+      parts.push(techOnly(button(cal ? 'Calibrate hand-eye again' : 'Calibrate hand-eye', { class: 'primary big', id: 'do-calibrate' },
+        (e) => act(e.target, () => api('POST', '/api/calibration/hand-eye'), 'Hand-eye calibration stored.'))));
+      break;
+    case 'fault_suspected': {
+      const sj = wf.suspected_joint;
+      parts.push(el('h2', { class: 'warn' }, `Fault suspected on joint ${sj}`),
+        el('p', {}, 'Commanded and encoder angles disagree; the arm holds. Confirm which joint is broken.'));
+      const picks = el('div', { class: 'joint-picks' },
+        ...[1, 2, 3, 4, 5, 6].map((j) => el('button', { type: 'button', class: j === sj ? 'pick selected' : 'pick', dataset: { joint: String(j) },
+          on: { click: (e) => { for (const b of picks.children) b.classList.toggle('selected', b === e.target); confirmBtn.textContent = `Confirm joint ${j}`; confirmBtn.dataset.joint = String(j); } } }, `${j}`)));
+      const confirmBtn = button(`Confirm joint ${sj}`, { class: 'primary big', id: 'do-confirm', dataset: { joint: String(sj) } },
+        (e) => act(e.target, () => api('POST', '/api/fault/confirm', { joint: Number(e.target.dataset.joint) })));
+      parts.push(techOnly(el('div', {}, picks, confirmBtn)));
+      break;
+    }
+    case 'joint_confirmed':
+      parts.push(el('h2', {}, `Joint ${wf.confirmed_joint} confirmed broken`),
+        el('p', {}, cal ? `Reuse the ${calText} (made while the arm was healthy).` : 'No calibration exists: a broken arm cannot visit calibration poses.'));
+      parts.push(techOnly(button('Use the calibration', { class: 'primary big', id: 'do-calibrate' },
+        (e) => act(e.target, () => api('POST', '/api/calibration/hand-eye')))));
+      break;
+    case 'calibrated':
+      parts.push(el('h2', {}, `Recover joint ${wf.confirmed_joint}'s angle`),
+        el('p', {}, `The camera's next 30 frames, through the ${calText}, fit the locked angle.`));
+      parts.push(techOnly(button('Recover the angle', { class: 'primary big', id: 'do-recover' },
+        (e) => act(e.target, () => api('POST', '/api/recovery')))));
+      break;
+    case 'angle_recovered':
+    case 'angle_accepted':
+      parts.push(...recoveryView(wf));
+      if (wf.phase === 'angle_recovered') {
+        parts.push(techOnly(el('div', { class: 'buttons' },
+          button(`Accept ${fmt(wf.recovery.angle_deg, 2)}°`, { class: 'primary big', id: 'do-accept' },
+            (e) => act(e.target, () => api('POST', '/api/recovery/accept'))),
+          button('Recover again', { id: 'do-recover' }, (e) => act(e.target, () => api('POST', '/api/recovery'))))));
+      } else parts.push(techOnly(planForm()));
+      break;
+    case 'plan_previewed':
+      parts.push(...planDecision(wf));
+      break;
+    case 'approved':
+      parts.push(el('h2', {}, `Plan ${wf.current_plan} approved`),
+        el('p', {}, 'Executing moves the arm along the adapted plan at the speed it was planned for. The e-stop stays one tap away.'));
+      parts.push(techOnly(button('Execute', { class: 'primary big', id: 'do-execute' },
+        (e) => act(e.target, () => api('POST', `/api/plans/${wf.current_plan}/execute`)))));
+      break;
+    case 'executing':
+      parts.push(el('h2', {}, `Executing ${wf.current_plan}`), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
+        el('p', { id: 'progress-text', class: 'mono' }), el('p', {}, 'Tap E-STOP to stop the arm at once.'));
+      break;
+    case 'verified': {
+      const v = wf.verification || {};
+      parts.push(el('h2', { class: 'good' }, 'Verified: the tool reached its target'),
+        el('p', {}, `The camera saw the tag in ${v.frames} frames of the execution; it was ${fmt(v.median_px, 1)} px (median, worst ${fmt(v.max_px, 1)} px) from where the calibration and the recovered angle put it.`));
+      break;
+    }
+    case 'aborted':
+      parts.push(el('h2', { class: 'warn' }, 'Aborted'), el('p', {}, wf.abort_reason || 'The plan was stopped.'));
+      break;
+    default:
+      parts.push(el('p', {}, `State: ${wf.phase}`));
+  }
+  if (isTrainer() && ['normal', 'verified', 'aborted'].includes(wf.phase)) {
+    parts.push(el('p', { class: 'muted' }, 'Trainer: stage a fault or a scenario in the Trainer tab.'));
+  }
+  box.replaceChildren(...parts);
+  renderProgress(doc);
+  const rc = box.querySelector('.recovery-chart');
+  if (rc && wf.recovery?.history?.length) recoveryChart(rc, wf.recovery.history);
+}
+
+function recoveryView(wf) {
+  const r = wf.recovery;
+  const best = r.ranking?.[0];
+  return [
+    el('h2', {}, `Joint ${r.joint}: ${fmt(r.angle_deg, 3)}° ± ${fmt(r.ci95_deg, 3)}°`),
+    el('p', {}, `From ${r.frames_used} camera frames (95 % interval). ${r.accepted ? 'Accepted.' : 'Check it before accepting.'}`
+      + (best && best.joint !== r.joint ? ` Warning: the camera's view is explained best by joint ${best.joint}, not ${r.joint}.` : '')),
+    el('div', { class: 'chart recovery-chart' }),
+    el('table', { class: 'ranking' },
+      el('thead', {}, el('tr', {}, el('th', {}, 'Hypothesis'), el('th', {}, 'Fit (px rms)'), el('th', {}, 'Angle'))),
+      el('tbody', {}, ...(r.ranking || []).map((h) => el('tr', { class: h.joint === r.joint ? 'confirmed' : '' },
+        el('td', {}, `joint ${h.joint}`), el('td', { class: 'mono' }, fmt(h.score, 2)), el('td', { class: 'mono' }, `${fmt(h.angle_deg, 2)}°`))))),
+  ];
+}
+
+function xyzInputs(name, value) {
+  return el('fieldset', { class: 'xyz', dataset: { name } }, el('legend', {}, `${name} (m)`),
+    ...['x', 'y', 'z'].map((a, i) => el('label', {}, a, el('input', { type: 'number', step: '0.001', inputmode: 'decimal', value: String(value?.[i] ?? 0), dataset: { axis: String(i) } }))));
+}
+
+function defaultTask() {
+  if (S.task) return S.task;
+  const p = S.scenarios?.points_m;
+  return { task: 'pick_and_place', pick_m: p?.A || [0.16, -0.25, 0.02], place_m: p?.C || [-0.16, -0.5, 0.03] };
+}
+
+function planForm() {
+  const t = defaultTask();
+  const kind = el('select', { id: 'plan-task' }, el('option', { value: 'pick_and_place' }, 'pick and place'), el('option', { value: 'point_to_point' }, 'point to point'));
+  kind.value = t.task;
+  const pick = xyzInputs('pick', t.pick_m || defaultTask().pick_m);
+  const place = xyzInputs('place', t.place_m || [-0.16, -0.5, 0.03]);
+  const target = xyzInputs('target', t.target_m || [0.2, -0.45, 0.02]);
+  const speed = el('input', { id: 'plan-speed', type: 'number', min: '1', max: '100', step: '1', value: '10', inputmode: 'numeric' });
+  const sync = () => {
+    const p2p = kind.value === 'point_to_point';
+    pick.hidden = p2p;
+    place.hidden = p2p;
+    target.hidden = !p2p;
+  };
+  kind.addEventListener('change', sync);
+  sync();
+  const setXyz = (fs, v) => v && [...fs.querySelectorAll('input')].forEach((i, k) => (i.value = String(v[k])));
+  const preset = el('select', { id: 'plan-preset' }, el('option', { value: '' }, 'the paper\'s tasks…'),
+    ...(S.scenarios?.scenarios || []).map((sc) => el('option', { value: sc.id }, sc.title)));
+  preset.addEventListener('change', () => {
+    const sc = S.scenarios?.scenarios.find((x) => x.id === preset.value);
+    if (!sc) return;
+    kind.value = sc.task.task;
+    setXyz(pick, sc.task.pick_m);
+    setXyz(place, sc.task.place_m);
+    setXyz(target, sc.task.target_m);
+    sync();
+  });
+  const read = (fs) => [...fs.querySelectorAll('input')].map((i) => Number(i.value));
+  const submit = button('Preview plan', { class: 'primary big', id: 'do-plan' }, (e) => {
+    const body = kind.value === 'point_to_point'
+      ? { task: 'point_to_point', target_m: read(target) }
+      : { task: 'pick_and_place', pick_m: read(pick), place_m: read(place) };
+    body.speed_scale = Number(speed.value) / 100;
+    S.task = body;
+    return act(e.target, () => api('POST', '/api/plans', body));
+  });
+  return el('div', { class: 'plan-form' }, el('h3', {}, 'Plan the task for the locked arm'),
+    el('label', {}, 'Task ', kind, preset), pick, place, target, el('label', {}, 'Speed (% of the limits) ', speed), submit);
+}
+
+function planWords(name, p) {
+  const r = p.report;
+  const lines = [];
+  lines.push(`${name}: ${r.ok ? 'passes validation' : 'fails validation'}.`);
+  if (Number.isFinite(r.task_position_error_mm)) lines.push(`Grip and release within ${fmt(r.task_position_error_mm, 2)} mm of the points;`);
+  if (Number.isFinite(r.max_axis_error_deg)) lines.push(`approach axis at most ${fmt(r.max_axis_error_deg, 1)}° from vertical;`);
+  lines.push(`${fmt(r.duration_secs, 1)} s, tool at most ${fmt(r.max_tool_speed_mm_s, 0)} mm/s.`);
+  if (Number.isFinite(r.min_clearance_mm)) lines.push(`Closest to the table: ${fmt(r.min_clearance_mm, 0)} mm (${r.min_clearance_part}).`);
+  return lines.join(' ');
+}
+
+function planDecision(wf) {
+  const parts = [el('h2', {}, `Plan ${wf.current_plan} previewed`)];
+  const doc = S.plan;
+  if (!doc || S.planId !== wf.current_plan) {
+    parts.push(el('p', { class: 'muted' }, 'Loading the plan…'));
+    return parts;
+  }
+  const a = doc.plans.adapted;
+  parts.push(el('p', {}, planWords('The adapted plan', a)));
+  if (a.report.reasons?.length) parts.push(el('ul', { class: 'reasons' }, ...a.report.reasons.map((x) => el('li', {}, x))));
+  if (a.report.notes?.length) parts.push(el('ul', { class: 'notes' }, ...a.report.notes.map((x) => el('li', {}, x))));
+  const u = doc.plans.unadapted?.report;
+  if (u && Number.isFinite(u.task_position_error_mm)) {
+    parts.push(el('p', { class: 'muted' }, `Without adapting, the locked arm would miss by ${fmt(u.task_position_error_mm, 0)} mm (the yellow path).`));
+  }
+  if (!isTech()) {
+    parts.push(el('p', { class: 'muted' }, 'A technician approves plans; you are watching.'));
+  } else if (!doc.ok) {
+    parts.push(el('p', { class: 'warn' }, 'This plan failed validation: it cannot be approved. Change the task and plan again.'), planForm());
+  } else {
+    parts.push(holdButton(doc), el('details', {}, el('summary', {}, 'Plan again instead'), planForm()));
+  }
+  return parts;
+}
+
+/** Approve is hold-to-confirm: 1.5 s of pressure, and it names what it approves. */
+function holdButton(doc) {
+  const short = doc.hash.slice(0, 12);
+  const what = S.task?.task === 'point_to_point' ? 'point to point' : 'pick and place';
+  const fill = el('span', { class: 'fill' });
+  const label = el('span', { class: 'label' }, `Hold to approve ${doc.id} (${what}, hash ${short})`);
+  const b = el('button', { type: 'button', class: 'hold big', id: 'do-approve', dataset: { hash: doc.hash } }, fill, label);
+  let timer = null;
+  const cancel = () => {
+    clearTimeout(timer);
+    timer = null;
+    b.classList.remove('holding');
+  };
+  const start = (ev) => {
+    ev.preventDefault();
+    if (timer || b.disabled) return;
+    b.classList.add('holding');
+    timer = setTimeout(async () => {
+      timer = null;
+      b.classList.remove('holding');
+      await act(b, () => api('POST', `/api/plans/${doc.id}/approve`, { hash: doc.hash }), `Approved ${doc.id}.`);
+    }, HOLD_MS);
+  };
+  b.addEventListener('pointerdown', start);
+  for (const ev of ['pointerup', 'pointerleave', 'pointercancel']) b.addEventListener(ev, cancel);
+  b.addEventListener('keydown', (ev) => { if ((ev.key === ' ' || ev.key === 'Enter') && !ev.repeat) start(ev); });
+  b.addEventListener('keyup', cancel);
+  b.addEventListener('contextmenu', (ev) => ev.preventDefault());
+  return b;
+}
+
+function renderProgress(doc) {
+  const ex = doc.joints.executing;
+  const fill = $('#progress-fill');
+  if (!fill || !ex) return;
+  fill.style.width = `${Math.round(ex.fraction * 100)}%`;
+  $('#progress-text').textContent = `${fmt(ex.t_secs, 1)} of ${fmt(ex.duration_secs, 1)} s (${Math.round(ex.fraction * 100)} %)`;
+}
+
+// ---------- the plan ----------
+async function loadPlan(id) {
+  S.planId = id;
+  if (!id) {
+    S.plan = null;
+    scene?.setPaths(null);
+    scene?.setGhost(null);
+    $('#scrub').hidden = true;
+    $('#plan-summary').replaceChildren(el('p', { class: 'muted' }, 'No plan yet.'));
+    return;
+  }
+  try {
+    const doc = await api('GET', `/api/plans/${id}`);
+    if (S.planId !== id) return;
+    S.plan = doc;
+    showPlan(doc);
+    if (S.state) renderAction(S.state);
+  } catch (e) {
+    toast(`Plan ${id}: ${e.message}`);
+  }
+}
+
+function showPlan(doc) {
+  const { healthy, unadapted, adapted } = doc.plans;
+  scene?.setPaths(doc.plans);
+  $('#plan-summary').replaceChildren(
+    el('p', {}, el('b', {}, `${doc.id}`), ` · ${doc.status || ''} · hash ${doc.hash.slice(0, 12)}`),
+    el('p', { class: 'path healthy' }, planWords('Healthy arm', healthy)),
+    el('p', { class: 'path unadapted' }, planWords('Locked arm, unadapted', unadapted)),
+    el('p', { class: 'path adapted' }, planWords('Locked arm, adapted', adapted)),
+  );
+  const visible = !$('.tab[data-tab="plan"]').hidden;
+  if (visible) drawPlanCharts();
+  const wps = adapted.waypoints;
+  $('#scrub').hidden = wps.length < 2;
+  setScrub(0);
+}
+
+function drawPlanCharts() {
+  const doc = S.plan;
+  if (!doc || doc.plans.adapted.waypoints.length < 2) return;
+  jointsChart($('#chart-joints'), doc.plans.adapted);
+  rpyChart($('#chart-rpy'), doc.plans.adapted, doc.plans.unadapted);
+}
+
+function ghostAt(t) {
+  const wps = S.plan?.plans.adapted.waypoints;
+  if (!wps?.length) return null;
+  let lo = 0;
+  let hi = wps.length - 1;
+  if (t <= wps[0].t_secs) return wps[0].q_deg;
+  if (t >= wps[hi].t_secs) return wps[hi].q_deg;
+  while (hi - lo > 1) {
+    const mid = (lo + hi) >> 1;
+    if (wps[mid].t_secs <= t) lo = mid;
+    else hi = mid;
+  }
+  const a = wps[lo];
+  const b = wps[hi];
+  const f = (t - a.t_secs) / Math.max(1e-9, b.t_secs - a.t_secs);
+  return a.q_deg.map((q, i) => q + f * (b.q_deg[i] - q));
+}
+
+function setScrub(fraction) {
+  const wps = S.plan?.plans.adapted.waypoints;
+  if (!wps?.length) return;
+  const t = fraction * wps[wps.length - 1].t_secs;
+  scene?.setGhost(ghostAt(t));
+  $('#scrub-t').value = String(Math.round(fraction * 1000));
+  $('#scrub-label').textContent = `${fmt(t, 1)} s`;
+}
+
+$('#scrub-t').addEventListener('input', (e) => {
+  playing = false;
+  setScrub(Number(e.target.value) / 1000);
+});
+let playing = false;
+$('#play').addEventListener('click', () => {
+  const wps = S.plan?.plans.adapted.waypoints;
+  if (!wps?.length) return;
+  playing = !playing;
+  $('#play').textContent = playing ? 'Pause' : 'Play';
+  const duration = wps[wps.length - 1].t_secs;
+  // Played four times faster than planned.
+  let last = performance.now();
+  let f = Number($('#scrub-t').value) / 1000;
+  if (f >= 1) f = 0;
+  const step = (now) => {
+    if (!playing) return;
+    f += ((now - last) / 1000) * 4 / Math.max(duration, 1e-6);
+    last = now;
+    if (f >= 1) {
+      f = 1;
+      playing = false;
+      $('#play').textContent = 'Play';
+    }
+    setScrub(f);
+    if (playing) requestAnimationFrame(step);
+  };
+  requestAnimationFrame(step);
+});
+
+// ---------- tabs ----------
+for (const t of document.querySelectorAll('.tabs [role=tab]')) {
+  t.addEventListener('click', () => {
+    for (const u of document.querySelectorAll('.tabs [role=tab]')) u.setAttribute('aria-selected', String(u === t));
+    for (const p of document.querySelectorAll('.tab')) p.hidden = p.dataset.tab !== t.dataset.tab;
+    if (t.dataset.tab === 'plan') drawPlanCharts();
+    if (t.dataset.tab === 'audit') loadAudit();
+  });
+}
+
+// ---------- trainer ----------
+$('#fault-kind').addEventListener('change', (e) => {
+  $('#fault-angle').value = e.target.value === 'locked' ? '50' : '3';
+  $('#fault-angle').previousSibling.textContent = e.target.value === 'locked' ? 'Angle (deg) ' : 'Offset (deg) ';
+});
+$('#fault-form').addEventListener('submit', (ev) => {
+  ev.preventDefault();
+  const joint = Number($('#fault-joint').value);
+  const kind = $('#fault-kind').value;
+  const v = Number($('#fault-angle').value);
+  const body = kind === 'locked' ? { joint, kind, angle_deg: v } : { joint, kind, offset_deg: v };
+  act(ev.submitter, () => api('POST', '/api/faults', body), `Fault staged on joint ${joint}.`);
+});
+$('#fault-clear').addEventListener('click', (e) => act(e.target, () => api('DELETE', '/api/faults'), 'Fault cleared.'));
+$('#sim-reset').addEventListener('click', (e) => act(e.target, () => api('POST', '/api/sim/reset'), 'The simulated arm is back at home, with no fault.'));
+
+function renderScenarios() {
+  const box = $('#scenarios');
+  box.replaceChildren(...(S.scenarios?.scenarios || []).map((s) => el('div', { class: 'scenario' },
+    el('span', {}, s.title),
+    button('Stage', { dataset: { scenario: s.id } }, (e) => {
+      S.task = s.task;
+      return act(e.target, async () => {
+        await api('POST', '/api/sim/reset');
+        return api('POST', '/api/faults', s.fault);
+      }, `Staged from home: ${s.title}.`);
+    }))));
+}
+
+$('#sweep-run').addEventListener('click', async (e) => {
+  const r = await act(e.target, () => api('POST', '/api/sweep'));
+  if (!r) return;
+  const angles = r.angles_deg;
+  const byJoint = new Map();
+  for (const c of r.cells) {
+    if (!byJoint.has(c.joint)) byJoint.set(c.joint, new Map());
+    byJoint.get(c.joint).set(Math.round(c.angle_deg), c);
+  }
+  const detail = el('p', { class: 'sweep-detail muted' }, `Tap a cell for its reason. ${r.cells.filter((c) => c.success).length} of ${r.cells.length} succeed; computed in ${fmt(r.secs, 2)} s.`);
+  const table = el('table', { class: 'heat' },
+    el('thead', {}, el('tr', {}, el('th', {}, 'joint \\ angle'), ...angles.map((a) => el('th', {}, `${a}°`)))),
+    el('tbody', {}, ...[...byJoint.entries()].map(([j, row]) => el('tr', {}, el('th', {}, `${j}`),
+      ...angles.map((a) => {
+        const c = row.get(Math.round(a));
+        if (!c) return el('td');
+        const paper = c.paper_success === null || c.paper_success === undefined ? '' : c.paper_success ? 'paper ✓' : 'paper ✗';
+        return el('td', { class: c.success ? 'ok' : 'fail', title: c.reason, dataset: { joint: String(j), angle: String(a) },
+          on: { click: () => (detail.textContent = `Joint ${j} at ${a}°: ${c.success ? 'succeeds' : c.reason}${paper ? ` (${paper})` : ''}`) } },
+        el('span', {}, c.success ? '✓' : '✗'), paper ? el('small', {}, paper) : null);
+      })))));
+  $('#sweep').replaceChildren(table, detail);
+});
+
+// ---------- audit ----------
+async function loadAudit() {
+  try {
+    const r = await api('GET', '/api/audit');
+    $('#audit-rows').replaceChildren(...r.entries.slice(0, 200).map((e) => el('tr', {},
+      el('td', { class: 'mono' }, new Date(e.t_unix * 1000).toLocaleTimeString()),
+      el('td', {}, `${e.user} (${e.role})`), el('td', {}, e.action),
+      el('td', {}, e.detail + (e.plan_hash ? ` · ${e.plan_hash.slice(0, 12)}` : '')))));
+  } catch (e) {
+    if (e instanceof ApiError && e.status === 401) showLogin('Your session ended: log in again.');
+  }
+}
+$('#audit-refresh').addEventListener('click', loadAudit);
+
+// ---------- start ----------
+window.addEventListener('error', (e) => window.vlink.stats.errors.push(String(e.message)));
+(async () => {
+  let me = null;
+  try {
+    me = await api('GET', '/api/session');
+  } catch (e) {
+    return showLogin(`The server did not answer: ${e.message}`);
+  }
+  if (me.user) await startConsole(me);
+  else showLogin();
+})();

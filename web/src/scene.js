@@ -1,0 +1,169 @@
+// The 3D view: the arm (the server's URDF through urdf-loader) live from /ws/state, the locked
+// joint marked, a ghost arm that plays a previewed plan, and the plan's three tool paths
+// coloured as the paper's Fig. 6 (healthy red, unadapted yellow, adapted blue).
+//
+// Frames: the URDF and the server speak the arm's base frame, z up, metres, joint positions in
+// actuator radians. three.js is y up; everything robot-side hangs under one group turned -90 deg
+// about x, so positions from the server are used as they come.
+
+import * as THREE from 'three';
+import { OrbitControls } from 'three/examples/jsm/controls/OrbitControls.js';
+import URDFLoader from 'urdf-loader';
+
+export const PATH_COLOURS = { healthy: 0xe03131, unadapted: 0xf2c200, adapted: 0x1c7ed6 };
+
+export class ArmScene {
+  constructor(canvas) {
+    this.canvas = canvas;
+    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    this.scene = new THREE.Scene();
+    this.scene.background = new THREE.Color(0xeef1f5);
+    this.camera = new THREE.PerspectiveCamera(45, 1, 0.01, 20);
+    this.camera.position.set(1.05, 0.85, 1.2);
+    this.controls = new OrbitControls(this.camera, canvas);
+    this.controls.target.set(0, 0.2, 0.2);
+    this.controls.addEventListener('change', () => this.requestRender());
+    this.controls.update();
+
+    this.scene.add(new THREE.HemisphereLight(0xffffff, 0x8090a0, 2.2));
+    const sun = new THREE.DirectionalLight(0xffffff, 1.6);
+    sun.position.set(1, 2, 1.5);
+    this.scene.add(sun);
+
+    // The arm's base frame (z up).
+    this.base = new THREE.Group();
+    this.base.rotation.x = -Math.PI / 2;
+    this.scene.add(this.base);
+    const grid = new THREE.GridHelper(1.6, 16, 0x8a94a6, 0xc9d0da);
+    grid.rotation.x = Math.PI / 2; // GridHelper lies in y = 0; turn it into the base's z = 0
+    this.base.add(grid);
+
+    this.robot = null;
+    this.ghost = null;
+    this.marker = null;
+    this.paths = new THREE.Group();
+    this.base.add(this.paths);
+    this.points = new THREE.Group();
+    this.base.add(this.points);
+    this.renders = 0;
+    this.dirty = true;
+
+    new ResizeObserver(() => this.resize()).observe(canvas);
+    this.resize();
+    const loop = () => {
+      if (this.dirty) {
+        this.dirty = false;
+        this.renderer.render(this.scene, this.camera);
+        this.renders += 1;
+      }
+      requestAnimationFrame(loop);
+    };
+    requestAnimationFrame(loop);
+  }
+
+  requestRender() {
+    this.dirty = true;
+  }
+
+  resize() {
+    const w = this.canvas.clientWidth || 1;
+    const h = this.canvas.clientHeight || 1;
+    this.renderer.setSize(w, h, false);
+    this.camera.aspect = w / h;
+    this.camera.updateProjectionMatrix();
+    this.requestRender();
+  }
+
+  /** Loads the arm from URDF text (twice: the live arm and the ghost). */
+  load(urdfText) {
+    const loader = new URDFLoader();
+    this.robot = loader.parse(urdfText);
+    // Show what the arm reports, even outside its limits, rather than a clamped pose.
+    for (const j of Object.values(this.robot.joints)) j.ignoreLimits = true;
+    this.base.add(this.robot);
+    this.ghost = loader.parse(urdfText);
+    const glass = new THREE.MeshBasicMaterial({
+      color: 0x60a5fa,
+      transparent: true,
+      opacity: 0.33,
+      depthWrite: false,
+    });
+    this.ghost.traverse((o) => {
+      if (o.isMesh) o.material = glass;
+    });
+    this.ghost.visible = false;
+    this.base.add(this.ghost);
+    this.requestRender();
+  }
+
+  /** The arm's movable joints, in chain order. */
+  joints(robot) {
+    return Object.values(robot.joints).filter((j) => j.jointType !== 'fixed');
+  }
+
+  setJoints(robot, qDeg) {
+    if (!robot) return;
+    const js = this.joints(robot);
+    // setJointValue says whether anything moved: a still arm costs no rendering.
+    let moved = false;
+    qDeg.forEach((q, i) => {
+      if (js[i]?.setJointValue((q * Math.PI) / 180)) moved = true;
+    });
+    if (moved) this.requestRender();
+  }
+
+  setArm(qDeg) {
+    this.setJoints(this.robot, qDeg);
+  }
+
+  setGhost(qDeg) {
+    if (!this.ghost) return;
+    this.ghost.visible = qDeg !== null;
+    if (qDeg) this.setJoints(this.ghost, qDeg);
+    this.requestRender();
+  }
+
+  /** Marks joint `j` (1-based) as broken, or nothing for null. */
+  markJoint(j) {
+    if (this.markedJoint === j || !this.robot) return;
+    this.markedJoint = j;
+    if (this.marker) this.marker.removeFromParent();
+    this.marker = null;
+    if (j) {
+      const joint = this.joints(this.robot)[j - 1];
+      if (!joint) return;
+      this.marker = new THREE.Mesh(
+        new THREE.SphereGeometry(0.062, 24, 16),
+        new THREE.MeshBasicMaterial({ color: 0xdc2626, transparent: true, opacity: 0.75 }),
+      );
+      joint.add(this.marker);
+    }
+    this.requestRender();
+  }
+
+  /** The paper's points (A, B, C) on the table. */
+  setPoints(points) {
+    this.points.clear();
+    for (const p of Object.values(points)) {
+      const m = new THREE.Mesh(new THREE.SphereGeometry(0.012, 12, 8), new THREE.MeshBasicMaterial({ color: 0x334155 }));
+      m.position.set(p[0], p[1], p[2]);
+      this.points.add(m);
+    }
+    this.requestRender();
+  }
+
+  /** The three tool paths of a plan comparison: {healthy, unadapted, adapted}, or null. */
+  setPaths(plans) {
+    this.paths.clear();
+    if (plans) {
+      for (const [name, colour] of Object.entries(PATH_COLOURS)) {
+        const wps = plans[name]?.waypoints || [];
+        if (wps.length < 2) continue;
+        const g = new THREE.BufferGeometry().setFromPoints(wps.map((w) => new THREE.Vector3(...w.tool_position_m)));
+        this.paths.add(new THREE.Line(g, new THREE.LineBasicMaterial({ color: colour })));
+      }
+    }
+    this.requestRender();
+  }
+}
