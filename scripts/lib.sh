@@ -82,7 +82,40 @@ ensure_rust_components() {
   fi
 }
 
+# The web console: Node.js and npm build it (web/build.mjs); its packages come from npm by name
+# and version (web/package-lock.json).
+ensure_node() {
+  local want=()
+  command -v node >/dev/null 2>&1 || want+=(nodejs)
+  command -v npm >/dev/null 2>&1 || want+=(npm)
+  if [ "${#want[@]}" -gt 0 ]; then apt_install "${want[@]}"; fi
+  local major
+  major="$(node -p 'process.versions.node.split(".")[0]')"
+  if [ "$major" -lt 20 ]; then
+    say "Node.js $(node --version) found; the browser tests' playwright-core wants 20 or newer"
+  fi
+}
+
+# Installs the web console's npm packages when the lock file changed, then builds web/dist.
+build_web() {
+  ensure_node
+  local stamp="web/node_modules/.vlink-lock"
+  if [ ! -f "$stamp" ] || ! cmp -s web/package-lock.json "$stamp"; then
+    say "npm ci (web/)"
+    (cd web && npm ci --no-audit --no-fund --loglevel=error)
+    cp web/package-lock.json "$stamp"
+  fi
+  say "building the web console (web/dist)"
+  node web/build.mjs
+}
+
+# Debian's Chromium, for the browser tests.
+ensure_chromium() {
+  if [ -z "${CHROMIUM:-}" ] && [ ! -x /usr/bin/chromium ]; then apt_install chromium; fi
+}
+
 setup() {
   ensure_apt_packages "${APT_PACKAGES[@]}"
   ensure_rust
+  build_web
 }

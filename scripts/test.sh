@@ -8,14 +8,26 @@ say "cargo fmt --check"
 cargo fmt --all -- --check
 say "cargo clippy (warnings are errors)"
 cargo clippy --release --locked --workspace --all-targets -- -D warnings
+ensure_chromium
 say "cargo test"
 log="$(mktemp)"
-trap 'rm -f "$log"' EXIT
+weblog="$(mktemp)"
+trap 'rm -f "$log" "$weblog"' EXIT
 set +e
 cargo test --release --locked --workspace --no-fail-fast 2>&1 | tee "$log"
 status="${PIPESTATUS[0]}"
+# The browser tests drive the binary cargo test just built; screenshots go to test-artifacts/web/.
+say "browser tests (node --test tests/web, Chromium headless)"
+node --test --test-reporter=spec --test-concurrency=1 tests/web/ 2>&1 | tee "$weblog"
+webstatus="${PIPESTATUS[0]}"
 set -e
 # One closing line over every suite, in the plain form CI reads.
 awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
-     END { printf "tests: %d passed, %d failed\n", p, f }' "$log"
-exit "$status"
+     END { printf "cargo: %d passed, %d failed\n", p, f }' "$log" >&2
+awk 'NF == 3 && $2 == "pass" { p += $3 } NF == 3 && $2 == "fail" { f += $3 }
+     END { printf "browser: %d passed, %d failed\n", p, f }' "$weblog" >&2
+awk -v out="$weblog" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
+     END { while ((getline line < out) > 0) { n = split(line, w, " "); if (n == 3 && w[2] == "pass") p += w[3]; if (n == 3 && w[2] == "fail") f += w[3] }
+           printf "tests: %d passed, %d failed\n", p, f }' "$log"
+if [ "$status" -ne 0 ]; then exit "$status"; fi
+exit "$webstatus"

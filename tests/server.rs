@@ -223,6 +223,18 @@ async fn drive_to_preview(
         .abs();
     assert!(err < 0.15, "recovered {} vs {angle}", rec["angle_deg"]);
     assert_eq!(rec["ranking"][0]["joint"], joint);
+    // The convergence (the paper's Fig. 4): more frames each step, ending at the estimate.
+    let history = rec["history"].as_array().expect("history");
+    assert!(history.len() >= 5, "{rec}");
+    assert!(history
+        .windows(2)
+        .all(|w| w[0]["frames"].as_u64() < w[1]["frames"].as_u64()));
+    let last = history.last().expect("last");
+    assert_eq!(last["frames"], rec["frames_used"]);
+    assert!(
+        (last["angle_deg"].as_f64().expect("a") - rec["angle_deg"].as_f64().expect("b")).abs()
+            < 1e-9
+    );
     let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
     assert_eq!(s, 200, "{v}");
     let (s, plan) = tech
@@ -785,4 +797,198 @@ async fn a_folder_replays_as_the_camera() {
         .output()
         .expect("run");
     assert!(String::from_utf8_lossy(&out.stderr).contains("give sim, device:N"));
+}
+
+/// One camera overlay (the text message before a JPEG).
+async fn next_overlay(base: &str, token: &str) -> Value {
+    use tokio_tungstenite::tungstenite::Message;
+    let ws_base = base.replacen("http://", "ws://", 1);
+    let (mut cam, _) =
+        tokio_tungstenite::connect_async(format!("{ws_base}/ws/camera?token={token}"))
+            .await
+            .expect("camera socket");
+    loop {
+        if let Message::Text(t) = cam.next().await.expect("message").expect("ok") {
+            return serde_json::from_str(&t).expect("overlay");
+        }
+    }
+}
+
+fn px(v: &Value) -> Vec<[f64; 2]> {
+    v.as_array()
+        .expect("points")
+        .iter()
+        .map(|p| [p[0].as_f64().expect("x"), p[1].as_f64().expect("y")])
+        .collect()
+}
+
+/// What the web console needs beyond the workflow: its page (with a strict CSP), who am I, the
+/// arm's URDF, the paper's scenarios, the sweep, the trainer's reset, and an overlay whose
+/// predicted tag lands on the seen one once the healthy arm is calibrated.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_console_page_and_what_it_reads() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let data = scratch("console");
+    add_user(&data, "tech", "technician");
+    add_user(&data, "view", "viewer");
+    add_user(&data, "train", "trainer");
+    let web = data.join("web");
+    std::fs::create_dir_all(&web).expect("web dir");
+    std::fs::write(web.join("index.html"), "<h1>the console page</h1>").expect("index");
+    let server = start_with(
+        &data,
+        &["--time-scale", "5", "--web-dir", &web.to_string_lossy()],
+    );
+    let http = reqwest::Client::new();
+    // The page, with headers that keep it to its own server.
+    let r = http
+        .get(format!("{}/", server.base))
+        .send()
+        .await
+        .expect("page");
+    assert_eq!(r.status(), 200);
+    let csp = r.headers()["content-security-policy"]
+        .to_str()
+        .expect("csp")
+        .to_string();
+    assert!(
+        csp.contains("default-src 'self'") && csp.contains("connect-src 'self'"),
+        "{csp}"
+    );
+    assert_eq!(r.headers()["x-content-type-options"], "nosniff");
+    assert!(r.text().await.expect("text").contains("the console page"));
+    // Not a page and not an endpoint: the API's JSON 404.
+    let r = http
+        .get(format!("{}/api/nothing", server.base))
+        .send()
+        .await
+        .expect("404");
+    assert_eq!(r.status(), 404);
+    let v: Value = r.json().await.expect("json");
+    assert_eq!(v["error"], "not_found");
+    // Who am I: nobody without a session (an answer, not a 401), the user with one.
+    let v: Value = http
+        .get(format!("{}/api/session", server.base))
+        .send()
+        .await
+        .expect("whoami")
+        .json()
+        .await
+        .expect("json");
+    assert_eq!(v, json!({"user": null, "role": null}));
+    let view = Client::login(&server.base, "view").await;
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    assert_eq!(
+        view.get("/api/session").await.1,
+        json!({"user": "view", "role": "viewer"})
+    );
+    // The arm's URDF, for logged-in users only.
+    let r = http
+        .get(format!("{}/api/robot.urdf", server.base))
+        .send()
+        .await
+        .expect("urdf");
+    assert_eq!(r.status(), 401);
+    let r = http
+        .get(format!("{}/api/robot.urdf", server.base))
+        .bearer_auth(&view.token)
+        .send()
+        .await
+        .expect("urdf");
+    assert_eq!(r.status(), 200);
+    let urdf = r.text().await.expect("text");
+    assert!(urdf.contains("<robot name=\"jaco2\">"), "{urdf}");
+    let robot = vlink_engine::urdf::from_urdf(&urdf).expect("the served URDF parses");
+    assert_eq!(robot.joints.len(), 6);
+    // The paper's scenarios.
+    let (s, v) = view.get("/api/scenarios").await;
+    assert_eq!(s, 200);
+    let fig6 = v["scenarios"]
+        .as_array()
+        .expect("list")
+        .iter()
+        .find(|x| x["id"] == "fig6")
+        .expect("fig6")
+        .clone();
+    assert_eq!(
+        fig6["fault"],
+        json!({"joint": 3, "kind": "locked", "angle_deg": 50.0})
+    );
+    assert_eq!(v["points_m"]["C"], json!([-0.16, -0.5, 0.03]));
+    // The sweep: planning only, for technicians and trainers.
+    let (s, v) = view.post("/api/sweep", json!({})).await;
+    assert_error(s, &v, 403, "sweep");
+    let (s, v) = train.post("/api/sweep", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let cells = v["cells"].as_array().expect("cells");
+    assert_eq!(cells.len(), 42);
+    let j3_50 = cells
+        .iter()
+        .find(|c| c["joint"] == 3 && c["angle_deg"] == 50.0)
+        .expect("cell");
+    assert_eq!(j3_50["success"], false);
+    assert_eq!(j3_50["paper_success"], true);
+    assert!(cells.iter().filter(|c| c["success"] == true).count() >= 10);
+    // The healthy arm, calibrated: the predicted tag lands on the seen one, and the pose axes
+    // start at the tag's centre.
+    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    let o = next_overlay(&server.base, &view.token).await;
+    let seen = px(&o["tags"][0]["corners_px"]);
+    let predicted = px(&o["predicted_corners_px"]);
+    assert_eq!(predicted.len(), 4, "{o}");
+    for (a, b) in seen.iter().zip(&predicted) {
+        let d = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        assert!(
+            d < 3.0,
+            "predicted corner {b:?} is {d:.2} px from the seen {a:?}"
+        );
+    }
+    let axes = px(&o["axes_px"]);
+    assert_eq!(axes.len(), 4);
+    let centre = [
+        seen.iter().map(|c| c[0]).sum::<f64>() / 4.0,
+        seen.iter().map(|c| c[1]).sum::<f64>() / 4.0,
+    ];
+    assert!(
+        ((axes[0][0] - centre[0]).powi(2) + (axes[0][1] - centre[1]).powi(2)).sqrt() < 2.0,
+        "{axes:?} vs {centre:?}"
+    );
+    // The trainer's reset puts the simulated arm back at home; nobody else may.
+    let home = tech.get("/api/state").await.1["joints"]["q_cmd_deg"].clone();
+    let (s, v) = tech.post("/api/sim/reset", json!({})).await;
+    assert_error(s, &v, 403, "resetting");
+    let (s, v) = train
+        .post(
+            "/api/faults",
+            json!({"joint": 2, "kind": "locked", "angle_deg": 170.0}),
+        )
+        .await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(
+        tech.wait_phase(&["fault_suspected"], 10).await,
+        "fault_suspected"
+    );
+    let moved = tech.get("/api/state").await.1["joints"]["q_cmd_deg"].clone();
+    assert_ne!(moved, home, "the production cycle moved the arm");
+    let (s, v) = train.post("/api/sim/reset", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(tech.wait_phase(&["normal"], 5).await, "normal");
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let back = tech.get("/api/state").await.1["joints"]["q_cmd_deg"].clone();
+    for (a, b) in px_row(&back).iter().zip(px_row(&home)) {
+        assert!((a - b).abs() < 1e-6, "{back} vs home {home}");
+    }
+    let audit = tech.get("/api/audit").await.1;
+    assert!(audit.to_string().contains("sim_reset"), "{audit}");
+}
+
+fn px_row(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .expect("row")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
 }
