@@ -64,7 +64,12 @@ export class CameraView {
     if (overlay) drawOverlay(ctx, overlay);
     const now = performance.now();
     this.stats.drawn += 1;
-    if (this.stats.firstFrameMs === null) this.stats.firstFrameMs = now - this.openedAt;
+    if (this.stats.firstFrameMs === null) {
+      this.stats.firstFrameMs = now - this.openedAt; // since the socket was opened
+      this.stats.firstFrameSinceLoadMs = now; // since the page began to load
+    }
+    if (overlay?.t_unix) (this.stats.ages ||= []).push(Date.now() - overlay.t_unix * 1000);
+    if (this.stats.ages?.length > 2000) this.stats.ages.splice(0, 1000);
     if (overlay) {
       this.stats.lastSeq = overlay.seq;
       if (overlay.t_unix) this.stats.ageMs = Date.now() - overlay.t_unix * 1000;

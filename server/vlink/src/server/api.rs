@@ -1117,7 +1117,11 @@ pub async fn openapi() -> Json<Value> {
         "paths": {
             "/api/health": {"get": op("liveness")},
             "/api/state": {"get": op("workflow state, joints, fault, calibration, recovery, current plan")},
-            "/api/session": {"post": op("log in: {user, password} -> cookie and {token}"), "delete": op("log out")},
+            "/api/session": {"post": op("log in: {user, password} -> cookie and {token}"), "get": op("who am I: {user, role}, nulls without a session"), "delete": op("log out")},
+            "/api/robot.urdf": {"get": op("the arm as URDF (joint positions: actuator angles, rad)")},
+            "/api/scenarios": {"get": op("the paper's scenarios: fault and task for each, points A, B, C")},
+            "/api/sweep": {"post": op("technician or trainer: the Table II sweep (planning only)")},
+            "/api/sim/reset": {"post": op("trainer, simulation: clear the fault and put the arm at home")},
             "/api/faults": {"post": op("trainer: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}"), "delete": op("trainer: clear the fault")},
             "/api/fault/confirm": {"post": op("technician: confirm the broken joint {joint}")},
             "/api/calibration/hand-eye": {"post": op("technician: calibrate (healthy arm) or reuse (joint confirmed)")},
