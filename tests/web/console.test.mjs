@@ -122,6 +122,15 @@ async function recoverAndPlan(page, joint, trueAngle, speedPct) {
   await shot(page, `recovered-joint${joint}`);
   await page.click('#do-accept');
   await phase(page, 'angle_accepted');
+  // The plan form fits its panel (nothing cut off at the tablet's width).
+  await page.waitForSelector('#do-plan');
+  const fit = await page.evaluate(() => {
+    const tab = document.querySelector('.tab[data-tab="workflow"]');
+    const b = document.querySelector('#do-plan').getBoundingClientRect();
+    const t = tab.getBoundingClientRect();
+    return { scroll: tab.scrollWidth, client: tab.clientWidth, right: b.right, tabRight: t.right };
+  });
+  assert.ok(fit.scroll <= fit.client && fit.right <= fit.tabRight + 1, `the plan form overflows: ${JSON.stringify(fit)}`);
   await page.fill('#plan-speed', String(speedPct));
   await page.click('#do-plan');
   await phase(page, 'plan_previewed');
@@ -255,6 +264,25 @@ test('the audit log shows who did what', async () => {
   await shot(tech, '09-audit');
 });
 
+test('the page says when the link drops and comes back by itself (server killed and restarted)', async () => {
+  await tech.click('[data-tab=workflow]');
+  const before = await tech.evaluate(() => window.vlink.stats.stateMessages);
+  await server.restart();
+  // Either the drop was seen (banner up) or the page is already back: both must end live.
+  await tech.waitForFunction(() => !document.querySelector('#banner').hidden || document.querySelector('#link').dataset.up === 'false', null, { timeout: 10000 })
+    .catch(() => {});
+  const sawDrop = await tech.evaluate(() => document.querySelector('#banner').textContent);
+  assert.match(sawDrop, /reconnecting by itself/);
+  await tech.waitForFunction(() => document.querySelector('#link').dataset.up === 'true' && document.querySelector('#banner').hidden, null, { timeout: 20000 });
+  const drawn = await tech.evaluate(() => window.vlink.camera.stats.drawn);
+  await tech.waitForFunction((n) => window.vlink.camera.stats.drawn > n && window.vlink.stats.stateMessages > 0, drawn, { timeout: 10000 });
+  assert.ok((await tech.evaluate(() => window.vlink.stats.stateMessages)) > before);
+  // The restarted server came up stopped and safe, the page shows it.
+  assert.equal((await stateOf(tech)).workflow.phase, 'normal');
+  assert.equal(await tech.isVisible('#console'), true, 'the session survived the restart');
+  await shot(tech, '10-reconnected');
+});
+
 for (const [name, viewport] of [['landscape', { width: 1024, height: 768 }], ['portrait', { width: 768, height: 1024 }]]) {
   test(`tablet ${name} ${viewport.width}x${viewport.height}: everything fits, e-stop on screen, large targets`, async () => {
     const page = await openAs(browser, server.url, 'tech', viewport);
@@ -279,7 +307,7 @@ for (const [name, viewport] of [['landscape', { width: 1024, height: 768 }], ['p
     }
     assert.deepEqual(m.small, [], 'buttons under 44 px');
     assert.deepEqual(page.errors, []);
-    await shot(page, `10-tablet-${name}`);
+    await shot(page, `11-tablet-${name}`);
     await page.context().close();
   });
 }

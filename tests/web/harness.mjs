@@ -20,13 +20,36 @@ export async function startServer({ timeScale = 10 } = {}) {
     const r = spawnSync(BIN, ['user', 'add', user, '--role', role, '--data-dir', dataDir], { input: `${PASSWORD}\n` });
     if (r.status !== 0) throw new Error(`vlink user add ${user}: ${r.stderr}`);
   }
-  const child = spawn(BIN, ['serve', '--addr', '127.0.0.1:0', '--data-dir', dataDir, '--time-scale', String(timeScale),
-    '--web-dir', join(root, 'web/dist')], { stdio: ['ignore', 'pipe', 'pipe'] });
-  let log = '';
-  child.stderr.on('data', (d) => (log += d));
-  const url = await new Promise((ok, fail) => {
+  const server = {
+    url: null,
+    child: null,
+    log: '',
+    /** kill -9, then the same binary on the same port and data directory. */
+    async restart() {
+      this.child.kill('SIGKILL');
+      await new Promise((ok) => this.child.once('exit', ok));
+      await serve(this, new URL(this.url).host);
+    },
+    stop() {
+      this.child.kill('SIGKILL');
+      rmSync(dataDir, { recursive: true, force: true });
+    },
+  };
+  const serve = async (s, addr) => {
+    const child = spawn(BIN, ['serve', '--addr', addr, '--data-dir', dataDir, '--time-scale', String(timeScale),
+      '--web-dir', join(root, 'web/dist')], { stdio: ['ignore', 'pipe', 'pipe'] });
+    s.child = child;
+    child.stderr.on('data', (d) => (s.log += d));
+    s.url = await listening(child, () => s.log);
+  };
+  await serve(server, '127.0.0.1:0');
+  return server;
+}
+
+function listening(child, log) {
+  return new Promise((ok, fail) => {
     let out = '';
-    const timer = setTimeout(() => fail(new Error(`vlink serve did not start in 20 s: ${log}`)), 20000);
+    const timer = setTimeout(() => fail(new Error(`vlink serve did not start in 20 s: ${log()}`)), 20000);
     child.stdout.on('data', (d) => {
       out += d;
       const m = out.match(/vlink serving on (http:\/\/\S+)/);
@@ -35,16 +58,8 @@ export async function startServer({ timeScale = 10 } = {}) {
         ok(m[1]);
       }
     });
-    child.on('exit', (code) => fail(new Error(`vlink serve exited (${code}): ${log}`)));
+    child.on('exit', (code) => fail(new Error(`vlink serve exited (${code}): ${log()}`)));
   });
-  return {
-    url,
-    log: () => log,
-    stop() {
-      child.kill('SIGKILL');
-      rmSync(dataDir, { recursive: true, force: true });
-    },
-  };
 }
 
 export async function launch() {

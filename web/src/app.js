@@ -262,7 +262,17 @@ function renderJoints(doc) {
     const suspected = wf.suspected_joint === i + 1;
     const confirmed = wf.confirmed_joint === i + 1;
     tr.className = confirmed ? 'confirmed' : suspected ? 'suspected' : '';
-    c[4].textContent = confirmed ? 'confirmed broken' : suspected ? 'suspected' : '';
+    // The suspected joint can be confirmed from here too (technicians, while a fault is suspected).
+    const canConfirm = wf.phase === 'fault_suspected' && isTech();
+    const label = confirmed ? 'confirmed broken' : suspected && !canConfirm ? 'suspected' : '';
+    const want = canConfirm ? `confirm-${i + 1}` : label;
+    if (c[4].dataset.shown !== want) {
+      c[4].dataset.shown = want;
+      c[4].replaceChildren(canConfirm
+        ? button(suspected ? `Confirm joint ${i + 1} (suspected)` : `Confirm ${i + 1}`, { class: suspected ? 'primary' : '', dataset: { confirm: String(i + 1) } },
+          (e) => act(e.target, () => api('POST', '/api/fault/confirm', { joint: i + 1 })))
+        : label);
+    }
   });
 }
 
