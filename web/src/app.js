@@ -211,8 +211,12 @@ function onState(doc, force) {
   S.state = doc;
   const wf = doc.workflow || {};
   const phaseEl = $('#phase');
-  phaseEl.dataset.phase = wf.phase || '';
-  phaseEl.textContent = (PHASES.find(([p]) => p === wf.phase)?.[1] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
+  const phaseText = (PHASES.find(([p]) => p === wf.phase)?.[1] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
+  // 25 messages a second: touch the DOM only when something changed.
+  if (phaseEl.textContent !== phaseText || phaseEl.dataset.phase !== (wf.phase || '')) {
+    phaseEl.dataset.phase = wf.phase || '';
+    phaseEl.textContent = phaseText;
+  }
   if (scene?.robot) {
     scene.setArm(believedJoints(doc));
     scene.markJoint(wf.confirmed_joint || wf.suspected_joint || null);
@@ -241,6 +245,8 @@ function renderSteps(wf) {
 
 let jointRowsBuilt = false;
 function renderJoints(doc) {
+  // The table is only read when its tab is open.
+  if (jointRowsBuilt && $('.tab[data-tab="joints"]').hidden) return;
   const tbody = $('#joint-rows');
   const wf = doc.workflow || {};
   const j = doc.joints;
@@ -616,6 +622,7 @@ for (const t of document.querySelectorAll('.tabs [role=tab]')) {
     for (const u of document.querySelectorAll('.tabs [role=tab]')) u.setAttribute('aria-selected', String(u === t));
     for (const p of document.querySelectorAll('.tab')) p.hidden = p.dataset.tab !== t.dataset.tab;
     if (t.dataset.tab === 'plan') drawPlanCharts();
+    if (t.dataset.tab === 'joints' && S.state) renderJoints(S.state);
     if (t.dataset.tab === 'audit') loadAudit();
   });
 }

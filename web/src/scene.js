@@ -51,12 +51,25 @@ export class ArmScene {
 
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
-    const loop = () => {
-      if (this.dirty) {
+    // A governor for machines without a GPU (software WebGL and compositing): when the page's
+    // frames come slower than about 40 per second while the view is drawing, the view is drawn
+    // less often (down to 8 Hz) so that the camera feed and the streams keep their pace; on a
+    // GPU the page keeps the display's rate and the view renders at it.
+    this.minIntervalMs = 0;
+    let lastRender = 0;
+    let lastFrame = 0;
+    let frameMs = 16;
+    const loop = (now) => {
+      if (lastFrame) frameMs = 0.9 * frameMs + 0.1 * (now - lastFrame);
+      lastFrame = now;
+      if (this.dirty && now - lastRender >= this.minIntervalMs) {
         this.dirty = false;
+        lastRender = now;
         this.renderer.render(this.scene, this.camera);
         this.renders += 1;
+        this.minIntervalMs = frameMs > 25 ? Math.min(125, this.minIntervalMs + 10) : Math.max(0, this.minIntervalMs - 5);
       }
+      this.frameMs = frameMs;
       requestAnimationFrame(loop);
     };
     requestAnimationFrame(loop);
@@ -105,12 +118,15 @@ export class ArmScene {
   setJoints(robot, qDeg) {
     if (!robot) return;
     const js = this.joints(robot);
-    // setJointValue says whether anything moved: a still arm costs no rendering.
-    let moved = false;
+    // A still arm costs no rendering: the encoders' noise (about 0.01 deg) is far below what
+    // the view can show, so a joint is only moved when it turned by 0.05 deg or more.
+    const last = (robot.userData.shownDeg ||= []);
+    if (qDeg.every((q, i) => last[i] !== undefined && Math.abs(q - last[i]) < 0.05)) return;
     qDeg.forEach((q, i) => {
-      if (js[i]?.setJointValue((q * Math.PI) / 180)) moved = true;
+      last[i] = q;
+      js[i]?.setJointValue((q * Math.PI) / 180);
     });
-    if (moved) this.requestRender();
+    this.requestRender();
   }
 
   setArm(qDeg) {
