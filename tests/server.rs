@@ -377,6 +377,16 @@ async fn the_workflow_from_fault_to_verified_execution() {
         .expect("approval");
     assert_eq!(approved["user"], "tech");
     assert_eq!(approved["plan_hash"], hash.as_str());
+    // The line's next cycle: planned again from where the arm stands, on the same angle, back to
+    // the pick point, without a new recovery.
+    let (s, next) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "point_to_point", "target_m": [0.16, -0.25, 0.12], "speed_scale": 1.0}),
+        )
+        .await;
+    assert_eq!(s, 201, "{next}");
+    assert_eq!(tech.phase().await, "plan_previewed");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -464,6 +474,45 @@ async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
         .post(&format!("/api/plans/{id2}/execute"), json!({}))
         .await;
     assert_error(s, &v, 409, "not approved");
+    // Planning while the arm is e-stopped is refused; only a technician releases the e-stop,
+    // and releasing moves nothing.
+    let again =
+        json!({"task": "point_to_point", "target_m": [0.16, -0.25, 0.12], "speed_scale": 1.0});
+    let (s, v) = tech.post("/api/plans", again.clone()).await;
+    assert_error(s, &v, 409, "release the e-stop");
+    let (s, v) = view.post("/api/estop/release", json!({})).await;
+    assert_error(s, &v, 403, "releasing");
+    let (s, v) = tech.post("/api/estop/release", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["estopped"], false);
+    let (s, v) = tech.post("/api/estop/release", json!({})).await;
+    assert_error(s, &v, 409, "not e-stopped");
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(st["joints"]["q_cmd_deg"], q1, "releasing moved the arm");
+    assert_eq!(st["workflow"]["phase"], "aborted");
+    // Then the technician plans from where the arm stopped, and it runs to the end.
+    let (s, p3) = tech.post("/api/plans", again).await;
+    assert_eq!(s, 201, "{p3}");
+    let id3 = p3["id"].as_str().expect("id");
+    let (s, v) = tech
+        .post(
+            &format!("/api/plans/{id3}/approve"),
+            json!({"hash": p3["hash"]}),
+        )
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id3}/execute"), json!({}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let end = tech.wait_phase(&["verified", "aborted"], 60).await;
+    assert!(end == "verified" || end == "aborted", "{end}");
+    assert_ne!(
+        tech.get("/api/state").await.1["joints"]["q_cmd_deg"],
+        q1,
+        "the new plan moved the arm"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

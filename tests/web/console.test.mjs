@@ -241,6 +241,16 @@ test('e-stop halts a running plan', async () => {
   for (let i = 0; i < 6; i++) assert.ok(Math.abs(a.q_cmd_deg[i] - b.q_cmd_deg[i]) < 0.01, `joint ${i + 1} still moving`);
   assert.match(await tech.textContent('#phase'), /E-STOPPED/);
   await shot(tech, '07-estopped');
+  // Released by the technician, nothing moves; then the next plan can be previewed from there.
+  assert.equal(await tech.$('#do-plan'), null, 'a plan form while e-stopped');
+  await tech.click('#do-release');
+  await tech.waitForFunction(() => window.vlink.S.state.joints.estopped === false);
+  const c = (await stateOf(tech)).joints;
+  for (let i = 0; i < 6; i++) assert.ok(Math.abs(c.q_cmd_deg[i] - b.q_cmd_deg[i]) < 0.01, `releasing moved joint ${i + 1}`);
+  await tech.waitForSelector('#do-plan');
+  await tech.click('#do-plan');
+  await phase(tech, 'plan_previewed');
+  await shot(tech, '07b-replanned-after-estop');
 });
 
 test('the trainer runs the Table II sweep and sees it as a heat map', async () => {

@@ -297,7 +297,18 @@ function renderAction(doc) {
   const parts = [];
   const cal = wf.calibration;
   const calText = cal ? `hand-eye calibration ${cal.method}${Number.isFinite(cal.rms_px) ? ` (${fmt(cal.rms_px)} px rms)` : ''}` : 'no hand-eye calibration yet';
-  if (doc.joints.estopped) parts.push(el('p', { class: 'warn' }, 'The arm was e-stopped and holds where it is.'));
+  if (doc.joints.estopped) {
+    parts.push(el('p', { class: 'warn' }, 'The arm was e-stopped and holds where it is.'));
+    parts.push(techOnly(button('Release the e-stop (nothing moves)', { id: 'do-release' },
+      (e) => act(e.target, () => api('POST', '/api/estop/release'), 'E-stop released: plan before anything moves.'))));
+  }
+  // After an execution, the next move: planned again on the same accepted angle, or measured again.
+  const nextMove = () => {
+    if (doc.joints.estopped || !wf.recovery) return [];
+    const again = button('Recover the angle again', { id: 'do-recover' }, (e) => act(e.target, () => api('POST', '/api/recovery')));
+    if (!wf.recovery.accepted) return [el('p', {}, 'The recovered angle is no longer accepted: measure it again.'), techOnly(again)];
+    return [techOnly(el('div', {}, planForm(), again))];
+  };
   switch (wf.phase) {
     case 'normal':
       parts.push(el('h2', {}, 'The arm is healthy'), el('p', {}, `The cell compares commanded and encoder angles. ${calText[0].toUpperCase()}${calText.slice(1)}.`));
@@ -355,10 +366,12 @@ function renderAction(doc) {
       const v = wf.verification || {};
       parts.push(el('h2', { class: 'good' }, 'Verified: the tool reached its target'),
         el('p', {}, `The camera saw the tag in ${v.frames} frames of the execution; it was ${fmt(v.median_px, 1)} px (median, worst ${fmt(v.max_px, 1)} px) from where the calibration and the recovered angle put it.`));
+      parts.push(...nextMove());
       break;
     }
     case 'aborted':
       parts.push(el('h2', { class: 'warn' }, 'Aborted'), el('p', {}, wf.abort_reason || 'The plan was stopped.'));
+      parts.push(...nextMove());
       break;
     default:
       parts.push(el('p', {}, `State: ${wf.phase}`));

@@ -59,6 +59,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/health", get(api::health))
         .route("/api/state", get(api::get_state))
         .route("/api/estop", post(api::estop))
+        .route("/api/estop/release", post(api::release_estop))
         .route("/api/audit", get(api::audit_log))
         .route("/api/recordings/{id}", get(api::recording))
         .route("/api/openapi.json", get(api::openapi))

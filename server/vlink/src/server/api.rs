@@ -369,8 +369,17 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     who.require(&[Role::Technician], "recovering the angle")?;
     let (joint, cal) = {
         let w = state.workflow.lock().map_err(AppError::internal)?;
+        // Measuring again only reads the camera: allowed whenever a joint is confirmed and
+        // calibrated, including after an execution (verified or aborted).
         w.expect(
-            &[Phase::Calibrated, Phase::AngleRecovered],
+            &[
+                Phase::Calibrated,
+                Phase::AngleRecovered,
+                Phase::AngleAccepted,
+                Phase::PlanPreviewed,
+                Phase::Verified,
+                Phase::Aborted,
+            ],
             "recovering the angle",
         )?;
         (
@@ -638,11 +647,21 @@ pub async fn create_plan(
     }
     let (joint, angle, epoch) = {
         let w = state.workflow.lock().map_err(AppError::internal)?;
-        w.expect(&[Phase::AngleAccepted, Phase::PlanPreviewed], "planning")?;
-        let r = w
-            .recovery
-            .as_ref()
-            .ok_or_else(|| AppError::conflict("no accepted angle"))?;
+        // After a verified execution the line's next cycle is planned the same way; after an
+        // e-stop too, once released. A failed verification withdrew the angle's acceptance.
+        w.expect(
+            &[
+                Phase::AngleAccepted,
+                Phase::PlanPreviewed,
+                Phase::Verified,
+                Phase::Aborted,
+            ],
+            "planning",
+        )?;
+        let r = w.recovery.as_ref().filter(|r| r.accepted).ok_or_else(|| {
+            AppError::conflict("no accepted angle: recover the angle and accept it first")
+        })?;
+        refuse_if_estopped(&state, "planning")?;
         (r.joint, r.angle_deg.to_radians(), w.epoch)
     };
     let robot = state.robot.clone();
@@ -786,6 +805,7 @@ pub async fn approve(
                 "{id} failed validation; it cannot be approved"
             )));
         }
+        refuse_if_estopped(&state, "approving a plan")?;
         w.phase = Phase::Approved;
         if let Some(x) = w.plans.get_mut(&id) {
             x.status = "approved";
@@ -833,6 +853,7 @@ pub async fn execute(
             .ok_or_else(|| AppError::conflict("no accepted angle"))?;
         (p, r.joint, r.angle_deg.to_radians())
     };
+    refuse_if_estopped(&state, "executing")?;
     // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.
     let now = believed_joints(&state, joint, angle);
     let start = p.qs.first().copied().unwrap_or(now);
@@ -884,6 +905,39 @@ pub async fn execute(
     audit(&state, &who, "plan_executing", &id, Some(&p.hash))?;
     Ok(Json(
         json!({"phase": "executing", "id": id, "duration_secs": p.times.last().copied().unwrap_or(0.0)}),
+    ))
+}
+
+/// Refuses (409) while the cell holds after an e-stop.
+fn refuse_if_estopped(state: &AppState, what: &str) -> Result<(), AppError> {
+    if state.cell.state.borrow().estopped {
+        return Err(AppError::conflict(format!(
+            "{what} is not possible while the arm is e-stopped: release the e-stop first"
+        )));
+    }
+    Ok(())
+}
+
+/// A technician releases the e-stop: the cell accepts commands again. Nothing moves: a plan
+/// still has to be previewed, approved and executed. Refused while nothing is stopped.
+pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "releasing the e-stop")?;
+    if !state.cell.state.borrow().estopped {
+        return Err(AppError::conflict("the arm is not e-stopped"));
+    }
+    let _ = state.cell.commands.send(Command::ClearStop);
+    let mut watch = state.cell.state.clone();
+    let _ = tokio::time::timeout(
+        std::time::Duration::from_millis(500),
+        watch.wait_for(|s| !s.estopped),
+    )
+    .await;
+    if let Ok(mut w) = state.workflow.lock() {
+        w.bump();
+    }
+    audit(&state, &who, "estop_released", "", None)?;
+    Ok(Json(
+        json!({"estopped": state.cell.state.borrow().estopped}),
     ))
 }
 
@@ -969,6 +1023,11 @@ pub async fn watch_cell(state: Arc<AppState>) {
                                 .get("reason")
                                 .and_then(Value::as_str)
                                 .map(str::to_string);
+                            // The camera disagrees with the model: no more plans on this angle
+                            // until it is recovered and accepted again.
+                            if let Some(r) = w.recovery.as_mut() {
+                                r.accepted = false;
+                            }
                         }
                         w.verification = Some(verdict.clone());
                     }
@@ -1121,6 +1180,7 @@ pub async fn openapi() -> Json<Value> {
             "/api/robot.urdf": {"get": op("the arm as URDF (joint positions: actuator angles, rad)")},
             "/api/scenarios": {"get": op("the paper's scenarios: fault and task for each, points A, B, C")},
             "/api/sweep": {"post": op("technician or trainer: the Table II sweep (planning only)")},
+            "/api/estop/release": {"post": op("technician: release the e-stop (nothing moves)")},
             "/api/sim/reset": {"post": op("trainer, simulation: clear the fault and put the arm at home")},
             "/api/faults": {"post": op("trainer: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}"), "delete": op("trainer: clear the fault")},
             "/api/fault/confirm": {"post": op("technician: confirm the broken joint {joint}")},
