@@ -997,10 +997,7 @@ async fn the_console_page_and_what_it_reads() {
     }
     let axes = px(&o["axes_px"]);
     assert_eq!(axes.len(), 4);
-    let centre = [
-        seen.iter().map(|c| c[0]).sum::<f64>() / 4.0,
-        seen.iter().map(|c| c[1]).sum::<f64>() / 4.0,
-    ];
+    let centre = diagonal_centre(&seen);
     assert!(
         ((axes[0][0] - centre[0]).powi(2) + (axes[0][1] - centre[1]).powi(2)).sqrt() < 2.0,
         "{axes:?} vs {centre:?}"
@@ -1040,4 +1037,149 @@ fn px_row(v: &Value) -> Vec<f64> {
         .iter()
         .map(|x| x.as_f64().expect("number"))
         .collect()
+}
+
+/// A real camera (here a folder of real photos) with its camera_info: its tag gets a pose, and the
+/// overlay's axes start at the tag's centre. Without camera_info, or with the simulated camera,
+/// the flags are refused or leave the pose out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_real_camera_with_its_camera_info_gets_poses() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let data = scratch("camera-info");
+    add_user(&data, "view", "viewer");
+    let photos = data.join("photos");
+    std::fs::create_dir_all(&photos).expect("dir");
+    let testdata =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/testdata/dt-apriltags");
+    for deg in [0, 30, -30] {
+        let name = format!("test_image_rotation_{deg}.png");
+        std::fs::copy(testdata.join(&name), photos.join(&name)).expect("copy");
+    }
+    // test_info.yaml's rotation set: K for 1056x792, rectified, a 0.065 m tag (id 76).
+    let info = data.join("camera_info.yaml");
+    std::fs::write(
+        &info,
+        "image_width: 1056\nimage_height: 792\ncamera_name: rig\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [329.8729619143081, 0.0, 528.0, 0.0, 332.94611303946357, 396.0, 0.0, 0.0, 1.0]\ndistortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0.0, 0.0, 0.0, 0.0, 0.0]\n",
+    )
+    .expect("camera_info");
+    let camera = format!("folder:{}", photos.display());
+    let server = start_with(
+        &data,
+        &[
+            "--camera",
+            &camera,
+            "--camera-info",
+            &info.to_string_lossy(),
+            "--tag-size-m",
+            "0.065",
+            "--tag-id",
+            "76",
+        ],
+    );
+    let view = Client::login(&server.base, "view").await;
+    let mut posed = 0;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while posed < 3 && Instant::now() < deadline {
+        let o = next_overlay(&server.base, &view.token).await;
+        let Some(rows) = o["camera_from_tag"].as_array() else {
+            continue;
+        };
+        // The pose puts the tag in front of the camera and reprojects onto the seen corners.
+        // (Not checked: the rig's nominal 0.30 m. With test_info.yaml's K the tag comes out at
+        // 0.21 m, as if K belonged to a 1.5 times smaller image; the yaw, which the vision
+        // tests check, does not depend on that scale.)
+        let m: Vec<Vec<f64>> = rows
+            .iter()
+            .map(|r| {
+                r.as_array()
+                    .expect("row")
+                    .iter()
+                    .map(|x| x.as_f64().expect("x"))
+                    .collect()
+            })
+            .collect();
+        assert!(m[2][3] > 0.0, "{m:?}");
+        let k = vlink_engine::camera::Intrinsics::pinhole(
+            1056,
+            792,
+            329.8729619143081,
+            332.94611303946357,
+            528.0,
+            396.0,
+        );
+        let seen_px = px(&o["tags"][0]["corners_px"]);
+        for (c, s) in vlink_engine::camera::tag_corners(0.065)
+            .iter()
+            .zip(&seen_px)
+        {
+            let p_in_camera = nalgebra::Vector3::new(
+                m[0][0] * c.x + m[0][1] * c.y + m[0][2] * c.z + m[0][3],
+                m[1][0] * c.x + m[1][1] * c.y + m[1][2] * c.z + m[1][3],
+                m[2][0] * c.x + m[2][1] * c.y + m[2][2] * c.z + m[2][3],
+            );
+            let q = k.project(&p_in_camera).expect("in front");
+            let d = ((q.x - s[0]).powi(2) + (q.y - s[1]).powi(2)).sqrt();
+            assert!(d < 2.0, "corner {s:?} reprojects at {q:?}");
+        }
+        let seen = px(&o["tags"][0]["corners_px"]);
+        let centre = diagonal_centre(&seen);
+        let axes = px(&o["axes_px"]);
+        let d = ((axes[0][0] - centre[0]).powi(2) + (axes[0][1] - centre[1]).powi(2)).sqrt();
+        assert!(
+            d < 3.0,
+            "axes origin {:?} vs tag centre {centre:?}",
+            axes[0]
+        );
+        posed += 1;
+    }
+    assert_eq!(posed, 3, "poses from the real photos");
+    drop(server);
+    // camera_info makes no sense for the simulated camera, and a bad file is named at start.
+    for (args, needle) in [
+        (
+            vec!["--camera-info", &info.to_string_lossy() as &str],
+            "simulated camera",
+        ),
+        (
+            vec![
+                "--camera",
+                &camera as &str,
+                "--camera-info",
+                "/nonexistent.yaml",
+            ],
+            "/nonexistent.yaml",
+        ),
+        (
+            vec!["--camera", &camera as &str, "--tag-size-m", "5"],
+            "tag size",
+        ),
+    ] {
+        let out = Command::new(BIN)
+            .args([
+                "serve",
+                "--addr",
+                "127.0.0.1:0",
+                "--data-dir",
+                &data.to_string_lossy(),
+            ])
+            .args(&args)
+            .output()
+            .expect("run");
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(needle) && err.trim().lines().count() == 1,
+            "{args:?}: {err}"
+        );
+    }
+}
+
+/// Where a square's centre appears in a picture: the crossing of its diagonals (perspective keeps
+/// it, unlike the mean of the corners).
+fn diagonal_centre(c: &[[f64; 2]]) -> [f64; 2] {
+    let (p, r) = (c[0], [c[2][0] - c[0][0], c[2][1] - c[0][1]]);
+    let (q, t) = (c[1], [c[3][0] - c[1][0], c[3][1] - c[1][1]]);
+    let cross = r[0] * t[1] - r[1] * t[0];
+    let u = ((q[0] - p[0]) * t[1] - (q[1] - p[1]) * t[0]) / cross;
+    [p[0] + u * r[0], p[1] + u * r[1]]
 }

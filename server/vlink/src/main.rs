@@ -232,8 +232,18 @@ enum Command {
         /// The built web console (env VLINK_WEB_DIR; default ./web/dist).
         #[arg(long)]
         web_dir: Option<PathBuf>,
+        /// A real camera's intrinsics, ROS camera_info YAML (env VLINK_CAMERA_INFO): poses for a
+        /// device, video or folder source.
+        #[arg(long)]
+        camera_info: Option<PathBuf>,
+        /// The tag a real camera tracks, tag36h11 id (env VLINK_TAG_ID; default 0).
+        #[arg(long)]
+        tag_id: Option<String>,
+        /// That tag's printed side in metres (env VLINK_TAG_SIZE_M; default 0.03).
+        #[arg(long)]
+        tag_size_m: Option<String>,
         /// A TOML file with any of: addr, data_dir, urdf, camera, time_scale, web_dir,
-        /// allowed_origins.
+        /// camera_info, tag_id, tag_size_m, allowed_origins.
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -675,8 +685,22 @@ fn run(command: Command) -> Result<(), Failure> {
             camera,
             time_scale,
             web_dir,
+            camera_info,
+            tag_id,
+            tag_size_m,
             config,
         } => {
+            let tag_id = match tag_id {
+                Some(t) => Some(
+                    t.parse::<u32>()
+                        .map_err(|_| format!("--tag-id '{t}' is not a tag number"))?,
+                ),
+                None => None,
+            };
+            let tag_size_m = match tag_size_m {
+                Some(t) => Some(number("--tag-size-m", &t)?),
+                None => None,
+            };
             let time_scale = match time_scale {
                 Some(t) => Some(number("--time-scale", &t)?),
                 None => None,
@@ -688,6 +712,9 @@ fn run(command: Command) -> Result<(), Failure> {
                 camera,
                 time_scale,
                 web_dir,
+                camera_info,
+                tag_id,
+                tag_size_m,
                 config,
             };
             let cfg = server::ServeConfig::resolve(&flags)?;

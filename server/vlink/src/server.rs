@@ -155,7 +155,16 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
             None,
         )?;
     }
-    let cell = cell::start(robot.clone(), config.time_scale, &config.camera)?;
+    let cell = cell::start(
+        robot.clone(),
+        config.time_scale,
+        &config.camera,
+        cell::RealCamera {
+            intrinsics: config.camera_info,
+            tag_id: config.tag_id,
+            tag_size_m: config.tag_size_m,
+        },
+    )?;
     let mut workflow = workflow::Workflow::new();
     if let Some(text) = db.latest_calibration()? {
         if let Ok(f) = serde_json::from_str::<vlink_vision::bundle::HandEyeFile>(&text) {

@@ -106,8 +106,22 @@ fn deg(q: &Joints) -> [f64; 6] {
     q.map(f64::to_degrees)
 }
 
+/// What the server knows of a real camera source (not the simulated one).
+#[derive(Debug, Clone, Copy)]
+pub struct RealCamera {
+    /// Its camera_info, when given: then its tag gets a pose.
+    pub intrinsics: Option<vlink_engine::camera::Intrinsics>,
+    pub tag_id: u32,
+    pub tag_size_m: f64,
+}
+
 /// Starts the cell's arm task and camera thread.
-pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, String> {
+pub fn start(
+    robot: Robot,
+    time_scale: f64,
+    camera: &str,
+    real: RealCamera,
+) -> Result<CellHandle, String> {
     let camera = camera.to_string();
     let sim =
         Arc::new(SimCell::new(robot.clone(), SimConfig::default()).map_err(|e| e.to_string())?);
@@ -299,6 +313,12 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
                 r.map_err(|e| tracing::error!(error = %e, "camera source")).ok()
             };
             let mut source = open(&camera);
+            let mut size_warned = false;
+            // The intrinsics and tag the overlay's axes are drawn with.
+            let (stream_k, stream_tag_m) = match (&camera[..], real.intrinsics) {
+                ("sim", _) | (_, None) => (cam_sim.nominal.intrinsics, cam_sim.config.tag_size_m),
+                (_, Some(k)) => (k, real.tag_size_m),
+            };
             loop {
                 let start = std::time::Instant::now();
                 let q_true = *truth_rx.borrow();
@@ -324,17 +344,33 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
                     (obs, shown)
                 } else {
                     let shown = det.detect(&image).unwrap_or_default();
+                    let detection = shown.iter().filter(|d| d.id == real.tag_id).max_by(|a, b| a.decision_margin.total_cmp(&b.decision_margin)).cloned();
+                    // With the camera's camera_info, its tag gets a pose (a frame of another size
+                    // than the camera_info's does not: its intrinsics would be wrong).
+                    let pose = match (&real.intrinsics, &detection) {
+                        (Some(k), Some(d)) if k.width as usize == image.width && k.height as usize == image.height => {
+                            vlink_vision::pose::solve(k, &d.corners_opencv(), real.tag_size_m).ok()
+                        }
+                        (Some(k), Some(_)) => {
+                            if !size_warned {
+                                tracing::warn!(frame = %format!("{}x{}", image.width, image.height), camera_info = %format!("{}x{}", k.width, k.height), "the camera's frames are not the size its camera_info describes: no poses");
+                                size_warned = true;
+                            }
+                            None
+                        }
+                        _ => None,
+                    };
                     let obs = Observed {
                         q_reading: reading,
                         t_secs: seq as f64 / 30.0,
-                        detection: shown.iter().find(|d| d.id == cam_sim.config.tag_id).cloned(),
+                        detection,
                         others: Vec::new(),
-                        pose: None,
+                        pose,
                         windowed: false,
                     };
                     (obs, shown)
                 };
-                let (axes_px, predicted_px) = overlay_geometry(&cam_robot, &cam_sim, &obs, &reading, prediction_rx.borrow().as_ref());
+                let (axes_px, predicted_px) = overlay_geometry(&cam_robot, &stream_k, stream_tag_m, &obs, &reading, prediction_rx.borrow().as_ref());
                 let t_unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
                 let overlay = serde_json::json!({
                     "seq": seq,
@@ -390,15 +426,14 @@ pub fn start(robot: Robot, time_scale: f64, camera: &str) -> Result<CellHandle, 
 #[allow(clippy::type_complexity)]
 fn overlay_geometry(
     robot: &Robot,
-    sim: &SimCell,
+    k: &vlink_engine::camera::Intrinsics,
+    size: f64,
     obs: &Observed,
     reading: &Joints,
     prediction: Option<&Prediction>,
 ) -> (Option<[[f64; 2]; 4]>, Option<[[f64; 2]; 4]>) {
-    let size = sim.config.tag_size_m;
     let px = |v: nalgebra::Vector2<f64>| [v.x, v.y];
     let axes = obs.pose.as_ref().and_then(|p| {
-        let k = &sim.nominal.intrinsics;
         let pts = [
             [0.0, 0.0, 0.0],
             [size, 0.0, 0.0],

@@ -21,6 +21,12 @@ pub struct ServeConfig {
     pub allowed_origins: Vec<String>,
     /// The built web console (`web/dist`), served at `/`.
     pub web_dir: PathBuf,
+    /// A real camera's intrinsics (ROS camera_info YAML): with them a real source's tag gets a
+    /// pose. The simulated camera has its own.
+    pub camera_info: Option<vlink_engine::camera::Intrinsics>,
+    /// The tag a real camera looks for, and its printed side (m).
+    pub tag_id: u32,
+    pub tag_size_m: f64,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -33,6 +39,9 @@ struct FileConfig {
     time_scale: Option<f64>,
     allowed_origins: Option<Vec<String>>,
     web_dir: Option<PathBuf>,
+    camera_info: Option<PathBuf>,
+    tag_id: Option<u32>,
+    tag_size_m: Option<f64>,
 }
 
 /// What the command line gave.
@@ -44,6 +53,9 @@ pub struct ServeFlags {
     pub camera: Option<String>,
     pub time_scale: Option<f64>,
     pub web_dir: Option<PathBuf>,
+    pub camera_info: Option<PathBuf>,
+    pub tag_id: Option<u32>,
+    pub tag_size_m: Option<f64>,
     pub config: Option<PathBuf>,
 }
 
@@ -101,7 +113,46 @@ impl ServeConfig {
             .or_else(|| env("VLINK_WEB_DIR").map(PathBuf::from))
             .or(file.web_dir)
             .unwrap_or_else(default_web_dir);
+        let camera_info = match flags
+            .camera_info
+            .clone()
+            .or_else(|| env("VLINK_CAMERA_INFO").map(PathBuf::from))
+            .or(file.camera_info)
+        {
+            Some(_) if camera == "sim" => {
+                return Err(
+                    "--camera-info is for a real camera source: the simulated camera has its own intrinsics"
+                        .into(),
+                )
+            }
+            Some(p) => Some(
+                vlink_vision::camera_info::read(&p)
+                    .map_err(|e| format!("--camera-info {}: {e}", p.display()))?,
+            ),
+            None => None,
+        };
+        let tag_id = match flags
+            .tag_id
+            .or(env("VLINK_TAG_ID").and_then(|v| v.parse().ok()))
+            .or(file.tag_id)
+        {
+            Some(id) if id < 587 => id,
+            Some(id) => return Err(format!("tag id {id}: tag36h11 has ids 0 to 586")),
+            None => 0,
+        };
+        let tag_size_m = match flags
+            .tag_size_m
+            .or(env("VLINK_TAG_SIZE_M").and_then(|v| v.parse().ok()))
+            .or(file.tag_size_m)
+        {
+            Some(t) if t.is_finite() && (0.005..=1.0).contains(&t) => t,
+            Some(t) => return Err(format!("tag size {t} m must be in [0.005, 1]")),
+            None => 0.03,
+        };
         Ok(Self {
+            camera_info,
+            tag_id,
+            tag_size_m,
             web_dir,
             addr,
             data_dir,
