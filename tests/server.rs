@@ -177,6 +177,22 @@ impl Client {
     }
 }
 
+/// Approves a previewed plan (`POST /api/plans`'s answer) with its hash, then executes it.
+async fn approve_and_execute(tech: &Client, plan: &Value) {
+    let id = plan["id"].as_str().expect("id");
+    let (s, v) = tech
+        .post(
+            &format!("/api/plans/{id}/approve"),
+            json!({"hash": plan["hash"]}),
+        )
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/execute"), json!({}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+}
+
 fn assert_error(status: u16, body: &Value, want_status: u16, needle: &str) {
     assert_eq!(status, want_status, "{body}");
     assert!(body["error"].is_string(), "{body}");
@@ -442,17 +458,7 @@ async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
         .await;
     assert_error(s, &v, 409, "not the plan being previewed");
     let id2 = second["id"].as_str().expect("id");
-    let (s, v) = tech
-        .post(
-            &format!("/api/plans/{id2}/approve"),
-            json!({"hash": second["hash"]}),
-        )
-        .await;
-    assert_eq!(s, 200, "{v}");
-    let (s, v) = tech
-        .post(&format!("/api/plans/{id2}/execute"), json!({}))
-        .await;
-    assert_eq!(s, 200, "{v}");
+    approve_and_execute(&tech, &second).await;
     tokio::time::sleep(Duration::from_millis(100)).await;
     // The viewer can stop it.
     assert_eq!(tech.phase().await, "executing");
@@ -494,18 +500,7 @@ async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
     // Then the technician plans from where the arm stopped, and it runs to the end.
     let (s, p3) = tech.post("/api/plans", again).await;
     assert_eq!(s, 201, "{p3}");
-    let id3 = p3["id"].as_str().expect("id");
-    let (s, v) = tech
-        .post(
-            &format!("/api/plans/{id3}/approve"),
-            json!({"hash": p3["hash"]}),
-        )
-        .await;
-    assert_eq!(s, 200, "{v}");
-    let (s, v) = tech
-        .post(&format!("/api/plans/{id3}/execute"), json!({}))
-        .await;
-    assert_eq!(s, 200, "{v}");
+    approve_and_execute(&tech, &p3).await;
     let end = tech.wait_phase(&["verified", "aborted"], 60).await;
     assert!(end == "verified" || end == "aborted", "{end}");
     assert_ne!(

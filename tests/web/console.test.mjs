@@ -139,6 +139,15 @@ async function recoverAndPlan(page, joint, trueAngle, speedPct) {
   return r;
 }
 
+/** Presses the approve button for `ms` milliseconds (the mouse stays on it). */
+async function holdApprove(page, ms) {
+  const box = await page.locator('#do-approve').boundingBox();
+  await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+  await page.mouse.down();
+  await page.waitForTimeout(ms);
+  await page.mouse.up();
+}
+
 async function stage(scenarioId) {
   if (!trainer) {
     trainer = await openAs(browser, server.url, 'train');
@@ -197,17 +206,11 @@ test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, ver
   await shot(viewer, '04-viewer-cannot-approve');
 
   // Hold-to-confirm: a short press approves nothing; 1.5 s of pressure does.
-  const box = await tech.locator('#do-approve').boundingBox();
-  await tech.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
-  await tech.mouse.down();
-  await tech.waitForTimeout(400);
-  await tech.mouse.up();
+  await holdApprove(tech, 400);
   await tech.waitForTimeout(1500);
   assert.equal((await stateOf(tech)).workflow.phase, 'plan_previewed', 'a short press approved');
   assert.match(await tech.textContent('#do-approve'), new RegExp(`Hold to approve ${id} .*${hash.slice(0, 12)}`));
-  await tech.mouse.down();
-  await tech.waitForTimeout(1800);
-  await tech.mouse.up();
+  await holdApprove(tech, 1800);
   await phase(tech, 'approved');
   await tech.click('#do-execute');
   await phase(tech, 'executing');
@@ -222,11 +225,7 @@ test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, ver
 test('e-stop halts a running plan', async () => {
   await stage('j4');
   await recoverAndPlan(tech, 4, 200, 10);
-  const box = await tech.locator('#do-approve').boundingBox();
-  await tech.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
-  await tech.mouse.down();
-  await tech.waitForTimeout(1800);
-  await tech.mouse.up();
+  await holdApprove(tech, 1800);
   await phase(tech, 'approved');
   await tech.click('#do-execute');
   await phase(tech, 'executing');
