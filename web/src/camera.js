@@ -104,12 +104,6 @@ function polygon(ctx, pts) {
 export function drawOverlay(ctx, o) {
   ctx.save();
   ctx.lineWidth = 2;
-  if (o.predicted_corners_px) {
-    ctx.setLineDash([6, 4]);
-    ctx.strokeStyle = '#22d3ee';
-    polygon(ctx, o.predicted_corners_px);
-    ctx.setLineDash([]);
-  }
   ctx.font = 'bold 16px system-ui, sans-serif';
   for (const t of o.tags || []) {
     ctx.strokeStyle = '#4ade80';
@@ -117,6 +111,13 @@ export function drawOverlay(ctx, o) {
     const [x, y] = t.corners_px[3];
     ctx.fillStyle = '#4ade80';
     ctx.fillText(`id ${t.id}`, x, y - 6);
+  }
+  // Dashed over the seen outline, so that both show where they agree.
+  if (o.predicted_corners_px) {
+    ctx.setLineDash([5, 5]);
+    ctx.strokeStyle = '#22d3ee';
+    polygon(ctx, o.predicted_corners_px);
+    ctx.setLineDash([]);
   }
   if (o.axes_px) {
     const [origin, ...tips] = o.axes_px;
