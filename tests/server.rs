@@ -158,6 +158,10 @@ impl Client {
         self.call(reqwest::Method::GET, path, None).await
     }
 
+    async fn delete(&self, path: &str) -> (u16, Value) {
+        self.call(reqwest::Method::DELETE, path, None).await
+    }
+
     async fn phase(&self) -> String {
         self.get("/api/state").await.1["workflow"]["phase"]
             .as_str()
@@ -406,18 +410,92 @@ async fn the_workflow_from_fault_to_verified_execution() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_papers_case_plans_but_cannot_be_approved() {
-    // Joint 3 stuck at 50 deg: the place point is out of the locked arm's reach (docs/KINEMATICS.md).
+async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_that_validates() {
+    // The paper's Fig. 6: joint 3 stuck at 50 deg, pick at A, place at C. With the elbow fixed
+    // there C is out of reach and the tool cannot point down above it (docs/KINEMATICS.md): the
+    // plan fails closed, cannot be approved, and no place within 5 cm is offered.
     let _one = ONE_AT_A_TIME.lock().await;
     let server = setup("paper");
     let tech = Client::login(&server.base, "tech").await;
     let train = Client::login(&server.base, "train").await;
     let (id, hash, plan) = drive_to_preview(&tech, &train, 3, 50.0).await;
     assert_eq!(plan["ok"], false);
+    let reason = plan["plans"]["adapted"]["report"]["reasons"][0]
+        .as_str()
+        .unwrap_or("");
+    assert!(reason.contains("the place point"), "{reason}");
+    assert!(plan["offer"].is_null(), "{plan}");
     let (s, v) = tech
         .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))
         .await;
     assert_error(s, &v, 409, "failed validation");
+
+    // Joint 4 stuck at 200 deg, and a place at the far edge of the table, just beyond the locked
+    // arm's reach: refused, with the nearest place that validates (toward the base, at the same
+    // height), which the technician previews, approves and runs to verified.
+    let (s, v) = train.delete("/api/faults").await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(tech.wait_phase(&["normal"], 10).await, "normal");
+    let (_, _, plan) = drive_to_preview(&tech, &train, 4, 200.0).await;
+    assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
+    let asked = [-0.23, -0.73, 0.03];
+    let (s, far) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": asked, "speed_scale": 0.5}),
+        )
+        .await;
+    assert_eq!(s, 201, "{far}");
+    assert_eq!(far["ok"], false, "{}", far["plans"]["adapted"]["report"]);
+    let offer = &far["offer"];
+    assert_eq!(offer["task"], "pick_and_place", "{far}");
+    assert_eq!(offer["direction"], "toward_base");
+    assert_eq!(offer["pick_m"], json!([0.16, -0.25, 0.02]));
+    let moved = offer["moved_mm"].as_f64().expect("moved_mm");
+    assert!(moved > 0.9 && moved < 30.0, "{offer}");
+    let place: Vec<f64> = offer["place_m"]
+        .as_array()
+        .expect("place_m")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
+    assert!(
+        (place[2] - asked[2]).abs() < 1e-9,
+        "at the asked height: {offer}"
+    );
+    assert!(
+        (asked[0].hypot(asked[1]) - place[0].hypot(place[1]) - moved * 1e-3).abs() < 2e-4,
+        "straight toward the base's axis: {offer}"
+    );
+    assert!(offer["detail"].as_str().unwrap_or("").contains("toward"));
+    // The stored preview carries the offer too; nothing was planned or approved by itself.
+    let far_id = far["id"].as_str().expect("id");
+    let stored = tech.get(&format!("/api/plans/{far_id}")).await.1;
+    assert_eq!(stored["plans"]["offer"], *offer);
+    assert_eq!(tech.phase().await, "plan_previewed");
+    let (s, near) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "pick_and_place", "pick_m": offer["pick_m"], "place_m": offer["place_m"], "speed_scale": 0.5}),
+        )
+        .await;
+    assert_eq!(s, 201, "{near}");
+    assert_eq!(near["ok"], true, "{}", near["plans"]["adapted"]["report"]);
+    assert!(near["offer"].is_null());
+    let report = &near["plans"]["adapted"]["report"];
+    assert!(report["task_position_error_mm"].as_f64().expect("mm") <= 1.0);
+    // The refused plan stays refused; the new one goes through.
+    let (s, v) = tech
+        .post(
+            &format!("/api/plans/{far_id}/approve"),
+            json!({"hash": far["hash"]}),
+        )
+        .await;
+    assert_eq!(s, 409, "{v}");
+    approve_and_execute(&tech, &near).await;
+    let end = tech.wait_phase(&["verified", "aborted"], 60).await;
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(end, "verified", "{st}");
     // An e-stop after the preview makes any plan stale: preview again before approving.
     let (s, plan) = tech
         .post(

@@ -23,13 +23,8 @@ after(async () => {
 /** Pixels of the 3D canvas that are the arm's dark body (not background, not grid). */
 async function armPixels(page) {
   return page.evaluate(() => {
-    const src = document.querySelector('#scene');
-    const c = document.createElement('canvas');
-    c.width = src.width;
-    c.height = src.height;
-    const g = c.getContext('2d');
-    g.drawImage(src, 0, 0);
-    const d = g.getImageData(0, 0, c.width, c.height).data;
+    const c = window.vlink.scene.snapshot();
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
     let n = 0;
     for (let i = 0; i < d.length; i += 4) if (d[i] < 150 && d[i + 1] < 150 && d[i + 2] < 170) n += 1;
     return { n, total: c.width * c.height };
@@ -96,7 +91,7 @@ test('camera frames arrive and change', async () => {
 });
 
 /** Technician: from a staged fault to a previewed plan, through the UI. Returns the recovery. */
-async function recoverAndPlan(page, joint, trueAngle, speedPct) {
+async function recoverAndPlan(page, joint, trueAngle, speedPct, preset = null) {
   try {
     await phase(page, 'fault_suspected');
   } catch (e) {
@@ -131,6 +126,7 @@ async function recoverAndPlan(page, joint, trueAngle, speedPct) {
     return { scroll: tab.scrollWidth, client: tab.clientWidth, right: b.right, tabRight: t.right };
   });
   assert.ok(fit.scroll <= fit.client && fit.right <= fit.tabRight + 1, `the plan form overflows: ${JSON.stringify(fit)}`);
+  if (preset) await page.selectOption('#plan-preset', preset);
   await page.fill('#plan-speed', String(speedPct));
   await page.click('#do-plan');
   await phase(page, 'plan_previewed');
@@ -173,6 +169,7 @@ test('the paper scenario (joint 3 at 50 deg, A to C): recovered, planned, and re
   assert.match(text, /cannot be approved/);
   assert.match(text, /place point/);
   assert.equal(await tech.$('#do-approve'), null, 'an approve button for a failed plan');
+  assert.equal(await tech.$('#plan-offer'), null, 'no place within 5 cm validates, none is offered');
   // The three paths are in the 3D view.
   assert.equal(await tech.evaluate(() => window.vlink.scene.paths.children.length), 3);
   await shot(tech, '02-paper-case-refused');
@@ -222,9 +219,45 @@ test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, ver
   await shot(tech, '06-verified');
 });
 
+test('a place beyond the reach: refused, and the offered nearest place clicked through to verified', async () => {
+  // Joint 4 locked at 200 deg again, from home; the task places at the far edge of the table.
+  await stage('j4');
+  await recoverAndPlan(tech, 4, 200, 50);
+  await tech.click('#action details summary');
+  const place = '#action details .plan-form fieldset[data-name=place] input';
+  await tech.locator(place).nth(0).fill('-0.23');
+  await tech.locator(place).nth(1).fill('-0.73');
+  await tech.locator(place).nth(2).fill('0.03');
+  await tech.fill('#action details #plan-speed', '50');
+  const before = await tech.evaluate(() => window.vlink.S.state.workflow.current_plan);
+  await tech.click('#action details #do-plan');
+  await tech.waitForFunction((old) => window.vlink.S.plan && window.vlink.S.plan.id !== old
+    && window.vlink.S.plan.id === window.vlink.S.state.workflow.current_plan, before);
+  const refused = await tech.evaluate(() => window.vlink.S.plan);
+  assert.ok(refused.plans.offer, `no offer: ok=${refused.ok} ${JSON.stringify(refused.plans.adapted.report.reasons)} from ${JSON.stringify(refused.plans.adapted.waypoints[0].q_deg)}`);
+  await tech.waitForSelector('#plan-offer');
+  assert.equal(refused.ok, false);
+  assert.equal(await tech.$('#do-approve'), null, 'an approve button for a failed plan');
+  assert.match(await tech.textContent('#plan-offer'), /nearest place that validates is .* mm toward the arm's base/);
+  await shot(tech, '06b-beyond-reach-offered');
+  await tech.click('#do-plan-offer');
+  await tech.waitForFunction((old) => window.vlink.S.plan && window.vlink.S.plan.id !== old
+    && window.vlink.S.plan.id === window.vlink.S.state.workflow.current_plan, refused.id);
+  const near = await tech.evaluate(() => window.vlink.S.plan);
+  assert.equal(near.ok, true);
+  assert.deepEqual(near.plans.adapted.waypoints.at(-1).target_position_m.slice(0, 2), refused.plans.offer.place_m.slice(0, 2));
+  await tech.waitForSelector('#do-approve');
+  await holdApprove(tech, 1800);
+  await phase(tech, 'approved');
+  await tech.click('#do-execute');
+  await phase(tech, 'verified', 90000);
+  assert.equal((await stateOf(tech)).workflow.verification.verified, true);
+  await shot(tech, '06c-offered-place-verified');
+});
+
 test('e-stop halts a running plan', async () => {
   await stage('j4');
-  await recoverAndPlan(tech, 4, 200, 10);
+  await recoverAndPlan(tech, 4, 200, 10, 'j4'); // the form keeps the last task asked: A to C again
   await holdApprove(tech, 1800);
   await phase(tech, 'approved');
   await tech.click('#do-execute');

@@ -481,7 +481,23 @@ function planDecision(wf) {
   if (!isTech()) {
     parts.push(el('p', { class: 'muted' }, 'A technician approves plans; you are watching.'));
   } else if (!doc.ok) {
-    parts.push(el('p', { class: 'warn' }, 'This plan failed validation: it cannot be approved. Change the task and plan again.'), planForm());
+    parts.push(el('p', { class: 'warn' }, 'This plan failed validation: it cannot be approved. Change the task and plan again.'));
+    const offer = doc.plans.offer;
+    if (offer) {
+      // A nearby task that validates: planned only when the technician asks, as a new preview to
+      // check and approve like any other.
+      const body = offer.task === 'point_to_point'
+        ? { task: 'point_to_point', target_m: offer.target_m }
+        : { task: 'pick_and_place', pick_m: offer.pick_m, place_m: offer.place_m };
+      body.speed_scale = S.task?.speed_scale ?? 0.1;
+      parts.push(el('div', { class: 'offer', id: 'plan-offer' },
+        el('p', {}, `vlink found a task nearby that validates: ${offer.detail}.`),
+        button(`Preview it (${offer.task === 'point_to_point' ? 'target' : 'place'} moved ${fmt(offer.moved_mm, 0)} mm)`, { class: 'primary big', id: 'do-plan-offer' }, (e) => {
+          S.task = body;
+          return act(e.target, () => api('POST', '/api/plans', body));
+        })));
+    }
+    parts.push(planForm());
   } else {
     parts.push(holdButton(doc), el('details', {}, el('summary', {}, 'Plan again instead'), planForm()));
   }

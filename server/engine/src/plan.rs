@@ -638,6 +638,96 @@ pub fn compare(
     })
 }
 
+/// A task near the one asked that validates, offered when the asked one does not. The task's
+/// last point (the place point, or the point-to-point target) is moved horizontally, at its own
+/// height, toward or away from the base's vertical axis: with a joint locked the arm's reach is a
+/// shell around the shoulder, and a point beyond it (or inside it) comes within it that way. It
+/// is an offer for a technician to plan and approve, never applied by itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NearbyTask {
+    /// The asked task with its last point moved.
+    pub task: Task,
+    /// The moved point, base frame, m (to 0.1 mm, so that a request echoing it plans the same).
+    pub point_m: Vector3<f64>,
+    /// How far the point moved, m.
+    pub moved_m: f64,
+    /// Toward the base's axis (the asked point was beyond the reach) or away from it.
+    pub toward_base: bool,
+    /// The validated plan for `task` (`report.ok`).
+    pub plan: Plan,
+}
+
+/// How far [`nearest_valid_task`] looks when vlink offers a nearby task, m.
+pub const OFFER_MAX_MOVE_M: f64 = 0.05;
+
+/// The least move of `task`'s last point, up to `max_move_m` and to the millimetre, after which
+/// `plan` validates (see [`NearbyTask`]); `None` when no such move is found. The search plans
+/// every 4 mm in both directions, then each millimetre of the first interval that validates.
+pub fn nearest_valid_task(
+    robot: &Robot,
+    start: &Joints,
+    task: &Task,
+    locks: &Locks,
+    opts: &PlanOptions,
+    max_move_m: f64,
+) -> Result<Option<NearbyTask>, PlanError> {
+    if !(max_move_m.is_finite() && max_move_m > 0.0) {
+        return Err(PlanError::Invalid(format!(
+            "the largest move must be a positive number, got {max_move_m}"
+        )));
+    }
+    let point = match *task {
+        Task::PickAndPlace { place_m, .. } => place_m,
+        Task::PointToPoint { target_m } => target_m,
+    };
+    check_point("task", &point)?;
+    let radial = Vector3::new(point.x, point.y, 0.0);
+    if radial.norm() < 1e-3 {
+        return Ok(None); // on the base's axis: no horizontal direction to or from it
+    }
+    let inward = -radial.normalize();
+    let moved = |to: Vector3<f64>| match *task {
+        Task::PickAndPlace { pick_m, .. } => Task::PickAndPlace {
+            pick_m,
+            place_m: to,
+        },
+        Task::PointToPoint { .. } => Task::PointToPoint { target_m: to },
+    };
+    // The point `mm` millimetres along the direction, rounded to 0.1 mm, and its plan if it
+    // validates.
+    let attempt = |mm: u32, toward_base: bool| -> Result<Option<NearbyTask>, PlanError> {
+        let sign = if toward_base { 1.0 } else { -1.0 };
+        let to = (point + inward * (sign * f64::from(mm) * 1e-3)).map(|v| (v * 1e4).round() / 1e4);
+        let t = moved(to);
+        let p = plan(robot, start, &t, locks, opts)?;
+        Ok(p.report.ok.then(|| NearbyTask {
+            task: t,
+            point_m: to,
+            moved_m: (to - point).norm(),
+            toward_base,
+            plan: p,
+        }))
+    };
+    const COARSE_MM: u32 = 4;
+    let max_mm = (max_move_m * 1e3).floor() as u32;
+    let mut mm = COARSE_MM.min(max_mm.max(1));
+    while mm <= max_mm.max(1) {
+        for toward_base in [true, false] {
+            if let Some(found) = attempt(mm, toward_base)? {
+                // The interval's first millimetre that validates; `found` validates.
+                for fine in (mm.saturating_sub(COARSE_MM - 1)).max(1)..mm {
+                    if let Some(better) = attempt(fine, toward_base)? {
+                        return Ok(Some(better));
+                    }
+                }
+                return Ok(Some(found));
+            }
+        }
+        mm += COARSE_MM;
+    }
+    Ok(None)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -715,6 +805,97 @@ mod tests {
             .waypoints
             .iter()
             .all(|w| w.q[2] == 50f64.to_radians()));
+    }
+
+    #[test]
+    fn a_table2_cell_just_out_of_tolerance_is_offered_the_nearest_place_that_validates() {
+        // Joint 4 stuck at 70 deg: above C the tool cannot point within 20 deg of vertical, a
+        // millimetre nearer the base it can. The offer moves the place toward the base at C's
+        // height, the pick untouched, and its plan validates.
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        let lock = Locks::one(&robot, 4, 70f64.to_radians()).expect("lock");
+        let start = lock.apply(robot.home);
+        assert!(
+            !plan(&robot, &start, &paper_task(), &lock, &opts)
+                .expect("valid")
+                .report
+                .ok
+        );
+        let near = nearest_valid_task(&robot, &start, &paper_task(), &lock, &opts, 0.05)
+            .expect("valid request")
+            .expect("a place within 5 cm validates");
+        assert!(near.toward_base);
+        assert!(
+            near.moved_m > 0.0009 && near.moved_m < 0.003,
+            "moved {} m",
+            near.moved_m
+        );
+        assert!((near.point_m.z - scenario::POINT_C.z).abs() < 1e-9);
+        let radial = |p: &Vector3<f64>| p.xy().norm();
+        assert!(
+            (radial(&scenario::POINT_C) - radial(&near.point_m) - near.moved_m).abs() < 2e-4,
+            "a move straight toward the base's axis"
+        );
+        assert_eq!(
+            near.task,
+            Task::PickAndPlace {
+                pick_m: scenario::POINT_A,
+                place_m: near.point_m
+            }
+        );
+        assert!(near.plan.report.ok, "{:?}", near.plan.report.reasons);
+        // The least move to the millimetre: one millimetre less does not validate.
+        let less = near.point_m + (scenario::POINT_C - near.point_m).normalize() * 1e-3;
+        let shorter = plan(
+            &robot,
+            &start,
+            &Task::PickAndPlace {
+                pick_m: scenario::POINT_A,
+                place_m: less,
+            },
+            &lock,
+            &opts,
+        )
+        .expect("valid");
+        assert!(!shorter.report.ok);
+        // The release happens at the moved point.
+        let release = near
+            .plan
+            .waypoints
+            .iter()
+            .find(|w| w.segment == Segment::Release)
+            .expect("a release");
+        assert!((release.target_position_m - near.point_m).norm() < 1e-12);
+        assert!(
+            (robot.fk(&release.q_actual).translation.vector - near.point_m).norm()
+                <= opts.position_tolerance_m
+        );
+    }
+
+    #[test]
+    fn no_nearby_task_is_invented_when_none_validates() {
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        let lock = Locks::one(&robot, 3, 50f64.to_radians()).expect("lock");
+        let start = lock.apply(robot.home);
+        let far = Task::PointToPoint {
+            target_m: Vector3::new(0.9, -0.9, 0.3),
+        };
+        assert_eq!(
+            nearest_valid_task(&robot, &start, &far, &lock, &opts, 0.02).expect("valid"),
+            None
+        );
+        // The paper's Fig. 6 case: with the elbow fixed at 50 deg the tool cannot point down
+        // anywhere within 5 cm of C at C's height (about 60 deg off above C itself).
+        assert_eq!(
+            nearest_valid_task(&robot, &start, &paper_task(), &lock, &opts, 0.05).expect("valid"),
+            None
+        );
+        assert!(matches!(
+            nearest_valid_task(&robot, &start, &far, &lock, &opts, f64::NAN),
+            Err(PlanError::Invalid(_))
+        ));
     }
 
     #[test]

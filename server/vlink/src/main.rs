@@ -545,10 +545,27 @@ fn run(command: Command) -> Result<(), Failure> {
             let opts = plan_options(&p)?;
             let c =
                 plan::compare(&robot, &start, &task, &locks, &opts).map_err(|e| e.to_string())?;
+            let offer = if c.adapted.report.ok {
+                None
+            } else {
+                plan::nearest_valid_task(
+                    &robot,
+                    &start,
+                    &task,
+                    &locks,
+                    &opts,
+                    plan::OFFER_MAX_MOVE_M,
+                )
+                .map_err(|e| e.to_string())?
+            };
+            let out = wire::Comparison::new(&robot, &c, offer.as_ref());
             if json {
-                return print_json(&wire::Comparison::new(&robot, &c));
+                return print_json(&out);
             }
             print_comparison(&robot, &task, &locks, &c);
+            if let Some(o) = &out.offer {
+                println!("offer: {}", o.detail);
+            }
             Ok(())
         }
         Command::Sweep {

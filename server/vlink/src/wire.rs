@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 use vlink_engine::ik::IkSolution;
-use vlink_engine::plan::{Gripper, Plan, PlanComparison, Waypoint};
+use vlink_engine::plan::{Gripper, NearbyTask, Plan, PlanComparison, Task, Waypoint};
 use vlink_engine::pose::to_rpy;
 use vlink_engine::scenario::SweepCell;
 use vlink_engine::{Robot, ValidationReport};
@@ -243,15 +243,89 @@ pub struct Comparison {
     pub unadapted: PlanOut,
     /// The plan for the locked arm.
     pub adapted: PlanOut,
+    /// When the adapted plan fails: the nearest task found that validates, to plan and approve
+    /// if the technician judges it fit.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub offer: Option<Offer>,
 }
 
 impl Comparison {
-    /// From the engine's comparison.
-    pub fn new(robot: &Robot, c: &PlanComparison) -> Self {
+    /// From the engine's comparison and, when the adapted plan failed, the nearby task found.
+    pub fn new(robot: &Robot, c: &PlanComparison, offer: Option<&NearbyTask>) -> Self {
         Self {
             healthy: PlanOut::new(robot, &c.healthy),
             unadapted: PlanOut::new(robot, &c.unadapted),
             adapted: PlanOut::new(robot, &c.adapted),
+            offer: offer.map(Offer::new),
+        }
+    }
+}
+
+/// A task near the asked one that validates (its last point moved at the same height).
+#[derive(Debug, Serialize)]
+pub struct Offer {
+    /// "pick_and_place" or "point_to_point", as the request.
+    pub task: &'static str,
+    /// The pick point, unchanged, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pick_m: Option<[f64; 3]>,
+    /// The moved place point, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub place_m: Option<[f64; 3]>,
+    /// The moved target, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_m: Option<[f64; 3]>,
+    /// How far the point moved, mm.
+    pub moved_mm: f64,
+    /// "toward_base" or "away_from_base".
+    pub direction: &'static str,
+    /// In plain words.
+    pub detail: String,
+}
+
+impl Offer {
+    /// From the engine's nearby task.
+    pub fn new(n: &NearbyTask) -> Self {
+        let p = n.point_m;
+        let (task, pick_m, place_m, target_m, what) = match n.task {
+            Task::PickAndPlace { pick_m, place_m } => (
+                "pick_and_place",
+                Some(pick_m.into()),
+                Some(place_m.into()),
+                None,
+                "place",
+            ),
+            Task::PointToPoint { target_m } => (
+                "point_to_point",
+                None,
+                None,
+                Some(target_m.into()),
+                "target",
+            ),
+        };
+        let toward = if n.toward_base {
+            "toward the arm's base"
+        } else {
+            "away from the arm's base"
+        };
+        Self {
+            task,
+            pick_m,
+            place_m,
+            target_m,
+            moved_mm: n.moved_m * 1e3,
+            direction: if n.toward_base {
+                "toward_base"
+            } else {
+                "away_from_base"
+            },
+            detail: format!(
+                "the nearest {what} that validates is ({:.4}, {:.4}, {:.4}) m, {:.1} mm {toward} at the same height; plan it there only if the part and the cell allow it",
+                p.x,
+                p.y,
+                p.z,
+                n.moved_m * 1e3
+            ),
         }
     }
 }

@@ -13,7 +13,7 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 use sha2::Digest;
 use std::sync::Arc;
-use vlink_engine::plan::{compare, PlanOptions, Task};
+use vlink_engine::plan::{compare, nearest_valid_task, PlanOptions, Task, OFFER_MAX_MOVE_M};
 use vlink_engine::recover::{self, Cell, Frame, Unknown};
 use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
 use vlink_engine::Locks;
@@ -671,11 +671,21 @@ pub async fn create_plan(
         speed_scale,
         ..PlanOptions::default()
     };
-    let c = tokio::task::spawn_blocking(move || compare(&robot, &start, &task, &locks, &opts))
-        .await
-        .map_err(AppError::internal)?
-        .map_err(|e| AppError::bad_request("invalid_task", e.to_string()))?;
-    let wire = crate::wire::Comparison::new(&state.robot, &c);
+    // When the adapted plan fails, the nearest task found that validates is offered with it: a
+    // new request for the technician to preview and approve, never applied here.
+    let (c, offer) = tokio::task::spawn_blocking(move || {
+        let c = compare(&robot, &start, &task, &locks, &opts)?;
+        let offer = if c.adapted.report.ok {
+            None
+        } else {
+            nearest_valid_task(&robot, &start, &task, &locks, &opts, OFFER_MAX_MOVE_M)?
+        };
+        Ok::<_, vlink_engine::plan::PlanError>((c, offer))
+    })
+    .await
+    .map_err(AppError::internal)?
+    .map_err(|e| AppError::bad_request("invalid_task", e.to_string()))?;
+    let wire = crate::wire::Comparison::new(&state.robot, &c, offer.as_ref());
     let json = serde_json::to_value(&wire).map_err(AppError::internal)?;
     let hash = format!(
         "{:x}",
@@ -734,7 +744,9 @@ pub async fn create_plan(
     )?;
     Ok((
         StatusCode::CREATED,
-        Json(json!({"id": id, "hash": hash, "ok": c.adapted.report.ok, "plans": json})),
+        Json(
+            json!({"id": id, "hash": hash, "ok": c.adapted.report.ok, "plans": json, "offer": json.get("offer")}),
+        ),
     ))
 }
 
