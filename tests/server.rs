@@ -308,12 +308,20 @@ async fn the_workflow_from_fault_to_verified_execution() {
     let end = tech.wait_phase(&["verified", "aborted"], 60).await;
     let st = tech.get("/api/state").await.1;
     assert_eq!(end, "verified", "{st}");
+    let ver = &st["workflow"]["verification"];
+    assert!(ver["reprojection_px"].as_f64().expect("px") < 3.0, "{ver}");
+    // The camera puts the tool, through the virtual link, where the model does; the arm ended on
+    // the plan's last waypoint, the tool on its target.
     assert!(
-        st["workflow"]["verification"]["reprojection_px"]
-            .as_f64()
-            .expect("px")
-            < 3.0
+        ver["tool_vs_model_mm"].as_f64().expect("mm") <= 10.0,
+        "{ver}"
     );
+    assert!(
+        ver["end_joint_error_deg"].as_f64().expect("deg") < 0.115,
+        "{ver}"
+    );
+    assert!(ver["end_error_mm"].as_f64().expect("mm") <= 1.0, "{ver}");
+    eprintln!("verification: {ver}");
     // The recovery's frames come out as a bundle that `vlink recover` reproduces off-line.
     let rec = tech.get("/api/recovery").await.1;
     let recording = tech.get("/api/audit").await.1["entries"]
@@ -496,6 +504,14 @@ async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_
     let end = tech.wait_phase(&["verified", "aborted"], 60).await;
     let st = tech.get("/api/state").await.1;
     assert_eq!(end, "verified", "{st}");
+    let ver = &st["workflow"]["verification"];
+    assert!(ver["reprojection_px"].as_f64().expect("px") < 3.0, "{ver}");
+    assert!(
+        ver["tool_vs_model_mm"].as_f64().expect("mm") <= 10.0,
+        "{ver}"
+    );
+    assert!(ver["end_error_mm"].as_f64().expect("mm") <= 1.0, "{ver}");
+    eprintln!("verification: {ver}");
     // An e-stop after the preview makes any plan stale: preview again before approving.
     let (s, plan) = tech
         .post(

@@ -98,7 +98,6 @@ async function measure(page, secs) {
       age_p95_ms: ages[Math.floor(ages.length * 0.95)],
       renders_3d_per_s: (window.vlink.scene.renders - r0) / s,
       min_interval_ms: window.vlink.scene.minIntervalMs,
-      pixel_scale: window.vlink.scene.pixelScale,
     };
   }, secs);
 }

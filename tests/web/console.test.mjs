@@ -216,6 +216,9 @@ test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, ver
   const v = (await stateOf(tech)).workflow.verification;
   assert.equal(v.verified, true);
   assert.match(await tech.textContent('#action'), /Verified/);
+  assert.match(await tech.textContent('#action'), /the tool \d+\.\d mm \(median\) from where the model does/);
+  assert.match(await tech.textContent('#verified-end'), /ended on the plan's last waypoint/);
+  assert.ok(v.tool_vs_model_mm <= v.tolerance_mm && v.end_error_mm <= 1, JSON.stringify(v));
   await shot(tech, '06-verified');
 });
 

@@ -365,7 +365,9 @@ function renderAction(doc) {
     case 'verified': {
       const v = wf.verification || {};
       parts.push(el('h2', { class: 'good' }, 'Verified: the tool reached its target'),
-        el('p', {}, `The camera saw the tag in ${v.frames} frames of the execution; it was ${fmt(v.median_px, 1)} px (median, worst ${fmt(v.max_px, 1)} px) from where the calibration and the recovered angle put it.`));
+        el('p', {}, `The camera saw the tag in ${v.frames} frames of the execution; it was ${fmt(v.median_px, 1)} px (median, worst ${fmt(v.max_px, 1)} px) from where the calibration and the recovered angle put it, and the tool ${fmt(v.tool_vs_model_mm, 1)} mm (median) from where the model does (tolerance ${fmt(v.tolerance_mm, 0)} mm).`),
+        el('p', { id: 'verified-end' }, `The arm ended on the plan's last waypoint (${fmt(v.end_joint_error_deg, 3)}°), the tool ${fmt(v.end_error_mm, 1)} mm from its target`
+          + (Number.isFinite(v.end_camera_error_mm) ? `; the camera puts it ${fmt(v.end_camera_error_mm, 1)} mm from it.` : '; the camera does not see the tag there.')));
       parts.push(...nextMove());
       break;
     }

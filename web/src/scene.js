@@ -18,9 +18,7 @@ export class ArmScene {
     // No preserved drawing buffer (it costs a copy per frame); `snapshot()` renders and reads
     // in one go for whoever needs the pixels.
     this.renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
-    this.fullPixelRatio = Math.min(window.devicePixelRatio || 1, 2);
-    this.pixelScale = 1;
-    this.renderer.setPixelRatio(this.fullPixelRatio);
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
     this.scene = new THREE.Scene();
     this.scene.background = new THREE.Color(0xeef1f5);
     this.camera = new THREE.PerspectiveCamera(45, 1, 0.01, 20);
@@ -56,50 +54,28 @@ export class ArmScene {
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
     // A governor for machines without a GPU (software WebGL and compositing): when the page's
-    // frames come slower than about 40 per second while the view is drawing, the moving view is
-    // drawn at a lower resolution (down to 0.5) and then less often (down to 8 Hz), so that the
-    // camera feed and the streams keep their pace; once the arm rests for half a second the view
-    // is drawn once more at full resolution. On a GPU the page keeps the display's rate and the
-    // view renders at it, sharp.
+    // frames come slower than about 40 per second while the view is drawing, the view is drawn
+    // less often (down to 8 Hz) so that the camera feed and the streams keep their pace; on a
+    // GPU the page keeps the display's rate and the view renders at it. (Drawing at a lower
+    // resolution instead was measured and did not help: the cost is per draw, not per pixel.)
     this.minIntervalMs = 0;
     let lastRender = 0;
     let lastFrame = 0;
-    let lastAdapt = 0;
     let frameMs = 16;
     const loop = (now) => {
       if (lastFrame) frameMs = 0.9 * frameMs + 0.1 * (now - lastFrame);
       lastFrame = now;
-      if (!this.dirty && this.pixelScale < 1 && now - lastRender > 500) {
-        this.setPixelScale(1); // at rest: one sharp frame
-      }
       if (this.dirty && now - lastRender >= this.minIntervalMs) {
-        // Adapt before drawing (a resized canvas is blank until drawn), at most every 300 ms.
-        if (now - lastAdapt > 300) {
-          lastAdapt = now;
-          if (frameMs > 25) {
-            if (this.pixelScale > 0.5) this.setPixelScale(Math.max(0.5, this.pixelScale - 0.1), false);
-            else this.minIntervalMs = Math.min(125, this.minIntervalMs + 10);
-          } else if (frameMs < 20) {
-            if (this.minIntervalMs > 0) this.minIntervalMs = Math.max(0, this.minIntervalMs - 5);
-            else if (this.pixelScale < 1) this.setPixelScale(Math.min(1, this.pixelScale + 0.1), false);
-          }
-        }
         this.dirty = false;
         lastRender = now;
         this.renderer.render(this.scene, this.camera);
         this.renders += 1;
+        this.minIntervalMs = frameMs > 25 ? Math.min(125, this.minIntervalMs + 10) : Math.max(0, this.minIntervalMs - 5);
       }
       this.frameMs = frameMs;
       requestAnimationFrame(loop);
     };
     requestAnimationFrame(loop);
-  }
-
-  /** Draws the view at `scale` of its full resolution (and, by default, asks for a frame). */
-  setPixelScale(scale, render = true) {
-    this.pixelScale = scale;
-    this.renderer.setPixelRatio(this.fullPixelRatio * scale);
-    this.resize(render);
   }
 
   /** Renders now and copies the view into a new 2D canvas (for tests and screenshots). */
@@ -117,13 +93,13 @@ export class ArmScene {
     this.dirty = true;
   }
 
-  resize(render = true) {
+  resize() {
     const w = this.canvas.clientWidth || 1;
     const h = this.canvas.clientHeight || 1;
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
-    if (render) this.requestRender();
+    this.requestRender();
   }
 
   /** Loads the arm from URDF text (twice: the live arm and the ghost). */

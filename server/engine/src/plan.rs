@@ -660,9 +660,13 @@ pub struct NearbyTask {
 /// How far [`nearest_valid_task`] looks when vlink offers a nearby task, m.
 pub const OFFER_MAX_MOVE_M: f64 = 0.05;
 
+/// The margin an offer keeps beyond the least move that validates, mm.
+pub const OFFER_MARGIN_MM: u32 = 2;
+
 /// The least move of `task`'s last point, up to `max_move_m` and to the millimetre, after which
-/// `plan` validates (see [`NearbyTask`]); `None` when no such move is found. The search plans
-/// every 4 mm in both directions, then each millimetre of the first interval that validates.
+/// `plan` validates, plus [`OFFER_MARGIN_MM`] (which must validate too; see [`NearbyTask`]);
+/// `None` when no such move is found. The search plans every 4 mm in both directions, then each
+/// millimetre of the first interval that validates, then the margin.
 pub fn nearest_valid_task(
     robot: &Robot,
     start: &Joints,
@@ -713,14 +717,20 @@ pub fn nearest_valid_task(
     let mut mm = COARSE_MM.min(max_mm.max(1));
     while mm <= max_mm.max(1) {
         for toward_base in [true, false] {
-            if let Some(found) = attempt(mm, toward_base)? {
-                // The interval's first millimetre that validates; `found` validates.
+            if attempt(mm, toward_base)?.is_some() {
+                // The interval's first millimetre that validates (`mm` does) ...
+                let mut least = mm;
                 for fine in (mm.saturating_sub(COARSE_MM - 1)).max(1)..mm {
-                    if let Some(better) = attempt(fine, toward_base)? {
-                        return Ok(Some(better));
+                    if attempt(fine, toward_base)?.is_some() {
+                        least = fine;
+                        break;
                     }
                 }
-                return Ok(Some(found));
+                // ... and the margin beyond it, so that the offer does not sit on the edge
+                // where the encoders' noise in the next start could tip it over.
+                if let Some(spared) = attempt(least + OFFER_MARGIN_MM, toward_base)? {
+                    return Ok(Some(spared));
+                }
             }
         }
         mm += COARSE_MM;
@@ -827,7 +837,7 @@ mod tests {
             .expect("a place within 5 cm validates");
         assert!(near.toward_base);
         assert!(
-            near.moved_m > 0.0009 && near.moved_m < 0.003,
+            near.moved_m > 0.0029 && near.moved_m < 0.005,
             "moved {} m",
             near.moved_m
         );
@@ -845,8 +855,10 @@ mod tests {
             }
         );
         assert!(near.plan.report.ok, "{:?}", near.plan.report.reasons);
-        // The least move to the millimetre: one millimetre less does not validate.
-        let less = near.point_m + (scenario::POINT_C - near.point_m).normalize() * 1e-3;
+        // The least move to the millimetre, plus the margin: one millimetre less than the
+        // least does not validate.
+        let toward_c = (scenario::POINT_C - near.point_m).normalize();
+        let less = near.point_m + toward_c * (f64::from(OFFER_MARGIN_MM) + 1.0) * 1e-3;
         let shorter = plan(
             &robot,
             &start,

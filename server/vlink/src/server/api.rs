@@ -1066,9 +1066,12 @@ pub async fn watch_cell(state: Arc<AppState>) {
     }
 }
 
-/// The camera's word on the execution: every frame in which it saw the tag while the plan ran
-/// is compared with where the calibration and the recovered angle put the tag for the joints
-/// the encoders read then. If the arm did what the model says all along, it reached its targets.
+/// The camera's word on the execution. For every frame in which it saw the tag while the plan
+/// ran: the tag against where the calibration and the recovered angle put it for the joints the
+/// encoders read then (px), and the tool where the virtual link puts it (base_from_camera, the
+/// tag's PnP pose, tag_from_tool) against where the model does (mm). At the end: the healthy
+/// joints on the plan's last waypoint, the tool there by the model against the plan's target,
+/// and, when the camera sees the tag at rest there, the tool by the camera against the target.
 fn verify(state: &AppState, id: &str) -> Value {
     let (cal, rec, plan) = match state.workflow.lock() {
         Ok(w) => (
@@ -1081,6 +1084,9 @@ fn verify(state: &AppState, id: &str) -> Value {
     let (Some(cal), Some(rec), Some(plan)) = (cal, rec, plan) else {
         return json!({"verified": false, "reason": "missing calibration, recovery or plan"});
     };
+    let Some(last_q) = plan.qs.last().copied() else {
+        return json!({"verified": false, "reason": "the plan has no waypoints"});
+    };
     let obs = state
         .cell
         .observations
@@ -1088,18 +1094,58 @@ fn verify(state: &AppState, id: &str) -> Value {
         .map(|o| o.clone())
         .unwrap_or_default();
     let cell = pipeline_cell(&cal, &state.cell.sim);
-    let mut errors: Vec<f64> = obs
-        .iter()
-        .filter_map(|o| {
-            let d = o.detection.as_ref()?;
-            let mut q = o.q_reading;
-            q[rec.joint - 1] = rec.angle_deg.to_radians();
-            let predicted = vlink_engine::camera::project_tag(
-                &cell.intrinsics,
-                &cell.camera_from_tag(&state.robot, &q, 0),
-                cell.tag_size_m,
-            )?;
-            Some(
+    let target = nalgebra::Vector3::from(plan.target_m);
+    judge(
+        &state.robot,
+        &cell,
+        rec.joint,
+        rec.angle_deg.to_radians(),
+        &last_q,
+        &target,
+        &obs,
+    )
+}
+
+/// The verdict of [`verify`] on what the camera and the encoders saw (`obs`, oldest first) for a
+/// plan ending on `last_q` at `target` (m), the arm's `joint` believed stuck at `angle` (rad).
+fn judge(
+    robot: &vlink_engine::Robot,
+    cell: &Cell,
+    joint: usize,
+    angle: f64,
+    last_q: &Joints,
+    target: &nalgebra::Vector3<f64>,
+    obs: &[vlink_vision::pipeline::Observed],
+) -> Value {
+    let believed = |o: &vlink_vision::pipeline::Observed| {
+        let mut q = o.q_reading;
+        q[joint - 1] = angle;
+        q
+    };
+    // The tool where the virtual link puts it, for a frame in which the camera saw the tag.
+    let camera_tool = |o: &vlink_vision::pipeline::Observed| {
+        let d = o.detection.as_ref()?;
+        let pose =
+            vlink_vision::pose::solve(&cell.intrinsics, &d.corners_opencv(), cell.tag_size_m)
+                .ok()?;
+        let base_from_tool = cell.hand_eye.base_from_camera
+            * pose.camera_from_tag
+            * cell.hand_eye.tool_from_tag.inverse();
+        Some(base_from_tool.translation.vector)
+    };
+    let mut px = Vec::new();
+    let mut tool_mm = Vec::new();
+    for o in obs {
+        let Some(d) = o.detection.as_ref() else {
+            continue;
+        };
+        let q = believed(o);
+        if let Some(predicted) = vlink_engine::camera::project_tag(
+            &cell.intrinsics,
+            &cell.camera_from_tag(robot, &q, 0),
+            cell.tag_size_m,
+        ) {
+            px.push(
                 (d.corners_opencv()
                     .iter()
                     .zip(&predicted)
@@ -1107,21 +1153,72 @@ fn verify(state: &AppState, id: &str) -> Value {
                     .sum::<f64>()
                     / 4.0)
                     .sqrt(),
-            )
-        })
-        .collect();
-    if errors.len() < 5 {
-        return json!({"verified": false, "frames": errors.len(), "reason": "the camera saw the tag in fewer than 5 frames of the execution"});
+            );
+        }
+        if let Some(p) = camera_tool(o) {
+            tool_mm.push((p - robot.fk(&q).translation.vector).norm() * 1e3);
+        }
     }
-    errors.sort_by(f64::total_cmp);
-    let median = errors[errors.len() / 2];
-    let worst = errors[errors.len() - 1];
+    if px.len() < 5 || tool_mm.len() < 5 {
+        return json!({"verified": false, "frames": px.len(), "reason": "the camera saw the tag in fewer than 5 frames of the execution"});
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (median_px, max_px) = (median(&mut px), px[px.len() - 1]);
+    let (median_tool_mm, max_tool_mm) = (median(&mut tool_mm), tool_mm[tool_mm.len() - 1]);
+    // The end: the frames at rest on the last waypoint (every healthy joint within 0.002 rad).
+    let healthy_dev = |o: &vlink_vision::pipeline::Observed| {
+        (0..N_JOINTS)
+            .filter(|&i| i + 1 != joint)
+            .map(|i| (nearest_turn(o.q_reading[i], last_q[i]) - last_q[i]).abs())
+            .fold(0.0, f64::max)
+    };
+    let end = obs.last();
+    let end_dev_rad = end.map_or(f64::INFINITY, healthy_dev);
+    let end_model_mm = end.map_or(f64::INFINITY, |o| {
+        (robot.fk(&believed(o)).translation.vector - target).norm() * 1e3
+    });
+    let mut end_camera_mm: Vec<f64> = obs
+        .iter()
+        .filter(|o| healthy_dev(o) < 2e-3)
+        .filter_map(|o| Some((camera_tool(o)? - target).norm() * 1e3))
+        .collect();
+    let end_camera = (!end_camera_mm.is_empty()).then(|| median(&mut end_camera_mm));
     // 3 px at 0.6 m is about 3 mm of the tag's position.
-    let ok = median < 3.0;
-    json!({"verified": ok, "frames": errors.len(), "frames_total": obs.len(), "median_px": median, "max_px": worst, "reprojection_px": median,
-           "target_m": plan.target_m,
-           "reason": if ok { Value::Null } else { json!(format!("the tag was {median:.1} px (median) from where the model puts it")) }})
+    let reason = if median_px >= 3.0 {
+        Some(format!(
+            "the tag was {median_px:.1} px (median) from where the model puts it"
+        ))
+    } else if median_tool_mm > TOOL_TOLERANCE_MM {
+        Some(format!("the camera put the tool {median_tool_mm:.1} mm (median) from where the model does (tolerance {TOOL_TOLERANCE_MM} mm)"))
+    } else if end_dev_rad >= 2e-3 {
+        Some(format!(
+            "the arm ended {:.2} deg from the plan's last waypoint",
+            end_dev_rad.to_degrees()
+        ))
+    } else if end_model_mm > 1.0 {
+        Some(format!(
+            "the tool ended {end_model_mm:.1} mm from the plan's target"
+        ))
+    } else {
+        end_camera.filter(|&e| e > TOOL_TOLERANCE_MM).map(|e| {
+            format!("at the end the camera puts the tool {e:.1} mm from its target (tolerance {TOOL_TOLERANCE_MM} mm)")
+        })
+    };
+    json!({"verified": reason.is_none(), "frames": px.len(), "frames_total": obs.len(),
+           "median_px": median_px, "max_px": max_px, "reprojection_px": median_px,
+           "tool_vs_model_mm": median_tool_mm, "tool_vs_model_max_mm": max_tool_mm,
+           "end_joint_error_deg": end_dev_rad.to_degrees(), "end_error_mm": end_model_mm,
+           "end_camera_error_mm": end_camera, "end_camera_frames": end_camera_mm.len(),
+           "tolerance_mm": TOOL_TOLERANCE_MM, "target_m": [target.x, target.y, target.z], "reason": reason})
 }
+
+/// How far the camera may put the tool from where the model does (and, when it sees the end,
+/// from the target), mm: the virtual link's own error (a 3 cm tag's PnP pose at about 0.6 m,
+/// 10 cm from the tool, and the hand-eye calibration) is a few millimetres (docs/API.md).
+const TOOL_TOLERANCE_MM: f64 = 10.0;
 
 /// The arm the server runs, as URDF (joint positions are actuator angles, rad): what the web
 /// console draws.
@@ -1246,4 +1343,144 @@ pub fn add_user(
         &format!("{name} as {role}"),
         None,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vlink_vision::detect::Detection;
+    use vlink_vision::pipeline::Observed;
+    use vlink_vision::sim::{SimCell, SimConfig};
+
+    /// A cell and an execution seen by it: the arm moves joint 1 and 2 by a few degrees from home
+    /// with joint 4 truly stuck at `true_deg` (its encoder dead, reading 0), the camera sees the
+    /// tag where `cell` puts it. The last `rest` frames are at the end.
+    fn seen(true_deg: f64, rest: usize) -> (vlink_engine::Robot, Cell, Joints, Vec<Observed>) {
+        let robot = vlink_engine::arms::jaco2();
+        let sim = SimCell::new(robot.clone(), SimConfig::default()).expect("sim");
+        let cell = Cell {
+            hand_eye: sim.nominal.hand_eye,
+            intrinsics: sim.nominal.intrinsics,
+            tag_size_m: sim.config.tag_size_m,
+            uncertainty: None,
+            layout: Vec::new(),
+        };
+        let mut start = robot.home;
+        start[3] = true_deg.to_radians();
+        let mut end = start;
+        end[0] += 4f64.to_radians();
+        end[1] -= 3f64.to_radians();
+        let n = 40;
+        let obs = (0..n + rest)
+            .map(|k| {
+                let s = (k.min(n) as f64) / n as f64;
+                let q: Joints = std::array::from_fn(|i| start[i] + s * (end[i] - start[i]));
+                let corners = vlink_engine::camera::project_tag(
+                    &cell.intrinsics,
+                    &cell.camera_from_tag(&robot, &q, 0),
+                    cell.tag_size_m,
+                )
+                .expect("the tag in front of the camera");
+                let mut reading = q;
+                reading[3] = 0.0;
+                Observed {
+                    q_reading: reading,
+                    t_secs: k as f64 / 30.0,
+                    detection: Some(Detection {
+                        id: 0,
+                        family: "tag36h11".into(),
+                        corners_px: std::array::from_fn(|i| {
+                            [corners[i].x + 0.5, corners[i].y + 0.5]
+                        }),
+                        hamming: 0,
+                        decision_margin: 50.0,
+                    }),
+                    others: Vec::new(),
+                    pose: None,
+                    windowed: false,
+                }
+            })
+            .collect();
+        (robot, cell, end, obs)
+    }
+
+    fn target(robot: &vlink_engine::Robot, q: &Joints) -> nalgebra::Vector3<f64> {
+        robot.fk(q).translation.vector
+    }
+
+    #[test]
+    fn the_camera_verifies_an_execution_the_model_explains() {
+        let (robot, cell, end, obs) = seen(200.0, 10);
+        let v = judge(
+            &robot,
+            &cell,
+            4,
+            200f64.to_radians(),
+            &end,
+            &target(&robot, &end),
+            &obs,
+        );
+        assert_eq!(v["verified"], true, "{v}");
+        assert!(v["median_px"].as_f64().expect("px") < 1e-6, "{v}");
+        assert!(v["tool_vs_model_mm"].as_f64().expect("mm") < 0.01, "{v}");
+        assert!(v["end_error_mm"].as_f64().expect("mm") < 1e-6, "{v}");
+        assert!(v["end_camera_frames"].as_u64().expect("n") >= 10, "{v}");
+        assert!(v["end_camera_error_mm"].as_f64().expect("mm") < 0.01, "{v}");
+    }
+
+    #[test]
+    fn the_camera_refuses_an_execution_on_a_wrong_angle_or_short_of_its_end() {
+        // The pipeline believes joint 4 at 203 deg; the arm is at 200: the tag is elsewhere.
+        let (robot, cell, end, obs) = seen(200.0, 10);
+        let mut believed_end = end;
+        believed_end[3] = 203f64.to_radians();
+        let v = judge(
+            &robot,
+            &cell,
+            4,
+            203f64.to_radians(),
+            &believed_end,
+            &target(&robot, &believed_end),
+            &obs,
+        );
+        assert_eq!(v["verified"], false, "{v}");
+        assert!(v["median_px"].as_f64().expect("px") >= 3.0, "{v}");
+        assert!(v["reason"].as_str().unwrap_or("").contains("px"), "{v}");
+        // The arm stopped short: the last frames are not on the plan's last waypoint.
+        let (robot, cell, end, mut obs) = seen(200.0, 0);
+        obs.truncate(obs.len() - 3);
+        let v = judge(
+            &robot,
+            &cell,
+            4,
+            200f64.to_radians(),
+            &end,
+            &target(&robot, &end),
+            &obs,
+        );
+        assert_eq!(v["verified"], false, "{v}");
+        assert!(
+            v["reason"]
+                .as_str()
+                .unwrap_or("")
+                .contains("from the plan's last waypoint"),
+            "{v}"
+        );
+        // Too few frames with the tag.
+        let (robot, cell, end, obs) = seen(200.0, 0);
+        let v = judge(
+            &robot,
+            &cell,
+            4,
+            200f64.to_radians(),
+            &end,
+            &target(&robot, &end),
+            &obs[..4],
+        );
+        assert_eq!(v["verified"], false, "{v}");
+        assert!(
+            v["reason"].as_str().unwrap_or("").contains("fewer than 5"),
+            "{v}"
+        );
+    }
 }
