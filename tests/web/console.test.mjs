@@ -31,15 +31,9 @@ async function armPixels(page) {
   });
 }
 
-/** A fingerprint of the camera canvas's pixels. */
+/** A fingerprint of the camera canvas's pixels (drawn by the page's camera worker). */
 async function cameraHash(page) {
-  return page.evaluate(() => {
-    const c = document.querySelector('#camera');
-    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-    let h = 0;
-    for (let i = 0; i < d.length; i += 16) h = (h * 31 + d[i]) >>> 0;
-    return h;
-  });
+  return page.evaluate(() => window.vlink.camera.hash());
 }
 
 const stateOf = (page) => page.evaluate(() => window.vlink.S.state);
@@ -88,6 +82,18 @@ test('camera frames arrive and change', async () => {
   assert.ok(s1.lastSeq > s0.lastSeq, `frame seq ${s0.lastSeq} -> ${s1.lastSeq}`);
   assert.notEqual(h0, h1, 'the picture did not change');
   assert.match(await tech.textContent('#cam-fps'), /\d+ fps/);
+  assert.equal(await tech.evaluate(() => window.vlink.camera.mode), 'worker', 'Chromium draws the feed in a worker');
+  // The fallback for browsers without OffscreenCanvas: the feed drawn on the page.
+  const page = await openAs(browser, `${server.url}/?camera=page`, 'view');
+  await page.waitForFunction(() => window.vlink.camera?.stats.drawn > 0);
+  assert.equal(await page.evaluate(() => window.vlink.camera.mode), 'page', await page.evaluate(() => location.href));
+  const p0 = await cameraHash(page);
+  const d0 = await page.evaluate(() => window.vlink.camera.stats.drawn);
+  await page.waitForTimeout(1000);
+  assert.ok((await page.evaluate(() => window.vlink.camera.stats.drawn)) >= d0 + 5);
+  assert.notEqual(await cameraHash(page), p0, 'the picture did not change on the page');
+  assert.deepEqual(page.errors, []);
+  await page.context().close();
 });
 
 /** Technician: from a staged fault to a previewed plan, through the UI. Returns the recovery. */
