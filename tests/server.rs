@@ -459,8 +459,9 @@ async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_
     assert_eq!(offer["task"], "pick_and_place", "{far}");
     assert_eq!(offer["direction"], "toward_base");
     assert_eq!(offer["pick_m"], json!([0.16, -0.25, 0.02]));
+    assert_eq!(offer["speed_scale"], 0.5, "the refused plan's speed");
     let moved = offer["moved_mm"].as_f64().expect("moved_mm");
-    assert!(moved > 0.9 && moved < 30.0, "{offer}");
+    assert!(moved > 2.9 && moved < 30.0, "{offer}");
     let place: Vec<f64> = offer["place_m"]
         .as_array()
         .expect("place_m")
@@ -484,7 +485,7 @@ async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_
     let (s, near) = tech
         .post(
             "/api/plans",
-            json!({"task": "pick_and_place", "pick_m": offer["pick_m"], "place_m": offer["place_m"], "speed_scale": 0.5}),
+            json!({"task": "pick_and_place", "pick_m": offer["pick_m"], "place_m": offer["place_m"], "speed_scale": offer["speed_scale"]}),
         )
         .await;
     assert_eq!(s, 201, "{near}");

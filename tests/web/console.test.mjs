@@ -2,7 +2,7 @@
 // against the real `vlink serve` binary. Screenshots of each step go to test-artifacts/web/.
 import { after, before, test } from 'node:test';
 import assert from 'node:assert/strict';
-import { launch, openAs, phase, shot, startServer } from './harness.mjs';
+import { PASSWORD, launch, openAs, phase, shot, startServer } from './harness.mjs';
 
 let server;
 let browser;
@@ -94,6 +94,20 @@ test('camera frames arrive and change', async () => {
   assert.notEqual(await cameraHash(page), p0, 'the picture did not change on the page');
   assert.deepEqual(page.errors, []);
   await page.context().close();
+  // Log out and in again on the same page: the feed comes back (a new view on a fresh canvas).
+  const again = await openAs(browser, server.url, 'view');
+  await again.waitForFunction(() => window.vlink.camera?.stats.drawn > 0);
+  await again.click('#logout');
+  await again.waitForSelector('#login:not([hidden])');
+  await again.fill('#login-user', 'view');
+  await again.fill('#login-password', PASSWORD);
+  await again.click('#login-form button[type=submit]');
+  await again.waitForSelector('#console:not([hidden])');
+  await again.waitForFunction(() => window.vlink.camera?.stats.drawn > 5 && window.vlink.S.state !== null);
+  assert.equal(await again.evaluate(() => window.vlink.camera.mode), 'worker');
+  assert.equal(await again.evaluate(() => document.querySelectorAll('#camera').length), 1);
+  assert.deepEqual(again.errors, []);
+  await again.context().close();
 });
 
 /** Technician: from a staged fault to a previewed plan, through the UI. Returns the recovery. */
@@ -139,6 +153,14 @@ async function recoverAndPlan(page, joint, trueAngle, speedPct, preset = null) {
   await page.waitForFunction(() => window.vlink.S.plan && window.vlink.S.plan.id === window.vlink.S.state.workflow.current_plan);
   await page.waitForFunction(() => document.querySelector('#action h2')?.textContent.includes('previewed') && !document.querySelector('#action').textContent.includes('Loading'));
   return r;
+}
+
+/** Waits for the execution's end and asserts the camera verified it (else: the abort's reason). */
+async function expectVerified(page, timeout = 90000) {
+  await page.waitForFunction(() => ['verified', 'aborted'].includes(window.vlink?.S.state?.workflow?.phase), null, { timeout });
+  const wf = (await stateOf(page)).workflow;
+  assert.equal(wf.phase, 'verified', `aborted: ${wf.abort_reason} ${JSON.stringify(wf.verification)}`);
+  return wf.verification;
 }
 
 /** Presses the approve button for `ms` milliseconds (the mouse stays on it). */
@@ -218,7 +240,7 @@ test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, ver
   await tech.click('#do-execute');
   await phase(tech, 'executing');
   await shot(tech, '05-executing');
-  await phase(tech, 'verified', 90000);
+  await expectVerified(tech);
   const v = (await stateOf(tech)).workflow.verification;
   assert.equal(v.verified, true);
   assert.match(await tech.textContent('#action'), /Verified/);
@@ -259,7 +281,7 @@ test('a place beyond the reach: refused, and the offered nearest place clicked t
   await holdApprove(tech, 1800);
   await phase(tech, 'approved');
   await tech.click('#do-execute');
-  await phase(tech, 'verified', 90000);
+  await expectVerified(tech);
   assert.equal((await stateOf(tech)).workflow.verification.verified, true);
   await shot(tech, '06c-offered-place-verified');
 });

@@ -364,9 +364,9 @@ function renderAction(doc) {
       break;
     case 'verified': {
       const v = wf.verification || {};
-      parts.push(el('h2', { class: 'good' }, 'Verified: the tool reached its target'),
+      parts.push(el('h2', { class: 'good' }, 'Verified: the camera agrees the arm ran the plan to its end'),
         el('p', {}, `The camera saw the tag in ${v.frames} frames of the execution; it was ${fmt(v.median_px, 1)} px (median, worst ${fmt(v.max_px, 1)} px) from where the calibration and the recovered angle put it, and the tool ${fmt(v.tool_vs_model_mm, 1)} mm (median) from where the model does (tolerance ${fmt(v.tolerance_mm, 0)} mm).`),
-        el('p', { id: 'verified-end' }, `The arm ended on the plan's last waypoint (${fmt(v.end_joint_error_deg, 3)}°), the tool ${fmt(v.end_error_mm, 1)} mm from its target`
+        el('p', { id: 'verified-end' }, `The arm ended on the plan's last waypoint (${fmt(v.end_joint_error_deg, 3)}°), the tool ${fmt(v.end_error_mm, 1)} mm from that waypoint's target by the model`
           + (Number.isFinite(v.end_camera_error_mm) ? `; the camera puts it ${fmt(v.end_camera_error_mm, 1)} mm from it.` : '; the camera does not see the tag there.')));
       parts.push(...nextMove());
       break;
@@ -491,7 +491,7 @@ function planDecision(wf) {
       const body = offer.task === 'point_to_point'
         ? { task: 'point_to_point', target_m: offer.target_m }
         : { task: 'pick_and_place', pick_m: offer.pick_m, place_m: offer.place_m };
-      body.speed_scale = S.task?.speed_scale ?? 0.1;
+      body.speed_scale = offer.speed_scale;
       parts.push(el('div', { class: 'offer', id: 'plan-offer' },
         el('p', {}, `vlink found a task nearby that validates: ${offer.detail}.`),
         button(`Preview it (${offer.task === 'point_to_point' ? 'target' : 'place'} moved ${fmt(offer.moved_mm, 0)} mm)`, { class: 'primary big', id: 'do-plan-offer' }, (e) => {

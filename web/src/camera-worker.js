@@ -18,6 +18,7 @@ self.onmessage = (e) => {
       onMessage: (data) => drawer.message(data),
     });
     timer = setInterval(() => self.postMessage({ type: 'stats', stats: drawer.report() }), 200);
+    self.postMessage({ type: 'ready' });
   } else if (m.type === 'hash') {
     self.postMessage({ type: 'hash', id: m.id, hash: drawer ? drawer.hash() : 0 });
   } else if (m.type === 'close') {

@@ -1,37 +1,79 @@
 // The camera view on the page: the feed drawn by a worker on an OffscreenCanvas where the browser
 // has both (camera-worker.js), else on the page (camera-draw.js). `stats` are the same either
-// way: frames received and drawn, the first frame's time, frame ages, frames drawn per second.
+// way: frames received and drawn (into the canvas), the first frame's time, frame ages, frames
+// drawn per second.
 
 import { Socket } from './net.js';
 import { FrameDrawer } from './camera-draw.js';
 
+/** A fresh canvas in place of one already handed to a worker (a canvas can be handed once). */
+function freshCanvas(canvas) {
+  if (!canvas.dataset.offscreen) return canvas;
+  const c = canvas.cloneNode(false);
+  delete c.dataset.offscreen;
+  canvas.replaceWith(c);
+  return c;
+}
+
 export class CameraView {
   constructor(canvas, label, { onLink }) {
     this.label = label;
+    this.onLink = onLink;
     this.openedAbs = performance.timeOrigin + performance.now();
     this.stats = { frames: 0, drawn: 0, lastSeq: -1, firstFrameMs: null, firstFrameSinceLoadMs: null, ageMs: null, fps: 0, ages: [] };
     this.hashes = new Map();
     this.nextHash = 0;
+    this.timers = [setInterval(() => this.updateLabel(), 500)];
+    this.socket = { close: () => this.close() };
     // `?camera=page` keeps the feed on the page (the fallback, tested so).
     const onPage = new URLSearchParams(location.search).get('camera') === 'page';
-    if (!onPage && typeof Worker !== 'undefined' && canvas.transferControlToOffscreen) {
-      this.mode = 'worker';
-      this.worker = new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' });
-      this.worker.onmessage = (e) => this.fromWorker(e.data, onLink);
-      const offscreen = canvas.transferControlToOffscreen();
-      this.worker.postMessage({ type: 'start', canvas: offscreen }, [offscreen]);
-      this.socket = { close: () => this.worker.postMessage({ type: 'close' }) };
-    } else {
-      this.mode = 'page';
-      this.drawer = new FrameDrawer(canvas);
-      this.socket = new Socket('/ws/camera', { onLink, onMessage: (data) => this.drawer.message(data) });
-      setInterval(() => this.take(this.drawer.report()), 200);
-    }
-    setInterval(() => this.updateLabel(), 500);
+    canvas = freshCanvas(canvas);
+    if (!onPage && typeof Worker !== 'undefined' && canvas.transferControlToOffscreen) this.startWorker(canvas);
+    else this.startPage(canvas);
   }
 
-  fromWorker(m, onLink) {
-    if (m.type === 'link') onLink?.(m.up);
+  startWorker(canvas) {
+    this.mode = 'worker';
+    const worker = new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' });
+    this.worker = worker;
+    // A browser that cannot run the worker (no module workers, say) gets the page's drawing.
+    const fallBack = () => {
+      if (this.worker !== worker || this.ready) return;
+      worker.terminate();
+      this.worker = null;
+      this.startPage(freshCanvas(canvas));
+    };
+    worker.onerror = fallBack;
+    this.timers.push(setTimeout(fallBack, 4000));
+    worker.onmessage = (e) => this.fromWorker(e.data);
+    const offscreen = canvas.transferControlToOffscreen();
+    canvas.dataset.offscreen = '1';
+    worker.postMessage({ type: 'start', canvas: offscreen }, [offscreen]);
+  }
+
+  startPage(canvas) {
+    this.mode = 'page';
+    this.drawer = new FrameDrawer(canvas);
+    this.pageSocket = new Socket('/ws/camera', { onLink: this.onLink, onMessage: (data) => this.drawer.message(data) });
+    this.timers.push(setInterval(() => this.take(this.drawer.report()), 200));
+  }
+
+  /** Stops the feed (logout): the socket, the worker, the timers. */
+  close() {
+    for (const t of this.timers) clearInterval(t);
+    this.timers = [];
+    this.pageSocket?.close();
+    if (this.worker) {
+      this.worker.postMessage({ type: 'close' });
+      const w = this.worker;
+      setTimeout(() => w.terminate(), 1000);
+      this.worker = null;
+    }
+  }
+
+  fromWorker(m) {
+    if (m.type === 'ready') this.ready = true;
+    else if (m.type === 'link') this.onLink?.(m.up);
     else if (m.type === 'stats') this.take(m.stats);
     else if (m.type === 'hash') {
       this.hashes.get(m.id)?.(m.hash);
@@ -56,7 +98,7 @@ export class CameraView {
     const id = this.nextHash++;
     return new Promise((resolve) => {
       this.hashes.set(id, resolve);
-      this.worker.postMessage({ type: 'hash', id });
+      this.worker?.postMessage({ type: 'hash', id });
     });
   }
 

@@ -664,9 +664,11 @@ pub const OFFER_MAX_MOVE_M: f64 = 0.05;
 pub const OFFER_MARGIN_MM: u32 = 2;
 
 /// The least move of `task`'s last point, up to `max_move_m` and to the millimetre, after which
-/// `plan` validates, plus [`OFFER_MARGIN_MM`] (which must validate too; see [`NearbyTask`]);
-/// `None` when no such move is found. The search plans every 4 mm in both directions, then each
-/// millimetre of the first interval that validates, then the margin.
+/// `plan` validates, plus [`OFFER_MARGIN_MM`] (which must validate too, and may go past
+/// `max_move_m`; see [`NearbyTask`]); `None` when no such move is found. The search plans every
+/// 4 mm (and at `max_move_m`) in both directions, then each millimetre of the first interval
+/// that validates in each direction that validated, then the margin of the smaller: a window of
+/// validity narrower than 4 mm between two steps can be missed.
 pub fn nearest_valid_task(
     robot: &Robot,
     start: &Joints,
@@ -713,12 +715,14 @@ pub fn nearest_valid_task(
         }))
     };
     const COARSE_MM: u32 = 4;
-    let max_mm = (max_move_m * 1e3).floor() as u32;
-    let mut mm = COARSE_MM.min(max_mm.max(1));
-    while mm <= max_mm.max(1) {
+    let max_mm = ((max_move_m * 1e3).floor() as u32).max(1);
+    let mut mm = COARSE_MM.min(max_mm);
+    loop {
+        // Each direction that validates at this step: its first millimetre of the interval that
+        // validates (`mm` does) ...
+        let mut found = Vec::new();
         for toward_base in [true, false] {
             if attempt(mm, toward_base)?.is_some() {
-                // The interval's first millimetre that validates (`mm` does) ...
                 let mut least = mm;
                 for fine in (mm.saturating_sub(COARSE_MM - 1)).max(1)..mm {
                     if attempt(fine, toward_base)?.is_some() {
@@ -726,14 +730,21 @@ pub fn nearest_valid_task(
                         break;
                     }
                 }
-                // ... and the margin beyond it, so that the offer does not sit on the edge
-                // where the encoders' noise in the next start could tip it over.
-                if let Some(spared) = attempt(least + OFFER_MARGIN_MM, toward_base)? {
-                    return Ok(Some(spared));
-                }
+                found.push((least, toward_base));
             }
         }
-        mm += COARSE_MM;
+        // ... the smaller first, with the margin beyond it, so that the offer does not sit on
+        // the edge where the encoders' noise in the next start could tip it over.
+        found.sort_by_key(|&(least, toward_base)| (least, !toward_base));
+        for (least, toward_base) in found {
+            if let Some(spared) = attempt(least + OFFER_MARGIN_MM, toward_base)? {
+                return Ok(Some(spared));
+            }
+        }
+        if mm >= max_mm {
+            break;
+        }
+        mm = (mm + COARSE_MM).min(max_mm);
     }
     Ok(None)
 }

@@ -200,6 +200,60 @@ pub struct PlanBench {
     pub plan_adapted_ok: Timing,
     /// The full Table II sweep, 6 joints x 7 angles.
     pub sweep: SweepTiming,
+    /// The offer's search after the paper's case fails (none within 5 cm: the whole search).
+    pub offer_none: OfferTiming,
+    /// The offer's search with joint 4 locked at 70 deg (one is found).
+    pub offer_found: OfferTiming,
+}
+
+/// Timing of [`plan::nearest_valid_task`] on A to C.
+#[derive(Debug, Serialize)]
+pub struct OfferTiming {
+    /// Median, ms.
+    pub median_ms: f64,
+    /// Slowest, ms.
+    pub max_ms: f64,
+    /// Runs.
+    pub runs: usize,
+    /// How far the offered place moved, mm (None: no offer).
+    pub moved_mm: Option<f64>,
+}
+
+fn time_offer(
+    robot: &Robot,
+    joint: usize,
+    angle_deg: f64,
+    runs: usize,
+) -> Result<OfferTiming, String> {
+    let task = Task::PickAndPlace {
+        pick_m: scenario::POINT_A,
+        place_m: scenario::POINT_C,
+    };
+    let lock = Locks::one(robot, joint, angle_deg.to_radians()).map_err(|e| e.to_string())?;
+    let opts = PlanOptions::default();
+    let mut times = Vec::new();
+    let mut moved_mm = None;
+    for _ in 0..runs.max(1) {
+        let start = Instant::now();
+        let near = plan::nearest_valid_task(
+            robot,
+            &robot.home,
+            &task,
+            &lock,
+            &opts,
+            plan::OFFER_MAX_MOVE_M,
+        )
+        .map_err(|e| e.to_string())?;
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+        moved_mm = near.map(|n| n.moved_m * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(OfferTiming {
+        median_ms: times[times.len() / 2],
+        max_ms: times[times.len() - 1],
+        runs: times.len(),
+        moved_mm,
+    })
 }
 
 /// Timing of repeated runs.
@@ -268,14 +322,18 @@ pub fn plan(robot: &Robot, runs: usize) -> Result<PlanBench, String> {
     let start = Instant::now();
     let cells = scenario::sweep(robot, &[1, 2, 3, 4, 5, 6], &angles, &PlanOptions::default());
     let secs = start.elapsed().as_secs_f64();
+    let sweep = SweepTiming {
+        secs,
+        successes: cells.iter().filter(|c| c.success).count(),
+        cells: cells.len(),
+    };
+    let offer_runs = runs.clamp(1, 10);
     Ok(PlanBench {
         plan,
         plan_adapted_ok,
-        sweep: SweepTiming {
-            secs,
-            successes: cells.iter().filter(|c| c.success).count(),
-            cells: cells.len(),
-        },
+        sweep,
+        offer_none: time_offer(robot, 3, 50.0, offer_runs)?,
+        offer_found: time_offer(robot, 4, 70.0, offer_runs)?,
     })
 }
 

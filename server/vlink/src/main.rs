@@ -558,7 +558,7 @@ fn run(command: Command) -> Result<(), Failure> {
                 )
                 .map_err(|e| e.to_string())?
             };
-            let out = wire::Comparison::new(&robot, &c, offer.as_ref());
+            let out = wire::Comparison::new(&robot, &c, offer.as_ref(), opts.speed_scale);
             if json {
                 return print_json(&out);
             }
@@ -691,6 +691,20 @@ fn run(command: Command) -> Result<(), Failure> {
                         "Table II sweep, {} cells: {:.3} s ({} succeed)",
                         b.sweep.cells, b.sweep.secs, b.sweep.successes
                     );
+                    for (what, o) in [
+                        ("joint 3 at 50 deg, none found", &b.offer_none),
+                        ("joint 4 at 70 deg", &b.offer_found),
+                    ] {
+                        println!(
+                            "offer search, {what}: median {:.1} ms, max {:.1} ms over {} runs{}",
+                            o.median_ms,
+                            o.max_ms,
+                            o.runs,
+                            o.moved_mm
+                                .map(|m| format!(" (place moved {m:.1} mm)"))
+                                .unwrap_or_default()
+                        );
+                    }
                     Ok(())
                 }
             }

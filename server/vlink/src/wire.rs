@@ -251,12 +251,17 @@ pub struct Comparison {
 
 impl Comparison {
     /// From the engine's comparison and, when the adapted plan failed, the nearby task found.
-    pub fn new(robot: &Robot, c: &PlanComparison, offer: Option<&NearbyTask>) -> Self {
+    pub fn new(
+        robot: &Robot,
+        c: &PlanComparison,
+        offer: Option<&NearbyTask>,
+        speed_scale: f64,
+    ) -> Self {
         Self {
             healthy: PlanOut::new(robot, &c.healthy),
             unadapted: PlanOut::new(robot, &c.unadapted),
             adapted: PlanOut::new(robot, &c.adapted),
-            offer: offer.map(Offer::new),
+            offer: offer.map(|n| Offer::new(n, speed_scale)),
         }
     }
 }
@@ -277,6 +282,8 @@ pub struct Offer {
     pub target_m: Option<[f64; 3]>,
     /// How far the point moved, mm.
     pub moved_mm: f64,
+    /// The speed scale the refused plan asked for (the offer is planned at it).
+    pub speed_scale: f64,
     /// "toward_base" or "away_from_base".
     pub direction: &'static str,
     /// In plain words.
@@ -285,7 +292,7 @@ pub struct Offer {
 
 impl Offer {
     /// From the engine's nearby task.
-    pub fn new(n: &NearbyTask) -> Self {
+    pub fn new(n: &NearbyTask, speed_scale: f64) -> Self {
         let p = n.point_m;
         let (task, pick_m, place_m, target_m, what) = match n.task {
             Task::PickAndPlace { pick_m, place_m } => (
@@ -314,6 +321,7 @@ impl Offer {
             place_m,
             target_m,
             moved_mm: n.moved_m * 1e3,
+            speed_scale,
             direction: if n.toward_base {
                 "toward_base"
             } else {

@@ -685,7 +685,7 @@ pub async fn create_plan(
     .await
     .map_err(AppError::internal)?
     .map_err(|e| AppError::bad_request("invalid_task", e.to_string()))?;
-    let wire = crate::wire::Comparison::new(&state.robot, &c, offer.as_ref());
+    let wire = crate::wire::Comparison::new(&state.robot, &c, offer.as_ref(), speed_scale);
     let json = serde_json::to_value(&wire).map_err(AppError::internal)?;
     let hash = format!(
         "{:x}",
@@ -1095,33 +1095,42 @@ fn verify(state: &AppState, id: &str) -> Value {
         .unwrap_or_default();
     let cell = pipeline_cell(&cal, &state.cell.sim);
     let target = nalgebra::Vector3::from(plan.target_m);
+    // The encoders now, the arm at rest: where it ended (the camera's frames may lag behind).
+    let end_reading = state
+        .cell
+        .state
+        .borrow()
+        .q_measured_deg
+        .map(f64::to_radians);
     judge(
         &state.robot,
         &cell,
         rec.joint,
         rec.angle_deg.to_radians(),
-        &last_q,
-        &target,
+        (&last_q, &target),
+        &end_reading,
         &obs,
     )
 }
 
 /// The verdict of [`verify`] on what the camera and the encoders saw (`obs`, oldest first) for a
-/// plan ending on `last_q` at `target` (m), the arm's `joint` believed stuck at `angle` (rad).
+/// plan ending on `last_q` at `target` (m), the arm's `joint` believed stuck at `angle` (rad),
+/// the encoders reading `end_reading` (rad) at the end.
 fn judge(
     robot: &vlink_engine::Robot,
     cell: &Cell,
     joint: usize,
     angle: f64,
-    last_q: &Joints,
-    target: &nalgebra::Vector3<f64>,
+    (last_q, target): (&Joints, &nalgebra::Vector3<f64>),
+    end_reading: &Joints,
     obs: &[vlink_vision::pipeline::Observed],
 ) -> Value {
-    let believed = |o: &vlink_vision::pipeline::Observed| {
-        let mut q = o.q_reading;
+    let believed_q = |reading: &Joints| {
+        let mut q = *reading;
         q[joint - 1] = angle;
         q
     };
+    let believed = |o: &vlink_vision::pipeline::Observed| believed_q(&o.q_reading);
     // The tool where the virtual link puts it, for a frame in which the camera saw the tag.
     let camera_tool = |o: &vlink_vision::pipeline::Observed| {
         let d = o.detection.as_ref()?;
@@ -1160,7 +1169,8 @@ fn judge(
         }
     }
     if px.len() < 5 || tool_mm.len() < 5 {
-        return json!({"verified": false, "frames": px.len(), "reason": "the camera saw the tag in fewer than 5 frames of the execution"});
+        return json!({"verified": false, "frames": px.len(), "pose_frames": tool_mm.len(),
+                      "reason": format!("the camera saw the tag in {} frames of the execution and had its pose in {}: at least 5 of each are needed", px.len(), tool_mm.len())});
     }
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
@@ -1169,50 +1179,97 @@ fn judge(
     let (median_px, max_px) = (median(&mut px), px[px.len() - 1]);
     let (median_tool_mm, max_tool_mm) = (median(&mut tool_mm), tool_mm[tool_mm.len() - 1]);
     // The end: the frames at rest on the last waypoint (every healthy joint within 0.002 rad).
-    let healthy_dev = |o: &vlink_vision::pipeline::Observed| {
+    // A reading that is not a number makes the deviation not a number, which fails.
+    let healthy_dev = |reading: &Joints| {
         (0..N_JOINTS)
             .filter(|&i| i + 1 != joint)
-            .map(|i| (nearest_turn(o.q_reading[i], last_q[i]) - last_q[i]).abs())
-            .fold(0.0, f64::max)
+            .map(|i| (nearest_turn(reading[i], last_q[i]) - last_q[i]).abs())
+            .fold(0.0, |a: f64, b: f64| {
+                if a.is_nan() || b.is_nan() {
+                    f64::NAN
+                } else {
+                    a.max(b)
+                }
+            })
     };
-    let end = obs.last();
-    let end_dev_rad = end.map_or(f64::INFINITY, healthy_dev);
-    let end_model_mm = end.map_or(f64::INFINITY, |o| {
-        (robot.fk(&believed(o)).translation.vector - target).norm() * 1e3
-    });
+    let end_dev_rad = healthy_dev(end_reading);
+    let end_model_mm =
+        (robot.fk(&believed_q(end_reading)).translation.vector - target).norm() * 1e3;
     let mut end_camera_mm: Vec<f64> = obs
         .iter()
-        .filter(|o| healthy_dev(o) < 2e-3)
+        .filter(|o| healthy_dev(&o.q_reading) < 2e-3)
         .filter_map(|o| Some((camera_tool(o)? - target).norm() * 1e3))
         .collect();
     let end_camera = (!end_camera_mm.is_empty()).then(|| median(&mut end_camera_mm));
-    // 3 px at 0.6 m is about 3 mm of the tag's position.
-    let reason = if median_px >= 3.0 {
-        Some(format!(
-            "the tag was {median_px:.1} px (median) from where the model puts it"
-        ))
-    } else if median_tool_mm > TOOL_TOLERANCE_MM {
-        Some(format!("the camera put the tool {median_tool_mm:.1} mm (median) from where the model does (tolerance {TOOL_TOLERANCE_MM} mm)"))
-    } else if end_dev_rad >= 2e-3 {
-        Some(format!(
-            "the arm ended {:.2} deg from the plan's last waypoint",
-            end_dev_rad.to_degrees()
-        ))
-    } else if end_model_mm > 1.0 {
-        Some(format!(
-            "the tool ended {end_model_mm:.1} mm from the plan's target"
-        ))
-    } else {
-        end_camera.filter(|&e| e > TOOL_TOLERANCE_MM).map(|e| {
-            format!("at the end the camera puts the tool {e:.1} mm from its target (tolerance {TOOL_TOLERANCE_MM} mm)")
-        })
+    let figures = Figures {
+        median_px,
+        median_tool_mm,
+        end_dev_rad,
+        end_model_mm,
+        end_camera_mm: end_camera,
     };
-    json!({"verified": reason.is_none(), "frames": px.len(), "frames_total": obs.len(),
+    let reason = refusal(&figures);
+    json!({"verified": reason.is_none(), "frames": px.len(), "pose_frames": tool_mm.len(), "frames_total": obs.len(),
            "median_px": median_px, "max_px": max_px, "reprojection_px": median_px,
            "tool_vs_model_mm": median_tool_mm, "tool_vs_model_max_mm": max_tool_mm,
            "end_joint_error_deg": end_dev_rad.to_degrees(), "end_error_mm": end_model_mm,
            "end_camera_error_mm": end_camera, "end_camera_frames": end_camera_mm.len(),
            "tolerance_mm": TOOL_TOLERANCE_MM, "target_m": [target.x, target.y, target.z], "reason": reason})
+}
+
+/// What [`judge`] measured.
+struct Figures {
+    /// The tag against the model, px (median over the frames).
+    median_px: f64,
+    /// The tool by the camera against the tool by the model, mm (median).
+    median_tool_mm: f64,
+    /// The largest healthy joint's distance from the plan's last waypoint at the end, rad.
+    end_dev_rad: f64,
+    /// The tool by the model at the end against the plan's last target, mm.
+    end_model_mm: f64,
+    /// The tool by the camera at rest at the end against that target, mm (None: not seen).
+    end_camera_mm: Option<f64>,
+}
+
+/// `x < limit`, false when `x` is not a number.
+fn under(x: f64, limit: f64) -> bool {
+    x < limit
+}
+
+/// `x <= limit`, false when `x` is not a number.
+fn at_most(x: f64, limit: f64) -> bool {
+    x <= limit
+}
+
+/// Why the figures do not verify the execution, or None. Every test is written so that a
+/// figure that is not a number fails it.
+fn refusal(f: &Figures) -> Option<String> {
+    // 3 px at 0.6 m is about 3 mm of the tag's position.
+    if !under(f.median_px, 3.0) {
+        return Some(format!(
+            "the tag was {:.1} px (median) from where the model puts it",
+            f.median_px
+        ));
+    }
+    if !at_most(f.median_tool_mm, TOOL_TOLERANCE_MM) {
+        return Some(format!("the camera put the tool {:.1} mm (median) from where the model does (tolerance {TOOL_TOLERANCE_MM} mm)", f.median_tool_mm));
+    }
+    if !under(f.end_dev_rad, 2e-3) {
+        return Some(format!(
+            "the arm ended {:.2} deg from the plan's last waypoint",
+            f.end_dev_rad.to_degrees()
+        ));
+    }
+    if !at_most(f.end_model_mm, 1.0) {
+        return Some(format!(
+            "the tool ended {:.1} mm from the plan's last waypoint",
+            f.end_model_mm
+        ));
+    }
+    match f.end_camera_mm {
+        Some(e) if !at_most(e, TOOL_TOLERANCE_MM) => Some(format!("at the end the camera puts the tool {e:.1} mm from the plan's last waypoint (tolerance {TOOL_TOLERANCE_MM} mm)")),
+        _ => None,
+    }
 }
 
 /// How far the camera may put the tool from where the model does (and, when it sees the end,
@@ -1416,8 +1473,8 @@ mod tests {
             &cell,
             4,
             200f64.to_radians(),
-            &end,
-            &target(&robot, &end),
+            (&end, &target(&robot, &end)),
+            &obs.last().expect("frames").q_reading,
             &obs,
         );
         assert_eq!(v["verified"], true, "{v}");
@@ -1426,6 +1483,91 @@ mod tests {
         assert!(v["end_error_mm"].as_f64().expect("mm") < 1e-6, "{v}");
         assert!(v["end_camera_frames"].as_u64().expect("n") >= 10, "{v}");
         assert!(v["end_camera_error_mm"].as_f64().expect("mm") < 0.01, "{v}");
+    }
+
+    #[test]
+    fn each_figure_can_refuse_and_not_a_number_always_does() {
+        let good = Figures {
+            median_px: 0.3,
+            median_tool_mm: 2.5,
+            end_dev_rad: 1e-4,
+            end_model_mm: 0.2,
+            end_camera_mm: Some(3.0),
+        };
+        assert_eq!(refusal(&good), None);
+        assert_eq!(
+            refusal(&Figures {
+                end_camera_mm: None,
+                ..good
+            }),
+            None,
+            "the camera need not see the end"
+        );
+        let cases: [(Figures, &str); 5] = [
+            (
+                Figures {
+                    median_px: 3.0,
+                    ..good
+                },
+                "px",
+            ),
+            (
+                Figures {
+                    median_tool_mm: 10.5,
+                    ..good
+                },
+                "from where the model does",
+            ),
+            (
+                Figures {
+                    end_dev_rad: 2e-3,
+                    ..good
+                },
+                "deg from the plan's last waypoint",
+            ),
+            (
+                Figures {
+                    end_model_mm: 1.2,
+                    ..good
+                },
+                "mm from the plan's last waypoint",
+            ),
+            (
+                Figures {
+                    end_camera_mm: Some(10.5),
+                    ..good
+                },
+                "the camera puts the tool",
+            ),
+        ];
+        for (f, needle) in cases {
+            let why = refusal(&f).expect("refused");
+            assert!(why.contains(needle), "{why}");
+        }
+        for nan in [
+            Figures {
+                median_px: f64::NAN,
+                ..good
+            },
+            Figures {
+                median_tool_mm: f64::NAN,
+                ..good
+            },
+            Figures {
+                end_dev_rad: f64::NAN,
+                ..good
+            },
+            Figures {
+                end_model_mm: f64::NAN,
+                ..good
+            },
+            Figures {
+                end_camera_mm: Some(f64::NAN),
+                ..good
+            },
+        ] {
+            assert!(refusal(&nan).is_some());
+        }
     }
 
     #[test]
@@ -1439,8 +1581,8 @@ mod tests {
             &cell,
             4,
             203f64.to_radians(),
-            &believed_end,
-            &target(&robot, &believed_end),
+            (&believed_end, &target(&robot, &believed_end)),
+            &obs.last().expect("frames").q_reading,
             &obs,
         );
         assert_eq!(v["verified"], false, "{v}");
@@ -1454,8 +1596,8 @@ mod tests {
             &cell,
             4,
             200f64.to_radians(),
-            &end,
-            &target(&robot, &end),
+            (&end, &target(&robot, &end)),
+            &obs.last().expect("frames").q_reading,
             &obs,
         );
         assert_eq!(v["verified"], false, "{v}");
@@ -1473,13 +1615,13 @@ mod tests {
             &cell,
             4,
             200f64.to_radians(),
+            (&end, &target(&robot, &end)),
             &end,
-            &target(&robot, &end),
             &obs[..4],
         );
         assert_eq!(v["verified"], false, "{v}");
         assert!(
-            v["reason"].as_str().unwrap_or("").contains("fewer than 5"),
+            v["reason"].as_str().unwrap_or("").contains("at least 5"),
             "{v}"
         );
     }
