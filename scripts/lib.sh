@@ -89,11 +89,34 @@ ensure_node() {
   command -v node >/dev/null 2>&1 || want+=(nodejs)
   command -v npm >/dev/null 2>&1 || want+=(npm)
   if [ "${#want[@]}" -gt 0 ]; then apt_install "${want[@]}"; fi
+  ensure_node20
+}
+
+# Node.js 20 or newer (the browser tests' playwright-core refuses older ones; Debian 12 and
+# Ubuntu 24.04 ship 18). When the machine's is older, Node.js 22's official build comes from the
+# npm registry (the package node-linux-<arch>) into ~/.cache/vlink/node and goes first on PATH.
+ensure_node20() {
   local major
-  major="$(node -p 'process.versions.node.split(".")[0]')"
-  if [ "$major" -lt 20 ]; then
-    say "Node.js $(node --version) found; the browser tests' playwright-core wants 20 or newer"
+  major="$(node -p 'process.versions.node.split(".")[0]' 2>/dev/null || echo 0)"
+  if [ "$major" -ge 20 ]; then return 0; fi
+  local arch
+  case "$(uname -m)" in
+    x86_64) arch=x64 ;;
+    aarch64 | arm64) arch=arm64 ;;
+    *)
+      say "Node.js $(node --version) is older than 20 and there is no Node.js build for $(uname -m) to fetch: install Node.js 20 or newer"
+      exit 1
+      ;;
+  esac
+  local dir="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/node"
+  local bin="$dir/node_modules/node-linux-$arch/bin"
+  if [ ! -x "$bin/node" ]; then
+    say "Node.js $(node --version) is older than 20: fetching Node.js 22 (node-linux-$arch) from the npm registry"
+    mkdir -p "$dir"
+    npm install --prefix "$dir" --no-audit --no-fund "node-linux-$arch@22" >/dev/null
   fi
+  export PATH="$bin:$PATH"
+  say "using Node.js $(node --version) from $bin"
 }
 
 # Installs the web console's npm packages when the lock file changed, then builds web/dist.

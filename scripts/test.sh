@@ -18,7 +18,7 @@ cargo test --release --locked --workspace --no-fail-fast 2>&1 | tee "$log"
 status="${PIPESTATUS[0]}"
 # The browser tests drive the binary cargo test just built; screenshots go to test-artifacts/web/.
 say "browser tests (node --test tests/web, Chromium headless)"
-node --test --test-reporter=spec --test-concurrency=1 tests/web/ 2>&1 | tee "$weblog"
+node --test --test-reporter=spec --test-concurrency=1 tests/web/*.test.mjs 2>&1 | tee "$weblog"
 webstatus="${PIPESTATUS[0]}"
 set -e
 # One closing line over every suite, in the plain form CI reads.

@@ -165,6 +165,8 @@ async function expectVerified(page, timeout = 90000) {
 
 /** Presses the approve button for `ms` milliseconds (the mouse stays on it). */
 async function holdApprove(page, ms) {
+  // Where the card is taller than its panel (other fonts, say) the button is scrolled to first.
+  await page.locator('#do-approve').scrollIntoViewIfNeeded();
   const box = await page.locator('#do-approve').boundingBox();
   await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
   await page.mouse.down();

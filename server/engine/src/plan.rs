@@ -657,6 +657,26 @@ pub struct NearbyTask {
     pub plan: Plan,
 }
 
+/// Whether `task` validates from `start` with every joint 0.05 deg off, one way and the other
+/// (the locked joints stay locked): ten times the encoders' noise.
+fn validates_from_nearby_starts(
+    robot: &Robot,
+    start: &Joints,
+    task: &Task,
+    locks: &Locks,
+    opts: &PlanOptions,
+) -> Result<bool, PlanError> {
+    let off = 0.05f64.to_radians();
+    for sign in [1.0, -1.0] {
+        let nearby: Joints =
+            std::array::from_fn(|i| start[i] + sign * off * if i % 2 == 0 { 1.0 } else { -1.0 });
+        if !plan(robot, &nearby, task, locks, opts)?.report.ok {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
 /// How far [`nearest_valid_task`] looks when vlink offers a nearby task, m.
 pub const OFFER_MAX_MOVE_M: f64 = 0.05;
 
@@ -734,10 +754,19 @@ pub fn nearest_valid_task(
             }
         }
         // ... the smaller first, with the margin beyond it, so that the offer does not sit on
-        // the edge where the encoders' noise in the next start could tip it over.
+        // the edge where the encoders' noise in the next start could tip it over: the offered
+        // point validates, so do the points a millimetre either side of it, and so does the
+        // offered point from starts a little off this one.
         found.sort_by_key(|&(least, toward_base)| (least, !toward_base));
         for (least, toward_base) in found {
-            if let Some(spared) = attempt(least + OFFER_MARGIN_MM, toward_base)? {
+            let offered = least + OFFER_MARGIN_MM;
+            let Some(spared) = attempt(offered, toward_base)? else {
+                continue;
+            };
+            if attempt(offered - 1, toward_base)?.is_some()
+                && attempt(offered + 1, toward_base)?.is_some()
+                && validates_from_nearby_starts(robot, start, &spared.task, locks, opts)?
+            {
                 return Ok(Some(spared));
             }
         }
