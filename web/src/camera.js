@@ -6,6 +6,10 @@
 import { Socket } from './net.js';
 import { FrameDrawer } from './camera-draw.js';
 
+// The first view's worker starts with the page, so that it is up by the time the login is
+// (the first frame comes sooner).
+let early = typeof Worker !== 'undefined' ? new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' }) : null;
+
 /** A fresh canvas in place of one already handed to a worker (a canvas can be handed once). */
 function freshCanvas(canvas) {
   if (!canvas.dataset.offscreen) return canvas;
@@ -29,12 +33,17 @@ export class CameraView {
     const onPage = new URLSearchParams(location.search).get('camera') === 'page';
     canvas = freshCanvas(canvas);
     if (!onPage && typeof Worker !== 'undefined' && canvas.transferControlToOffscreen) this.startWorker(canvas);
-    else this.startPage(canvas);
+    else {
+      early?.terminate();
+      early = null;
+      this.startPage(canvas);
+    }
   }
 
   startWorker(canvas) {
     this.mode = 'worker';
-    const worker = new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' });
+    const worker = early || new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' });
+    early = null;
     this.worker = worker;
     // A browser that cannot run the worker (no module workers, say) gets the page's drawing.
     const fallBack = () => {
