@@ -96,7 +96,7 @@ test('camera frames arrive and change', async () => {
   await page.context().close();
   // Log out and in again on the same page: the feed comes back (a new view on a fresh canvas).
   const again = await openAs(browser, server.url, 'view');
-  await again.waitForFunction(() => window.vlink.camera?.stats.drawn > 0);
+  await again.waitForFunction(() => window.vlink.camera?.stats.drawn > 0 && window.vlink.scene?.robot);
   await again.click('#logout');
   await again.waitForSelector('#login:not([hidden])');
   await again.fill('#login-user', 'view');

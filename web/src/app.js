@@ -4,7 +4,6 @@
 
 import { api, ApiError, Socket } from './net.js';
 import { CameraView } from './camera.js';
-import { ArmScene } from './scene.js';
 import { jointsChart, recoveryChart, rpyChart } from './charts.js';
 
 const $ = (sel) => document.querySelector(sel);
@@ -108,9 +107,14 @@ async function startConsole(me) {
   S.sockets.push(camera.socket);
   S.sockets.push(new Socket('/ws/state', { onLink: (up) => link('state', up), onMessage: onStateMessage }));
   window.vlink.camera = camera;
-  if (!scene) scene = new ArmScene($('#scene'));
-  window.vlink.scene = scene;
   try {
+    // The 3D view (three.js, the largest module) loads after the streams have started.
+    if (!scene) {
+      const { ArmScene } = await import('./scene.js');
+      scene ||= new ArmScene($('#scene'));
+    }
+    window.vlink.scene = scene;
+    if (S.me !== me) return; // logged out while it loaded
     const [urdf, scen] = await Promise.all([
       fetch('/api/robot.urdf', { credentials: 'same-origin' }).then((r) => {
         if (!r.ok) throw new ApiError(r.status, 'urdf', 'the arm description did not load');
@@ -124,7 +128,7 @@ async function startConsole(me) {
     renderScenarios();
     if (S.state) onState(S.state, true);
   } catch (e) {
-    toast(`Could not load the arm: ${e.message}`);
+    if (S.me === me) toast(`Could not load the arm: ${e.message}`);
   }
 }
 
