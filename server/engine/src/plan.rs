@@ -926,6 +926,33 @@ mod tests {
     }
 
     #[test]
+    fn full_speed_timing_keeps_every_limit_where_the_rounds_do_not_settle() {
+        // At full speed from this pose the rate-lowering rounds once left a bend at 113 % of
+        // a joint's acceleration limit; the path is now slowed as a whole where they do not
+        // settle. (The task itself ends out of reach: only the timing is under test.)
+        let robot = arms::jaco2();
+        let opts = PlanOptions {
+            speed_scale: 1.0,
+            ..PlanOptions::default()
+        };
+        let lock = Locks::one(&robot, 4, 200f64.to_radians()).expect("lock");
+        let start: Joints = [295.28, 230.10, 100.56, 200.0, -60.38, 280.64].map(f64::to_radians);
+        let task = Task::PickAndPlace {
+            pick_m: scenario::POINT_A,
+            place_m: Vector3::new(-0.23, -0.72, 0.03),
+        };
+        let p = plan(&robot, &start, &task, &lock, &opts).expect("valid");
+        assert!(p.waypoints.len() > 100);
+        assert!(
+            p.report.max_acceleration_ratio <= 1.0 + 1e-6,
+            "{}",
+            p.report.max_acceleration_ratio
+        );
+        assert!(p.report.max_velocity_ratio <= 1.0 + 1e-6);
+        assert!(!p.report.reasons.iter().any(|r| r.contains("accelerates")));
+    }
+
+    #[test]
     fn no_nearby_task_is_invented_when_none_validates() {
         let robot = arms::jaco2();
         let opts = PlanOptions::default();

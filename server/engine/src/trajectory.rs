@@ -127,7 +127,26 @@ pub fn parameterise(
             break;
         }
     }
-    rates.iter().map(|r| 1.0 / r).collect()
+    let mut dts: Vec<f64> = rates.iter().map(|r| 1.0 / r).collect();
+    // Where the rounds did not settle every bend, slow the whole path down: stretching time by
+    // s divides every finite-difference acceleration by s^2 (and velocity by s), so the limits
+    // hold everywhere.
+    let (_, acc) = joint_kinematics(qs, &dts);
+    let worst = acc
+        .iter()
+        .map(|a| {
+            (0..N_JOINTS)
+                .map(|i| a[i].abs() / a_max[i])
+                .fold(0.0, f64::max)
+        })
+        .fold(0.0, f64::max);
+    if worst > 1.0 {
+        let stretch = worst.sqrt() * (1.0 + 1e-6);
+        for dt in &mut dts {
+            *dt *= stretch;
+        }
+    }
+    dts
 }
 
 /// Per-interval joint velocities and per-waypoint accelerations (finite differences), for a
