@@ -197,6 +197,27 @@ async fn approve_and_execute(tech: &Client, plan: &Value) {
     assert_eq!(s, 200, "{v}");
 }
 
+/// Waits for the execution's end and checks the camera verified it: the tag where the model
+/// puts it, the tool through the virtual link where the model does, the arm on the plan's last
+/// waypoint and the tool on its target.
+async fn expect_verified(tech: &Client) {
+    let end = tech.wait_phase(&["verified", "aborted"], 60).await;
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(end, "verified", "{st}");
+    let ver = &st["workflow"]["verification"];
+    assert!(ver["reprojection_px"].as_f64().expect("px") < 3.0, "{ver}");
+    assert!(
+        ver["tool_vs_model_mm"].as_f64().expect("mm") <= 10.0,
+        "{ver}"
+    );
+    assert!(
+        ver["end_joint_error_deg"].as_f64().expect("deg") < 0.115,
+        "{ver}"
+    );
+    assert!(ver["end_error_mm"].as_f64().expect("mm") <= 1.0, "{ver}");
+    eprintln!("verification: {ver}");
+}
+
 fn assert_error(status: u16, body: &Value, want_status: u16, needle: &str) {
     assert_eq!(status, want_status, "{body}");
     assert!(body["error"].is_string(), "{body}");
@@ -305,23 +326,7 @@ async fn the_workflow_from_fault_to_verified_execution() {
         .post(&format!("/api/plans/{id}/execute"), json!({}))
         .await;
     assert_eq!(s, 200, "{v}");
-    let end = tech.wait_phase(&["verified", "aborted"], 60).await;
-    let st = tech.get("/api/state").await.1;
-    assert_eq!(end, "verified", "{st}");
-    let ver = &st["workflow"]["verification"];
-    assert!(ver["reprojection_px"].as_f64().expect("px") < 3.0, "{ver}");
-    // The camera puts the tool, through the virtual link, where the model does; the arm ended on
-    // the plan's last waypoint, the tool on its target.
-    assert!(
-        ver["tool_vs_model_mm"].as_f64().expect("mm") <= 10.0,
-        "{ver}"
-    );
-    assert!(
-        ver["end_joint_error_deg"].as_f64().expect("deg") < 0.115,
-        "{ver}"
-    );
-    assert!(ver["end_error_mm"].as_f64().expect("mm") <= 1.0, "{ver}");
-    eprintln!("verification: {ver}");
+    expect_verified(&tech).await;
     // The recovery's frames come out as a bundle that `vlink recover` reproduces off-line.
     let rec = tech.get("/api/recovery").await.1;
     let recording = tech.get("/api/audit").await.1["entries"]
@@ -502,17 +507,7 @@ async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_
         .await;
     assert_eq!(s, 409, "{v}");
     approve_and_execute(&tech, &near).await;
-    let end = tech.wait_phase(&["verified", "aborted"], 60).await;
-    let st = tech.get("/api/state").await.1;
-    assert_eq!(end, "verified", "{st}");
-    let ver = &st["workflow"]["verification"];
-    assert!(ver["reprojection_px"].as_f64().expect("px") < 3.0, "{ver}");
-    assert!(
-        ver["tool_vs_model_mm"].as_f64().expect("mm") <= 10.0,
-        "{ver}"
-    );
-    assert!(ver["end_error_mm"].as_f64().expect("mm") <= 1.0, "{ver}");
-    eprintln!("verification: {ver}");
+    expect_verified(&tech).await;
     // An e-stop after the preview makes any plan stale: preview again before approving.
     let (s, plan) = tech
         .post(

@@ -492,10 +492,9 @@ function planDecision(wf) {
     if (offer) {
       // A nearby task that validates: planned only when the technician asks, as a new preview to
       // check and approve like any other.
-      const body = offer.task === 'point_to_point'
-        ? { task: 'point_to_point', target_m: offer.target_m }
-        : { task: 'pick_and_place', pick_m: offer.pick_m, place_m: offer.place_m };
-      body.speed_scale = offer.speed_scale;
+      // The offer carries the request's own fields (the absent ones are left out).
+      const { task, pick_m, place_m, target_m, speed_scale } = offer;
+      const body = { task, pick_m, place_m, target_m, speed_scale };
       parts.push(el('div', { class: 'offer', id: 'plan-offer' },
         el('p', {}, `vlink found a task nearby that validates: ${offer.detail}.`),
         button(`Preview it (${offer.task === 'point_to_point' ? 'target' : 'place'} moved ${fmt(offer.moved_mm, 0)} mm)`, { class: 'primary big', id: 'do-plan-offer' }, (e) => {

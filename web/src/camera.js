@@ -8,7 +8,8 @@ import { FrameDrawer } from './camera-draw.js';
 
 // The first view's worker starts with the page, so that it is up by the time the login is
 // (the first frame comes sooner).
-let early = typeof Worker !== 'undefined' ? new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' }) : null;
+const spawn = () => new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' });
+let early = typeof Worker !== 'undefined' ? spawn() : null;
 
 /** A fresh canvas in place of one already handed to a worker (a canvas can be handed once). */
 function freshCanvas(canvas) {
@@ -42,7 +43,7 @@ export class CameraView {
 
   startWorker(canvas) {
     this.mode = 'worker';
-    const worker = early || new Worker(new URL('./camera-worker.js', import.meta.url), { type: 'module' });
+    const worker = early || spawn();
     early = null;
     this.worker = worker;
     // A browser that cannot run the worker (no module workers, say) gets the page's drawing.

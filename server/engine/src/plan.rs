@@ -677,6 +677,24 @@ fn validates_from_nearby_starts(
     Ok(true)
 }
 
+/// [`compare`], and when the adapted plan fails, the nearest task that validates (searched up to
+/// [`OFFER_MAX_MOVE_M`]): what `vlink plan` and the server's plan preview show.
+pub fn compare_with_offer(
+    robot: &Robot,
+    start: &Joints,
+    task: &Task,
+    fault: &Locks,
+    opts: &PlanOptions,
+) -> Result<(PlanComparison, Option<NearbyTask>), PlanError> {
+    let c = compare(robot, start, task, fault, opts)?;
+    let offer = if c.adapted.report.ok {
+        None
+    } else {
+        nearest_valid_task(robot, start, task, fault, opts, OFFER_MAX_MOVE_M)?
+    };
+    Ok((c, offer))
+}
+
 /// How far [`nearest_valid_task`] looks when vlink offers a nearby task, m.
 pub const OFFER_MAX_MOVE_M: f64 = 0.05;
 
@@ -720,19 +738,28 @@ pub fn nearest_valid_task(
         Task::PointToPoint { .. } => Task::PointToPoint { target_m: to },
     };
     // The point `mm` millimetres along the direction, rounded to 0.1 mm, and its plan if it
-    // validates.
-    let attempt = |mm: u32, toward_base: bool| -> Result<Option<NearbyTask>, PlanError> {
+    // validates; each is planned once (the fine search, the margin and its neighbours ask for
+    // some twice).
+    type Tried = std::collections::HashMap<(u32, bool), Option<NearbyTask>>;
+    let mut tried = Tried::new();
+    let validates = |tried: &mut Tried, mm: u32, toward_base: bool| -> Result<bool, PlanError> {
+        if let Some(t) = tried.get(&(mm, toward_base)) {
+            return Ok(t.is_some());
+        }
         let sign = if toward_base { 1.0 } else { -1.0 };
         let to = (point + inward * (sign * f64::from(mm) * 1e-3)).map(|v| (v * 1e4).round() / 1e4);
         let t = moved(to);
         let p = plan(robot, start, &t, locks, opts)?;
-        Ok(p.report.ok.then(|| NearbyTask {
+        let found = p.report.ok.then(|| NearbyTask {
             task: t,
             point_m: to,
             moved_m: (to - point).norm(),
             toward_base,
             plan: p,
-        }))
+        });
+        let ok = found.is_some();
+        tried.insert((mm, toward_base), found);
+        Ok(ok)
     };
     const COARSE_MM: u32 = 4;
     let max_mm = ((max_move_m * 1e3).floor() as u32).max(1);
@@ -742,10 +769,10 @@ pub fn nearest_valid_task(
         // validates (`mm` does) ...
         let mut found = Vec::new();
         for toward_base in [true, false] {
-            if attempt(mm, toward_base)?.is_some() {
+            if validates(&mut tried, mm, toward_base)? {
                 let mut least = mm;
                 for fine in (mm.saturating_sub(COARSE_MM - 1)).max(1)..mm {
-                    if attempt(fine, toward_base)?.is_some() {
+                    if validates(&mut tried, fine, toward_base)? {
                         least = fine;
                         break;
                     }
@@ -760,14 +787,18 @@ pub fn nearest_valid_task(
         found.sort_by_key(|&(least, toward_base)| (least, !toward_base));
         for (least, toward_base) in found {
             let offered = least + OFFER_MARGIN_MM;
-            let Some(spared) = attempt(offered, toward_base)? else {
-                continue;
-            };
-            if attempt(offered - 1, toward_base)?.is_some()
-                && attempt(offered + 1, toward_base)?.is_some()
-                && validates_from_nearby_starts(robot, start, &spared.task, locks, opts)?
+            if validates(&mut tried, offered, toward_base)?
+                && validates(&mut tried, offered - 1, toward_base)?
+                && validates(&mut tried, offered + 1, toward_base)?
             {
-                return Ok(Some(spared));
+                let spared = tried
+                    .remove(&(offered, toward_base))
+                    .flatten()
+                    .expect("planned and valid");
+                if validates_from_nearby_starts(robot, start, &spared.task, locks, opts)? {
+                    return Ok(Some(spared));
+                }
+                tried.insert((offered, toward_base), Some(spared));
             }
         }
         if mm >= max_mm {

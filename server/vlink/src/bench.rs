@@ -219,12 +219,14 @@ pub struct OfferTiming {
     pub moved_mm: Option<f64>,
 }
 
-fn time_offer(
+/// Runs `run` `runs` times (at least once) on the paper's pick at A and place at C from home,
+/// with `joint` locked at `angle_deg`: the times, ms, sorted, and the last run's answer.
+fn time_paper_task<T>(
     robot: &Robot,
-    joint: usize,
-    angle_deg: f64,
+    (joint, angle_deg): (usize, f64),
     runs: usize,
-) -> Result<OfferTiming, String> {
+    mut run: impl FnMut(&Task, &Locks, &PlanOptions) -> Result<T, String>,
+) -> Result<(Vec<f64>, T), String> {
     let task = Task::PickAndPlace {
         pick_m: scenario::POINT_A,
         place_m: scenario::POINT_C,
@@ -232,27 +234,32 @@ fn time_offer(
     let lock = Locks::one(robot, joint, angle_deg.to_radians()).map_err(|e| e.to_string())?;
     let opts = PlanOptions::default();
     let mut times = Vec::new();
-    let mut moved_mm = None;
+    let mut last = None;
     for _ in 0..runs.max(1) {
         let start = Instant::now();
-        let near = plan::nearest_valid_task(
-            robot,
-            &robot.home,
-            &task,
-            &lock,
-            &opts,
-            plan::OFFER_MAX_MOVE_M,
-        )
-        .map_err(|e| e.to_string())?;
+        let answer = run(&task, &lock, &opts)?;
         times.push(start.elapsed().as_secs_f64() * 1e3);
-        moved_mm = near.map(|n| n.moved_m * 1e3);
+        last = Some(answer);
     }
     times.sort_by(f64::total_cmp);
+    Ok((times, last.ok_or("no run")?))
+}
+
+fn time_offer(
+    robot: &Robot,
+    joint: usize,
+    angle_deg: f64,
+    runs: usize,
+) -> Result<OfferTiming, String> {
+    let (times, near) = time_paper_task(robot, (joint, angle_deg), runs, |task, lock, opts| {
+        plan::nearest_valid_task(robot, &robot.home, task, lock, opts, plan::OFFER_MAX_MOVE_M)
+            .map_err(|e| e.to_string())
+    })?;
     Ok(OfferTiming {
         median_ms: times[times.len() / 2],
         max_ms: times[times.len() - 1],
         runs: times.len(),
-        moved_mm,
+        moved_mm: near.map(|n| n.moved_m * 1e3),
     })
 }
 
@@ -288,23 +295,9 @@ fn time_compare(
     angle_deg: f64,
     runs: usize,
 ) -> Result<Timing, String> {
-    let task = Task::PickAndPlace {
-        pick_m: scenario::POINT_A,
-        place_m: scenario::POINT_C,
-    };
-    let fault = Locks::one(robot, joint, angle_deg.to_radians()).map_err(|e| e.to_string())?;
-    let opts = PlanOptions::default();
-    let mut times = Vec::new();
-    let mut last = None;
-    for _ in 0..runs.max(1) {
-        let start = Instant::now();
-        let c =
-            plan::compare(robot, &robot.home, &task, &fault, &opts).map_err(|e| e.to_string())?;
-        times.push(start.elapsed().as_secs_f64() * 1e3);
-        last = Some(c);
-    }
-    times.sort_by(f64::total_cmp);
-    let c = last.ok_or("no run")?;
+    let (times, c) = time_paper_task(robot, (joint, angle_deg), runs, |task, fault, opts| {
+        plan::compare(robot, &robot.home, task, fault, opts).map_err(|e| e.to_string())
+    })?;
     Ok(Timing {
         median_ms: times[times.len() / 2],
         min_ms: times[0],

@@ -543,21 +543,8 @@ fn run(command: Command) -> Result<(), Failure> {
             let locks = args::locks(&lock, &robot)?;
             check_locks(&locks)?;
             let opts = plan_options(&p)?;
-            let c =
-                plan::compare(&robot, &start, &task, &locks, &opts).map_err(|e| e.to_string())?;
-            let offer = if c.adapted.report.ok {
-                None
-            } else {
-                plan::nearest_valid_task(
-                    &robot,
-                    &start,
-                    &task,
-                    &locks,
-                    &opts,
-                    plan::OFFER_MAX_MOVE_M,
-                )
-                .map_err(|e| e.to_string())?
-            };
+            let (c, offer) = plan::compare_with_offer(&robot, &start, &task, &locks, &opts)
+                .map_err(|e| e.to_string())?;
             let out = wire::Comparison::new(&robot, &c, offer.as_ref(), opts.speed_scale);
             if json {
                 return print_json(&out);

@@ -13,7 +13,7 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 use sha2::Digest;
 use std::sync::Arc;
-use vlink_engine::plan::{compare, nearest_valid_task, PlanOptions, Task, OFFER_MAX_MOVE_M};
+use vlink_engine::plan::{compare_with_offer, PlanOptions, Task};
 use vlink_engine::recover::{self, Cell, Frame, Unknown};
 use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
 use vlink_engine::Locks;
@@ -674,13 +674,7 @@ pub async fn create_plan(
     // When the adapted plan fails, the nearest task found that validates is offered with it: a
     // new request for the technician to preview and approve, never applied here.
     let (c, offer) = tokio::task::spawn_blocking(move || {
-        let c = compare(&robot, &start, &task, &locks, &opts)?;
-        let offer = if c.adapted.report.ok {
-            None
-        } else {
-            nearest_valid_task(&robot, &start, &task, &locks, &opts, OFFER_MAX_MOVE_M)?
-        };
-        Ok::<_, vlink_engine::plan::PlanError>((c, offer))
+        compare_with_offer(&robot, &start, &task, &locks, &opts)
     })
     .await
     .map_err(AppError::internal)?
@@ -1125,12 +1119,12 @@ fn judge(
     end_reading: &Joints,
     obs: &[vlink_vision::pipeline::Observed],
 ) -> Value {
-    let believed_q = |reading: &Joints| {
+    // The joints as the pipeline believes them: the readings, the broken joint at its angle.
+    let believed = |reading: &Joints| {
         let mut q = *reading;
         q[joint - 1] = angle;
         q
     };
-    let believed = |o: &vlink_vision::pipeline::Observed| believed_q(&o.q_reading);
     // The tool where the virtual link puts it, for a frame in which the camera saw the tag.
     let camera_tool = |o: &vlink_vision::pipeline::Observed| {
         let d = o.detection.as_ref()?;
@@ -1144,11 +1138,13 @@ fn judge(
     };
     let mut px = Vec::new();
     let mut tool_mm = Vec::new();
+    // The frames with the tool by the camera, for the end's check below (one PnP a frame).
+    let mut seen: Vec<(&Joints, nalgebra::Vector3<f64>)> = Vec::new();
     for o in obs {
         let Some(d) = o.detection.as_ref() else {
             continue;
         };
-        let q = believed(o);
+        let q = believed(&o.q_reading);
         if let Some(predicted) = vlink_engine::camera::project_tag(
             &cell.intrinsics,
             &cell.camera_from_tag(robot, &q, 0),
@@ -1166,6 +1162,7 @@ fn judge(
         }
         if let Some(p) = camera_tool(o) {
             tool_mm.push((p - robot.fk(&q).translation.vector).norm() * 1e3);
+            seen.push((&o.q_reading, p));
         }
     }
     if px.len() < 5 || tool_mm.len() < 5 {
@@ -1193,12 +1190,11 @@ fn judge(
             })
     };
     let end_dev_rad = healthy_dev(end_reading);
-    let end_model_mm =
-        (robot.fk(&believed_q(end_reading)).translation.vector - target).norm() * 1e3;
-    let mut end_camera_mm: Vec<f64> = obs
+    let end_model_mm = (robot.fk(&believed(end_reading)).translation.vector - target).norm() * 1e3;
+    let mut end_camera_mm: Vec<f64> = seen
         .iter()
-        .filter(|o| healthy_dev(&o.q_reading) < 2e-3)
-        .filter_map(|o| Some((camera_tool(o)? - target).norm() * 1e3))
+        .filter(|(reading, _)| healthy_dev(reading) < 2e-3)
+        .map(|(_, p)| (p - target).norm() * 1e3)
         .collect();
     let end_camera = (!end_camera_mm.is_empty()).then(|| median(&mut end_camera_mm));
     let figures = Figures {
@@ -1461,22 +1457,37 @@ mod tests {
         (robot, cell, end, obs)
     }
 
-    fn target(robot: &vlink_engine::Robot, q: &Joints) -> nalgebra::Vector3<f64> {
-        robot.fk(q).translation.vector
+    /// [`judge`] with the pipeline believing joint 4 at `believed_deg`: the plan ends on `end`
+    /// with joint 4 at that angle, at the tool point there; the encoders read `end_reading`.
+    fn judged(
+        (robot, cell): (&vlink_engine::Robot, &Cell),
+        end: &Joints,
+        believed_deg: f64,
+        end_reading: &Joints,
+        obs: &[Observed],
+    ) -> Value {
+        let mut plan_end = *end;
+        plan_end[3] = believed_deg.to_radians();
+        let target = robot.fk(&plan_end).translation.vector;
+        judge(
+            robot,
+            cell,
+            4,
+            believed_deg.to_radians(),
+            (&plan_end, &target),
+            end_reading,
+            obs,
+        )
+    }
+
+    fn last_reading(obs: &[Observed]) -> Joints {
+        obs.last().expect("frames").q_reading
     }
 
     #[test]
     fn the_camera_verifies_an_execution_the_model_explains() {
         let (robot, cell, end, obs) = seen(200.0, 10);
-        let v = judge(
-            &robot,
-            &cell,
-            4,
-            200f64.to_radians(),
-            (&end, &target(&robot, &end)),
-            &obs.last().expect("frames").q_reading,
-            &obs,
-        );
+        let v = judged((&robot, &cell), &end, 200.0, &last_reading(&obs), &obs);
         assert_eq!(v["verified"], true, "{v}");
         assert!(v["median_px"].as_f64().expect("px") < 1e-6, "{v}");
         assert!(v["tool_vs_model_mm"].as_f64().expect("mm") < 0.01, "{v}");
@@ -1574,32 +1585,14 @@ mod tests {
     fn the_camera_refuses_an_execution_on_a_wrong_angle_or_short_of_its_end() {
         // The pipeline believes joint 4 at 203 deg; the arm is at 200: the tag is elsewhere.
         let (robot, cell, end, obs) = seen(200.0, 10);
-        let mut believed_end = end;
-        believed_end[3] = 203f64.to_radians();
-        let v = judge(
-            &robot,
-            &cell,
-            4,
-            203f64.to_radians(),
-            (&believed_end, &target(&robot, &believed_end)),
-            &obs.last().expect("frames").q_reading,
-            &obs,
-        );
+        let v = judged((&robot, &cell), &end, 203.0, &last_reading(&obs), &obs);
         assert_eq!(v["verified"], false, "{v}");
         assert!(v["median_px"].as_f64().expect("px") >= 3.0, "{v}");
         assert!(v["reason"].as_str().unwrap_or("").contains("px"), "{v}");
         // The arm stopped short: the last frames are not on the plan's last waypoint.
         let (robot, cell, end, mut obs) = seen(200.0, 0);
         obs.truncate(obs.len() - 3);
-        let v = judge(
-            &robot,
-            &cell,
-            4,
-            200f64.to_radians(),
-            (&end, &target(&robot, &end)),
-            &obs.last().expect("frames").q_reading,
-            &obs,
-        );
+        let v = judged((&robot, &cell), &end, 200.0, &last_reading(&obs), &obs);
         assert_eq!(v["verified"], false, "{v}");
         assert!(
             v["reason"]
@@ -1610,15 +1603,7 @@ mod tests {
         );
         // Too few frames with the tag.
         let (robot, cell, end, obs) = seen(200.0, 0);
-        let v = judge(
-            &robot,
-            &cell,
-            4,
-            200f64.to_radians(),
-            (&end, &target(&robot, &end)),
-            &end,
-            &obs[..4],
-        );
+        let v = judged((&robot, &cell), &end, 200.0, &end, &obs[..4]);
         assert_eq!(v["verified"], false, "{v}");
         assert!(
             v["reason"].as_str().unwrap_or("").contains("at least 5"),
