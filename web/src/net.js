@@ -13,9 +13,11 @@ export class ApiError extends Error {
 /** Calls the API; resolves to the JSON body (or null), rejects with an ApiError. */
 export async function api(method, path, body) {
   const init = { method, credentials: 'same-origin', headers: {} };
-  if (body !== undefined) {
+  // Every request that changes something is JSON, a body or not: the server refuses a
+  // cookie-authenticated one that is not (it is how another site's form would look).
+  if (body !== undefined || method !== 'GET') {
     init.headers['Content-Type'] = 'application/json';
-    init.body = JSON.stringify(body);
+    init.body = JSON.stringify(body ?? {});
   }
   let res;
   try {

@@ -242,8 +242,27 @@ enum Command {
         /// That tag's printed side in metres (env VLINK_TAG_SIZE_M; default 0.03).
         #[arg(long)]
         tag_size_m: Option<String>,
+        /// A session ends after this many seconds without a request (env
+        /// VLINK_SESSION_IDLE_SECS; default 3600).
+        #[arg(long)]
+        session_idle_secs: Option<String>,
+        /// And this many seconds after its login (env VLINK_SESSION_MAX_SECS; default 43200).
+        #[arg(long)]
+        session_max_secs: Option<String>,
+        /// A request's headers must arrive within this many seconds (env
+        /// VLINK_HEADER_TIMEOUT_SECS; default 10).
+        #[arg(long)]
+        header_timeout_secs: Option<String>,
+        /// A connection idle this many seconds is closed (env VLINK_IDLE_TIMEOUT_SECS; default 60).
+        #[arg(long)]
+        idle_timeout_secs: Option<String>,
+        /// Connections one client address may hold open (env VLINK_MAX_CONNECTIONS_PER_CLIENT;
+        /// default 64).
+        #[arg(long)]
+        max_connections_per_client: Option<String>,
         /// A TOML file with any of: addr, data_dir, urdf, camera, time_scale, web_dir,
-        /// camera_info, tag_id, tag_size_m, allowed_origins.
+        /// camera_info, tag_id, tag_size_m, allowed_origins, session_idle_secs,
+        /// session_max_secs, header_timeout_secs, idle_timeout_secs, max_connections_per_client.
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -706,8 +725,16 @@ fn run(command: Command) -> Result<(), Failure> {
             camera_info,
             tag_id,
             tag_size_m,
+            session_idle_secs,
+            session_max_secs,
+            header_timeout_secs,
+            idle_timeout_secs,
+            max_connections_per_client,
             config,
         } => {
+            let opt = |name: &str, v: Option<String>| -> Result<Option<f64>, String> {
+                v.map(|t| number(name, &t)).transpose()
+            };
             let tag_id = match tag_id {
                 Some(t) => Some(
                     t.parse::<u32>()
@@ -733,6 +760,14 @@ fn run(command: Command) -> Result<(), Failure> {
                 camera_info,
                 tag_id,
                 tag_size_m,
+                session_idle_secs: opt("--session-idle-secs", session_idle_secs)?,
+                session_max_secs: opt("--session-max-secs", session_max_secs)?,
+                header_timeout_secs: opt("--header-timeout-secs", header_timeout_secs)?,
+                idle_timeout_secs: opt("--idle-timeout-secs", idle_timeout_secs)?,
+                max_connections_per_client: opt(
+                    "--max-connections-per-client",
+                    max_connections_per_client,
+                )?,
                 config,
             };
             let cfg = server::ServeConfig::resolve(&flags)?;

@@ -8,6 +8,9 @@ mod cell;
 mod config;
 mod db;
 mod error;
+mod guard;
+mod net;
+mod sessions;
 mod workflow;
 mod ws;
 
@@ -25,9 +28,16 @@ use vlink_engine::Robot;
 pub struct AppState {
     pub config: ServeConfig,
     pub robot: Robot,
-    pub db: db::Db,
+    pub db: Arc<db::Db>,
     pub cell: cell::CellHandle,
+    /// Held only for short, IO-free sections: the e-stop takes it too.
     pub workflow: Mutex<workflow::Workflow>,
+    /// The live sessions: every request's authentication reads them, never the database.
+    pub sessions: sessions::Sessions,
+    pub throttle: sessions::LoginThrottle,
+    /// Password hashing is CPU work: off the async runtime, one at a time, so a flood of logins
+    /// keeps a core free for the cell, the streams and the e-stop.
+    pub hashing: tokio::sync::Semaphore,
 }
 
 /// The router: one group per resource, merged.
@@ -76,7 +86,14 @@ pub fn app(state: Arc<AppState>) -> Router {
         .merge(plans)
         .merge(misc)
         .fallback_service(web(&state.config.web_dir))
-        .layer(tower_http::limit::RequestBodyLimitLayer::new(64 * 1024))
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT_BYTES))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+            guard::panic_response,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            guard::guard,
+        ))
         .layer(SetResponseHeaderLayer::if_not_present(
             header::CONTENT_SECURITY_POLICY,
             HeaderValue::from_static(CSP),
@@ -85,8 +102,19 @@ pub fn app(state: Arc<AppState>) -> Router {
             header::X_CONTENT_TYPE_OPTIONS,
             HeaderValue::from_static("nosniff"),
         ))
+        .layer(SetResponseHeaderLayer::overriding(
+            header::REFERRER_POLICY,
+            HeaderValue::from_static("no-referrer"),
+        ))
+        .layer(SetResponseHeaderLayer::overriding(
+            header::X_FRAME_OPTIONS,
+            HeaderValue::from_static("DENY"),
+        ))
         .with_state(state)
 }
+
+/// The largest request body (bytes): a plan request is a few hundred.
+pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
 /// The page may load only its own files and talk only to its own server (WebSockets included).
 const CSP: &str = "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; \
@@ -140,20 +168,25 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         }
         None => vlink_engine::arms::jaco2(),
     };
-    let db = db::Db::open(&config.data_dir)?;
-    let interrupted = db.abort_interrupted()?;
-    if interrupted > 0 {
+    let db = Arc::new(db::Db::open(&config.data_dir)?);
+    let interrupted = db.abort_interrupted().map_err(|e| e.to_string())?;
+    if !interrupted.is_empty() {
         tracing::warn!(
-            interrupted,
-            "plans left executing by the last run were marked aborted; the cell starts stopped"
+            plans = ?interrupted,
+            "plans left approved or executing by the last run were recorded aborted; the cell starts stopped"
         );
-        db.audit(
-            "server",
-            "system",
-            "restart",
-            &format!("{interrupted} interrupted plan(s) aborted"),
-            None,
-        )?;
+    }
+    let sessions = sessions::Sessions::new(config.session_idle_secs, config.session_max_secs);
+    for s in db.sessions().map_err(|e| e.to_string())? {
+        if let Some(role) = auth::Role::parse(&s.role) {
+            sessions.insert(
+                &s.token_sha256,
+                &s.user,
+                role,
+                s.created_unix,
+                s.last_seen_unix,
+            );
+        }
     }
     let cell = cell::start(
         robot.clone(),
@@ -166,7 +199,9 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         },
     )?;
     let mut workflow = workflow::Workflow::new();
-    if let Some(text) = db.latest_calibration()? {
+    // Plan ids go on from the last stored one: an id is never given to two plans.
+    workflow.next_plan = db.last_plan_number().map_err(|e| e.to_string())? + 1;
+    if let Some(text) = db.latest_calibration().map_err(|e| e.to_string())? {
         if let Ok(f) = serde_json::from_str::<vlink_vision::bundle::HandEyeFile>(&text) {
             if let Ok(he) = f.hand_eye() {
                 workflow.calibration = Some(workflow::Calibration {
@@ -189,16 +224,45 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         db,
         cell,
         workflow: Mutex::new(workflow),
+        sessions,
+        throttle: sessions::LoginThrottle::default(),
+        hashing: tokio::sync::Semaphore::new(1),
     });
     tokio::spawn(api::watch_cell(state.clone()));
     tokio::spawn(sync_prediction(state.clone()));
+    tokio::spawn(prune_sessions(state.clone()));
+    let limits = net::Limits {
+        header_timeout: std::time::Duration::from_secs_f64(state.config.header_timeout_secs),
+        idle_timeout: std::time::Duration::from_secs_f64(state.config.idle_timeout_secs),
+        max_per_client: state.config.max_connections_per_client,
+    };
     // The address on stdout, for whoever started us (tests bind port 0).
     println!("vlink serving on http://{addr}");
     tracing::info!(%addr, "serving");
-    axum::serve(listener, app(state))
-        .with_graceful_shutdown(async {
-            let _ = tokio::signal::ctrl_c().await;
+    net::serve(listener, app(state), limits, async {
+        let _ = tokio::signal::ctrl_c().await;
+    })
+    .await;
+    Ok(())
+}
+
+/// Forgets expired sessions, in memory and in the database, once a minute.
+async fn prune_sessions(state: Arc<AppState>) {
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs(60));
+    loop {
+        tick.tick().await;
+        let gone = state.sessions.prune(db::now_unix());
+        if gone.is_empty() {
+            continue;
+        }
+        let db = state.db.clone();
+        let _ = tokio::task::spawn_blocking(move || {
+            for d in gone {
+                if let Err(e) = db.drop_session(&d, None) {
+                    tracing::warn!(error = %e, "could not drop an expired session");
+                }
+            }
         })
-        .await
-        .map_err(|e| e.to_string())
+        .await;
+    }
 }

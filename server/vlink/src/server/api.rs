@@ -2,10 +2,11 @@
 
 use super::auth::{hash_password, new_token, verify_password, Auth, Role, COOKIE};
 use super::cell::{CellEvent, Command, Fault};
-use super::error::{finite, ApiJson, AppError};
-use super::workflow::{Calibration, Phase, PlanRecord, Recovery};
+use super::db::{AuditEntry, DbError};
+use super::error::{finite, ApiJson, ApiPath, AppError};
+use super::workflow::{Calibration, Phase, PlanRecord, PlanStatus, Recovery};
 use super::AppState;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -20,6 +21,8 @@ use vlink_engine::Locks;
 
 type S = State<Arc<AppState>>;
 
+/// Writes the audit row of an action before it takes effect: a write that fails refuses the
+/// action (the caller holds the workflow's lock, so nothing changes in between).
 fn audit(
     state: &AppState,
     who: &Auth,
@@ -30,7 +33,25 @@ fn audit(
     state
         .db
         .audit(&who.user, who.role.name(), action, detail, hash)
-        .map_err(AppError::internal)
+        .map_err(AppError::from)
+}
+
+/// The audit row of `who` doing `action`.
+fn entry(who: &Auth, action: &str, detail: &str, hash: Option<&str>) -> AuditEntry {
+    AuditEntry {
+        user: who.user.clone(),
+        role: who.role.name().into(),
+        action: action.into(),
+        detail: detail.into(),
+        plan_hash: hash.map(str::to_string),
+    }
+}
+
+/// Logs a write the cell's events make (the event happened whatever the database says).
+fn log_failed(what: &str, r: Result<(), DbError>) {
+    if let Err(e) = r {
+        tracing::error!(error = %e, "could not record {what}");
+    }
 }
 
 pub async fn health(State(state): S) -> Json<Value> {
@@ -68,7 +89,29 @@ pub struct Login {
     password: String,
 }
 
-pub async fn login(State(state): S, ApiJson(body): ApiJson<Login>) -> Result<Response, AppError> {
+/// A hash to verify against when the user does not exist, so that an unknown name costs as much
+/// as a wrong password (no telling names apart by the time they take).
+fn dummy_hash() -> &'static str {
+    static HASH: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    HASH.get_or_init(|| hash_password("not a password of anyone's").unwrap_or_default())
+}
+
+/// User names are at most this long (`vlink user add`).
+const MAX_USER_NAME: usize = 64;
+
+pub async fn login(
+    State(state): S,
+    super::auth::ClientAddr(address): super::auth::ClientAddr,
+    ApiJson(body): ApiJson<Login>,
+) -> Result<Response, AppError> {
+    login_from(state, address, body).await
+}
+
+async fn login_from(
+    state: Arc<AppState>,
+    address: std::net::IpAddr,
+    body: Login,
+) -> Result<Response, AppError> {
     let refused = || {
         AppError::new(
             StatusCode::UNAUTHORIZED,
@@ -76,23 +119,59 @@ pub async fn login(State(state): S, ApiJson(body): ApiJson<Login>) -> Result<Res
             "unknown user or wrong password",
         )
     };
-    let (role, hash) = state
-        .db
-        .user(&body.user)
-        .map_err(AppError::internal)?
-        .ok_or_else(refused)?;
-    if !verify_password(&body.password, &hash) {
+    let now = super::db::now_unix();
+    // Throttled before any work: a locked-out client costs no hashing.
+    if let Err(secs) = state.throttle.check(&body.user, address, now) {
+        return Err(AppError::too_many(
+            format!("too many failed logins from this address: try again in {secs} s"),
+            secs,
+        ));
+    }
+    if body.user.len() > MAX_USER_NAME || body.password.len() > 1024 {
+        state.throttle.failed(&body.user, address, now);
         return Err(refused());
     }
+    let user = state.db.user(&body.user)?;
+    let (role, hash) = match &user {
+        Some((r, h)) => (r.clone(), h.clone()),
+        None => (String::new(), dummy_hash().to_string()),
+    };
+    // Off the async runtime, one at a time.
+    let permit = state
+        .hashing
+        .acquire()
+        .await
+        .map_err(AppError::internal)?;
+    let password = body.password.clone();
+    let ok = tokio::task::spawn_blocking(move || verify_password(&password, &hash))
+        .await
+        .map_err(AppError::internal)?;
+    drop(permit);
+    if !ok || user.is_none() {
+        state.throttle.failed(&body.user, address, super::db::now_unix());
+        return Err(refused());
+    }
+    state.throttle.succeeded(&body.user, address);
+    let role_parsed = Role::parse(&role)
+        .ok_or_else(|| AppError::internal(format!("user {} has an unknown role {role}", body.user)))?;
     let token = new_token().map_err(AppError::internal)?;
+    let digest = super::db::token_digest(&token);
+    let now = super::db::now_unix();
+    state.db.add_session(
+        &digest,
+        &body.user,
+        now,
+        &AuditEntry {
+            user: body.user.clone(),
+            role: role.clone(),
+            action: "login".into(),
+            detail: String::new(),
+            plan_hash: None,
+        },
+    )?;
     state
-        .db
-        .add_session(&token, &body.user)
-        .map_err(AppError::internal)?;
-    state
-        .db
-        .audit(&body.user, &role, "login", "", None)
-        .map_err(AppError::internal)?;
+        .sessions
+        .insert(&digest, &body.user, role_parsed, now, now);
     let cookie = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/");
     Ok((
         [(header::SET_COOKIE, cookie)],
@@ -105,12 +184,10 @@ pub async fn login(State(state): S, ApiJson(body): ApiJson<Login>) -> Result<Res
 /// session (the console asks on load; an answer, not a 401, for a page that is not logged in yet).
 pub async fn whoami(State(state): S, req: axum::extract::Request) -> Result<Json<Value>, AppError> {
     let (parts, _) = req.into_parts();
-    let who = match super::auth::token_of(&parts) {
-        Some(t) => state.db.session(&t).map_err(AppError::internal)?,
-        None => None,
-    };
+    let who = super::auth::token_of(&parts)
+        .and_then(|t| super::auth::authenticate(&state, &t, false).ok());
     Ok(Json(match who {
-        Some((user, role)) => json!({"user": user, "role": role}),
+        Some(a) => json!({"user": a.user, "role": a.role}),
         None => json!({"user": null, "role": null}),
     }))
 }
@@ -118,9 +195,9 @@ pub async fn whoami(State(state): S, req: axum::extract::Request) -> Result<Json
 pub async fn logout(State(state): S, who: Auth) -> Result<Response, AppError> {
     state
         .db
-        .drop_session(&who.token)
-        .map_err(AppError::internal)?;
-    audit(&state, &who, "logout", "", None)?;
+        .drop_session(&who.token_digest, Some(&entry(&who, "logout", "", None)))?;
+    // Its open WebSockets see it gone within a second and close (ws.rs).
+    state.sessions.remove(&who.token_digest);
     let cookie = format!("{COOKIE}=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0");
     Ok(([(header::SET_COOKIE, cookie)], StatusCode::NO_CONTENT).into_response())
 }
@@ -197,17 +274,17 @@ pub async fn stage_fault(
             &[Phase::Normal, Phase::Verified, Phase::Aborted],
             "staging a fault",
         )?;
+        audit(
+            &state,
+            &who,
+            "fault_staged",
+            &format!("joint {j} {}", b.kind),
+            None,
+        )?;
         w.reset();
         w.staged_fault = Some(fault);
     }
     let _ = state.cell.commands.send(Command::SetFault(Some(fault)));
-    audit(
-        &state,
-        &who,
-        "fault_staged",
-        &format!("joint {j} {}", b.kind),
-        None,
-    )?;
     Ok(Json(json!({"staged": {"joint": j, "kind": b.kind}})))
 }
 
@@ -222,13 +299,13 @@ pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppErr
                 "a plan is approved or executing: e-stop or let it finish first",
             ));
         }
+        audit(&state, &who, "sim_reset", "arm at home, no fault", None)?;
         w.reset();
         w.staged_fault = None;
     }
     let _ = state.cell.commands.send(Command::SetFault(None));
     let _ = state.cell.commands.send(Command::ResetHome);
     let _ = state.cell.commands.send(Command::ClearStop);
-    audit(&state, &who, "sim_reset", "arm at home, no fault", None)?;
     Ok(Json(json!({"phase": "normal"})))
 }
 
@@ -251,12 +328,12 @@ pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppE
             ],
             "clearing the fault",
         )?;
+        audit(&state, &who, "fault_cleared", "", None)?;
         w.reset();
         w.staged_fault = None;
     }
     let _ = state.cell.commands.send(Command::SetFault(None));
     let _ = state.cell.commands.send(Command::ClearStop);
-    audit(&state, &who, "fault_cleared", "", None)?;
     Ok(Json(json!({"phase": "normal"})))
 }
 
@@ -276,11 +353,11 @@ pub async fn confirm_joint(
     {
         let mut w = state.workflow.lock().map_err(AppError::internal)?;
         w.expect(&[Phase::FaultSuspected], "confirming a joint")?;
+        audit(&state, &who, "joint_confirmed", &format!("joint {j}"), None)?;
         w.confirmed_joint = Some(j);
         w.phase = Phase::JointConfirmed;
         w.bump();
     }
-    audit(&state, &who, "joint_confirmed", &format!("joint {j}"), None)?;
     Ok(Json(json!({"phase": "joint_confirmed", "joint": j})))
 }
 
@@ -316,22 +393,25 @@ pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppErro
                 Some(&cal.intrinsics),
                 cal.uncertainty.as_ref(),
             );
-            state
-                .db
-                .save_calibration(&serde_json::to_string(&file).map_err(AppError::internal)?)
-                .map_err(AppError::internal)?;
-            state
-                .workflow
-                .lock()
-                .map_err(AppError::internal)?
-                .calibration = Some(rec);
-            audit(
-                &state,
-                &who,
-                "calibrated",
-                &format!("{} rms {:.3} px", cal.chosen, cal.residuals.rms_px),
-                None,
-            )?;
+            {
+                let mut w = state.workflow.lock().map_err(AppError::internal)?;
+                // The phase may have moved on while the calibration ran (a fault staged):
+                // this calibration is of the healthy arm only.
+                w.expect(
+                    &[Phase::Normal, Phase::Verified, Phase::Aborted],
+                    "storing a calibration",
+                )?;
+                state.db.save_calibration(
+                    &serde_json::to_string(&file).map_err(AppError::internal)?,
+                    &entry(
+                        &who,
+                        "calibrated",
+                        &format!("{} rms {:.3} px", cal.chosen, cal.residuals.rms_px),
+                        None,
+                    ),
+                )?;
+                w.calibration = Some(rec);
+            }
             Ok(Json(
                 json!({"ran": true, "method": cal.chosen, "rms_px": cal.residuals.rms_px, "phase": phase}),
             ))
@@ -342,9 +422,9 @@ pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppErro
             let Some(c) = w.calibration.clone() else {
                 return Err(AppError::conflict("no calibration of the healthy arm to reuse: clear the fault, calibrate, then stage it again"));
             };
+            audit(&state, &who, "calibration_reused", &c.method, None)?;
             w.phase = Phase::Calibrated;
             drop(w);
-            audit(&state, &who, "calibration_reused", &c.method, None)?;
             Ok(Json(
                 json!({"ran": false, "reused": c.method, "rms_px": c.rms_px, "phase": "calibrated"}),
             ))
@@ -369,19 +449,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     who.require(&[Role::Technician], "recovering the angle")?;
     let (joint, cal) = {
         let w = state.workflow.lock().map_err(AppError::internal)?;
-        // Measuring again only reads the camera: allowed whenever a joint is confirmed and
-        // calibrated, including after an execution (verified or aborted).
-        w.expect(
-            &[
-                Phase::Calibrated,
-                Phase::AngleRecovered,
-                Phase::AngleAccepted,
-                Phase::PlanPreviewed,
-                Phase::Verified,
-                Phase::Aborted,
-            ],
-            "recovering the angle",
-        )?;
+        w.expect(RECOVERY_PHASES, "recovering the angle")?;
         (
             w.confirmed_joint
                 .ok_or_else(|| AppError::conflict("no confirmed joint"))?,
@@ -459,24 +527,19 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         history,
         accepted: false,
     };
-    {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
-        w.recovery = Some(rec.clone());
-        w.phase = Phase::AngleRecovered;
-        w.bump();
-    }
-    let rec_id = state
-        .db
-        .save_recovery(&serde_json::to_string(&rec).map_err(AppError::internal)?)
-        .map_err(AppError::internal)?;
-    let recording = format!("rec-{rec_id}");
+    // The recording first, under a name of its own; it gets the recovery's id once that is
+    // stored, so a failure leaves neither a recovery without its recording nor one half-written.
     let frames: Vec<_> = state
         .cell
         .recent
         .lock()
         .map(|r| r.iter().rev().take(30).rev().cloned().collect())
         .map_err(AppError::internal)?;
-    let dir = state.config.data_dir.join("recordings").join(&recording);
+    let recordings = state.config.data_dir.join("recordings");
+    let partial = recordings.join(format!(
+        ".partial-{}",
+        new_token().map_err(AppError::internal)?
+    ));
     let sim = state.cell.sim.clone();
     let file = vlink_vision::bundle::HandEyeFile::new(
         &cal.hand_eye,
@@ -484,24 +547,63 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         Some(&cal.intrinsics),
         cal.uncertainty.as_ref(),
     );
+    let dir = partial.clone();
     tokio::task::spawn_blocking(move || write_recording(&dir, &sim, &frames, &file))
         .await
         .map_err(AppError::internal)?
         .map_err(AppError::internal)?;
-    audit(
-        &state,
-        &who,
-        "angle_recovered",
-        &format!(
-            "joint {joint}: {:.4} +- {:.4} deg ({recording})",
-            rec.angle_deg, rec.ci95_deg
-        ),
-        None,
-    )?;
+    let stored = (|| -> Result<String, AppError> {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        // The state may have moved on while the fit ran (the fault cleared, another joint).
+        w.expect(RECOVERY_PHASES, "recovering the angle")?;
+        if w.confirmed_joint != Some(joint) {
+            return Err(AppError::conflict(
+                "the confirmed joint changed while recovering: recover again",
+            ));
+        }
+        let rec_id = state.db.next_recovery_id()?;
+        let recording = format!("rec-{rec_id}");
+        state.db.save_recovery(
+            rec_id,
+            &serde_json::to_string(&rec).map_err(AppError::internal)?,
+            &entry(
+                &who,
+                "angle_recovered",
+                &format!(
+                    "joint {joint}: {:.4} +- {:.4} deg ({recording})",
+                    rec.angle_deg, rec.ci95_deg
+                ),
+                None,
+            ),
+        )?;
+        std::fs::rename(&partial, recordings.join(&recording)).map_err(AppError::internal)?;
+        w.recovery = Some(rec.clone());
+        w.phase = Phase::AngleRecovered;
+        w.bump();
+        Ok(recording)
+    })();
+    let recording = match stored {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&partial);
+            return Err(e);
+        }
+    };
     let mut v = serde_json::to_value(&rec).map_err(AppError::internal)?;
     v["recording"] = json!(recording);
     Ok(Json(v))
 }
+
+/// Measuring again only reads the camera: allowed whenever a joint is confirmed and calibrated,
+/// including after an execution (verified or aborted).
+const RECOVERY_PHASES: &[Phase] = &[
+    Phase::Calibrated,
+    Phase::AngleRecovered,
+    Phase::AngleAccepted,
+    Phase::PlanPreviewed,
+    Phase::Verified,
+    Phase::Aborted,
+];
 
 /// A recording: a recovery bundle (the vision issue's format) of the frames the recovery saw,
 /// with the calibration it used, so that `vlink recover` reproduces it off-line.
@@ -530,7 +632,7 @@ fn write_recording(
 pub async fn recording(
     State(state): S,
     _who: Auth,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> Result<Response, AppError> {
     let valid = id
         .strip_prefix("rec-")
@@ -566,20 +668,19 @@ pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, Ap
 
 pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "accepting the recovered angle")?;
-    let detail = {
+    {
         let mut w = state.workflow.lock().map_err(AppError::internal)?;
         w.expect(&[Phase::AngleRecovered], "accepting the angle")?;
         let r = w
             .recovery
             .as_mut()
             .ok_or_else(|| AppError::conflict("no recovery"))?;
+        let detail = format!("joint {} at {:.4} deg", r.joint, r.angle_deg);
+        audit(&state, &who, "angle_accepted", &detail, None)?;
         r.accepted = true;
-        let d = format!("joint {} at {:.4} deg", r.joint, r.angle_deg);
         w.phase = Phase::AngleAccepted;
         w.bump();
-        d
-    };
-    audit(&state, &who, "angle_accepted", &detail, None)?;
+    }
     Ok(Json(json!({"phase": "angle_accepted"})))
 }
 
@@ -602,33 +703,63 @@ fn believed_joints(state: &AppState, joint: usize, angle: f64) -> Joints {
     q
 }
 
-pub async fn create_plan(
-    State(state): S,
-    who: Auth,
-    ApiJson(b): ApiJson<PlanBody>,
-) -> Result<(StatusCode, Json<Value>), AppError> {
-    who.require(&[Role::Technician], "planning")?;
+/// How far beyond the arm's reach (from its shoulder, at full stretch) a task point may be
+/// asked for, m: farther is refused before planning; nearer is the planner's to judge (and to
+/// offer the nearest point that validates).
+const REACH_MARGIN_M: f64 = 0.2;
+
+/// The slowest and fastest speed scales a plan may ask for.
+const SPEED_SCALE_RANGE: (f64, f64) = (0.01, 1.0);
+
+/// A plan request checked field by field: the fields of its task and no other, every point
+/// finite and within the arm's reach plus [`REACH_MARGIN_M`], the speed scale within
+/// [`SPEED_SCALE_RANGE`].
+fn checked_task(robot: &vlink_engine::Robot, b: &PlanBody) -> Result<(Task, f64), AppError> {
+    let shoulder = robot.shoulder_in_base().coords;
+    let limit_m = robot.reach_bound_m() + REACH_MARGIN_M;
+    let point = |name: &str, p: Option<[f64; 3]>| -> Result<nalgebra::Vector3<f64>, AppError> {
+        let p = p.ok_or_else(|| {
+            AppError::bad_request("missing_field", format!("{} needs {name}", b.task))
+        })?;
+        finite(name, &p)?;
+        let v = nalgebra::Vector3::from(p);
+        let d = (v - shoulder).norm();
+        if !(d <= limit_m) {
+            return Err(AppError::bad_request(
+                "out_of_range",
+                format!(
+                    "{name} ({:.3}, {:.3}, {:.3}) m is {d:.3} m from the arm's shoulder: it reaches {:.3} m at most",
+                    p[0], p[1], p[2], robot.reach_bound_m()
+                ),
+            ));
+        }
+        Ok(v)
+    };
+    let foreign = |fields: &[(&str, bool)]| -> Result<(), AppError> {
+        match fields.iter().find(|(_, present)| *present) {
+            Some((name, _)) => Err(AppError::bad_request(
+                "unexpected_field",
+                format!("{name} does not belong to a {} task", b.task),
+            )),
+            None => Ok(()),
+        }
+    };
     let task = match b.task.as_str() {
         "pick_and_place" => {
-            let (p, q) = (
-                b.pick_m
-                    .ok_or_else(|| AppError::bad_request("missing_field", "pick_m"))?,
-                b.place_m
-                    .ok_or_else(|| AppError::bad_request("missing_field", "place_m"))?,
-            );
-            finite("pick_m", &p)?;
-            finite("place_m", &q)?;
+            foreign(&[("target_m", b.target_m.is_some())])?;
             Task::PickAndPlace {
-                pick_m: p.into(),
-                place_m: q.into(),
+                pick_m: point("pick_m", b.pick_m)?,
+                place_m: point("place_m", b.place_m)?,
             }
         }
         "point_to_point" => {
-            let t = b
-                .target_m
-                .ok_or_else(|| AppError::bad_request("missing_field", "target_m"))?;
-            finite("target_m", &t)?;
-            Task::PointToPoint { target_m: t.into() }
+            foreign(&[
+                ("pick_m", b.pick_m.is_some()),
+                ("place_m", b.place_m.is_some()),
+            ])?;
+            Task::PointToPoint {
+                target_m: point("target_m", b.target_m)?,
+            }
         }
         other => {
             return Err(AppError::bad_request(
@@ -639,12 +770,24 @@ pub async fn create_plan(
     };
     let speed_scale = b.speed_scale.unwrap_or(0.1);
     finite("speed_scale", &[speed_scale])?;
-    if !(speed_scale > 0.0 && speed_scale <= 1.0) {
+    let (lo, hi) = SPEED_SCALE_RANGE;
+    if !(lo..=hi).contains(&speed_scale) {
         return Err(AppError::bad_request(
             "out_of_range",
-            "speed_scale must be in (0, 1]",
+            format!("speed_scale {speed_scale} must be in [{lo}, {hi}]"),
         ));
     }
+    Ok((task, speed_scale))
+}
+
+pub async fn create_plan(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<PlanBody>,
+) -> Result<(StatusCode, Json<Value>), AppError> {
+    who.require(&[Role::Technician], "planning")?;
+    // Every number bounded before any work (and before the workflow is asked).
+    let (task, speed_scale) = checked_task(&state.robot, &b)?;
     let (joint, angle, epoch) = {
         let w = state.workflow.lock().map_err(AppError::internal)?;
         // After a verified execution the line's next cycle is planned the same way; after an
@@ -693,6 +836,7 @@ pub async fn create_plan(
         .last()
         .map(|w| w.target_position_m.into())
         .unwrap_or([0.0; 3]);
+    let ok = c.adapted.report.ok;
     let id = {
         let mut w = state.workflow.lock().map_err(AppError::internal)?;
         if w.epoch != epoch {
@@ -701,6 +845,14 @@ pub async fn create_plan(
             ));
         }
         let id = format!("plan-{}", w.next_plan);
+        // Stored (with its audit row) before it exists for anyone: a plan that is not in the
+        // database cannot be approved.
+        state.db.save_plan(
+            &id,
+            &hash,
+            &serde_json::to_string(&json).map_err(AppError::internal)?,
+            &entry(&who, "plan_previewed", &format!("{id} ok={ok}"), Some(&hash)),
+        )?;
         w.next_plan += 1;
         w.plans.insert(
             id.clone(),
@@ -708,38 +860,22 @@ pub async fn create_plan(
                 id: id.clone(),
                 hash: hash.clone(),
                 json: json.clone(),
-                ok: c.adapted.report.ok,
+                ok,
                 times,
                 qs,
                 target_m: target,
                 epoch,
-                status: "previewed",
+                status: PlanStatus::Previewed,
             },
         );
         w.current_plan = Some(id.clone());
         w.phase = Phase::PlanPreviewed;
         id
     };
-    state
-        .db
-        .save_plan(
-            &id,
-            &hash,
-            "previewed",
-            &serde_json::to_string(&json).map_err(AppError::internal)?,
-        )
-        .map_err(AppError::internal)?;
-    audit(
-        &state,
-        &who,
-        "plan_previewed",
-        &format!("{id} ok={}", c.adapted.report.ok),
-        Some(&hash),
-    )?;
     Ok((
         StatusCode::CREATED,
         Json(
-            json!({"id": id, "hash": hash, "ok": c.adapted.report.ok, "plans": json, "offer": json.get("offer")}),
+            json!({"id": id, "hash": hash, "ok": ok, "plans": json, "offer": json.get("offer")}),
         ),
     ))
 }
@@ -747,7 +883,7 @@ pub async fn create_plan(
 pub async fn get_plan(
     State(state): S,
     _who: Auth,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> Result<Json<Value>, AppError> {
     if let Some(p) = state
         .workflow
@@ -760,10 +896,15 @@ pub async fn get_plan(
             json!({"id": p.id, "hash": p.hash, "ok": p.ok, "status": p.status, "plans": p.json}),
         ));
     }
-    match state.db.plan(&id).map_err(AppError::internal)? {
-        Some((hash, status, text)) => Ok(Json(
-            json!({"id": id, "hash": hash, "status": status, "plans": serde_json::from_str::<Value>(&text).unwrap_or(Value::Null)}),
-        )),
+    // A plan of an earlier run: as it was stored, with its last status.
+    match state.db.plan(&id)? {
+        Some(row) => {
+            let plans = serde_json::from_str::<Value>(&row.json).unwrap_or(Value::Null);
+            Ok(Json(
+                json!({"id": id, "hash": row.hash, "ok": plans.pointer("/adapted/ok"), "status": row.status,
+                       "status_reason": row.reason, "plans": plans}),
+            ))
+        }
         None => Err(AppError::not_found(format!("no plan {id}"))),
     }
 }
@@ -774,91 +915,90 @@ pub struct ApproveBody {
     hash: String,
 }
 
+/// The message for a plan that is not the current one in the state it must be in.
+fn not_current(id: &str, what: &str, phase: Phase) -> AppError {
+    AppError::conflict(format!("{id} is not {what} (state {phase:?})"))
+}
+
+/// Refuses a plan previewed in an older epoch than the workflow's.
+fn refuse_stale(p: &PlanRecord, epoch: u64) -> Result<(), AppError> {
+    if p.epoch != epoch {
+        return Err(AppError::conflict(format!(
+            "{} is stale: the fault, the angle or the arm changed since it was previewed",
+            p.id
+        )));
+    }
+    Ok(())
+}
+
 pub async fn approve(
     State(state): S,
     who: Auth,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
     ApiJson(b): ApiJson<ApproveBody>,
 ) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "approving a plan")?;
-    let hash = {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
-        let epoch = w.epoch;
-        let p = w
-            .plans
-            .get(&id)
-            .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
-            .clone();
-        if w.current_plan.as_deref() != Some(id.as_str()) || w.phase != Phase::PlanPreviewed {
-            return Err(AppError::conflict(format!(
-                "{id} is not the plan being previewed (state {:?})",
-                w.phase
-            )));
-        }
-        if p.epoch != epoch {
-            return Err(AppError::conflict(format!(
-                "{id} is stale: the fault, the angle or the arm changed since it was previewed"
-            )));
-        }
-        if p.hash != b.hash {
-            return Err(AppError::conflict(format!(
-                "{id}'s content hash is {}, not the {} you approved: preview it again",
-                p.hash, b.hash
-            )));
-        }
-        if !p.ok {
-            return Err(AppError::conflict(format!(
-                "{id} failed validation; it cannot be approved"
-            )));
-        }
-        refuse_if_estopped(&state, "approving a plan")?;
-        w.phase = Phase::Approved;
-        if let Some(x) = w.plans.get_mut(&id) {
-            x.status = "approved";
-        }
-        p.hash
-    };
-    state
-        .db
-        .set_plan_status(&id, "approved")
-        .map_err(AppError::internal)?;
-    audit(&state, &who, "plan_approved", &id, Some(&hash))?;
+    let mut w = state.workflow.lock().map_err(AppError::internal)?;
+    let p = w
+        .plans
+        .get(&id)
+        .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
+        .clone();
+    if w.current_plan.as_deref() != Some(id.as_str()) || w.phase != Phase::PlanPreviewed {
+        return Err(not_current(&id, "the plan being previewed", w.phase));
+    }
+    refuse_stale(&p, w.epoch)?;
+    if p.hash != b.hash {
+        return Err(AppError::conflict(format!(
+            "{id}'s content hash is {}, not the {} you approved: preview it again",
+            p.hash, b.hash
+        )));
+    }
+    if !p.ok {
+        return Err(AppError::conflict(format!(
+            "{id} failed validation; it cannot be approved"
+        )));
+    }
+    refuse_if_estopped(&state, "approving a plan")?;
+    state.db.set_plan_status(
+        &id,
+        PlanStatus::Approved.name(),
+        None,
+        Some(&entry(&who, "plan_approved", &id, Some(&p.hash))),
+    )?;
+    w.phase = Phase::Approved;
+    if let Some(x) = w.plans.get_mut(&id) {
+        x.status = PlanStatus::Approved;
+    }
     Ok(Json(json!({"phase": "approved", "id": id})))
 }
 
 pub async fn execute(
     State(state): S,
     who: Auth,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
 ) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "executing a plan")?;
-    let (p, joint, angle) = {
-        let w = state.workflow.lock().map_err(AppError::internal)?;
-        let p = w
-            .plans
-            .get(&id)
-            .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
-            .clone();
-        if w.phase != Phase::Approved
-            || w.current_plan.as_deref() != Some(id.as_str())
-            || p.status != "approved"
-        {
-            return Err(AppError::conflict(format!(
-                "{id} is not approved (state {:?})",
-                w.phase
-            )));
-        }
-        if p.epoch != w.epoch {
-            return Err(AppError::conflict(format!(
-                "{id} is stale: the fault, the angle or the arm changed since it was previewed"
-            )));
-        }
-        let r = w
-            .recovery
-            .as_ref()
-            .ok_or_else(|| AppError::conflict("no accepted angle"))?;
-        (p, r.joint, r.angle_deg.to_radians())
-    };
+    // One hold of the workflow's lock from the checks to the command: two requests cannot both
+    // start it.
+    let mut w = state.workflow.lock().map_err(AppError::internal)?;
+    let p = w
+        .plans
+        .get(&id)
+        .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
+        .clone();
+    if w.phase != Phase::Approved
+        || w.current_plan.as_deref() != Some(id.as_str())
+        || p.status != PlanStatus::Approved
+    {
+        return Err(not_current(&id, "approved", w.phase));
+    }
+    refuse_stale(&p, w.epoch)?;
+    let r = w
+        .recovery
+        .as_ref()
+        .ok_or_else(|| AppError::conflict("no accepted angle"))?;
+    let (joint, angle) = (r.joint, r.angle_deg.to_radians());
     refuse_if_estopped(&state, "executing")?;
     // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.
     let now = believed_joints(&state, joint, angle);
@@ -889,17 +1029,16 @@ pub async fn execute(
         p.qs.iter()
             .map(|q| std::array::from_fn(|i| q[i] + offsets[i]))
             .collect();
-    {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
-        w.phase = Phase::Executing;
-        if let Some(x) = w.plans.get_mut(&id) {
-            x.status = "executing";
-        }
+    state.db.set_plan_status(
+        &id,
+        PlanStatus::Executing.name(),
+        None,
+        Some(&entry(&who, "plan_executing", &id, Some(&p.hash))),
+    )?;
+    w.phase = Phase::Executing;
+    if let Some(x) = w.plans.get_mut(&id) {
+        x.status = PlanStatus::Executing;
     }
-    state
-        .db
-        .set_plan_status(&id, "executing")
-        .map_err(AppError::internal)?;
     if let Ok(mut o) = state.cell.observations.lock() {
         o.clear();
     }
@@ -908,7 +1047,7 @@ pub async fn execute(
         times: p.times.clone(),
         qs,
     });
-    audit(&state, &who, "plan_executing", &id, Some(&p.hash))?;
+    drop(w);
     Ok(Json(
         json!({"phase": "executing", "id": id, "duration_secs": p.times.last().copied().unwrap_or(0.0)}),
     ))
@@ -931,6 +1070,11 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
     if !state.cell.state.borrow().estopped {
         return Err(AppError::conflict("the arm is not e-stopped"));
     }
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        audit(&state, &who, "estop_released", "", None)?;
+        w.bump();
+    }
     let _ = state.cell.commands.send(Command::ClearStop);
     let mut watch = state.cell.state.clone();
     let _ = tokio::time::timeout(
@@ -938,17 +1082,16 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
         watch.wait_for(|s| !s.estopped),
     )
     .await;
-    if let Ok(mut w) = state.workflow.lock() {
-        w.bump();
-    }
-    audit(&state, &who, "estop_released", "", None)?;
     Ok(Json(
         json!({"estopped": state.cell.state.borrow().estopped}),
     ))
 }
 
-pub async fn estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
-    // Never refused, for every logged-in role; answered once the cell has stopped.
+/// Every logged-in role, never refused: the arm is told first and the answer comes once it has
+/// stopped. Its path reads only the sessions in memory and the cell's state: the workflow's
+/// lock and the database (which a login or a plan may be holding) are for the record, written
+/// after the answer.
+pub async fn estop(State(state): S, who: Auth) -> Json<Value> {
     let _ = state.cell.commands.send(Command::EStop);
     let mut watch = state.cell.state.clone();
     let _ = tokio::time::timeout(
@@ -956,21 +1099,51 @@ pub async fn estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> 
         watch.wait_for(|s| s.estopped),
     )
     .await;
-    {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
-        if w.phase == Phase::Executing || w.phase == Phase::Approved {
-            w.phase = Phase::Aborted;
-            w.abort_reason = Some(format!("e-stop by {}", who.user));
-        }
-        w.bump();
-    }
-    audit(&state, &who, "estop", "", None)?;
     let stopped = state.cell.state.borrow().estopped;
-    Ok(Json(json!({"estopped": stopped})))
+    let st = state.clone();
+    tokio::task::spawn_blocking(move || record_estop(&st, &who));
+    Json(json!({"estopped": stopped}))
+}
+
+/// The e-stop in the workflow and the record: an approved or executing plan is aborted.
+fn record_estop(state: &AppState, who: &Auth) {
+    let reason = format!("e-stop by {}", who.user);
+    let aborted = match state.workflow.lock() {
+        Ok(mut w) => {
+            let mut aborted = None;
+            if w.phase == Phase::Executing || w.phase == Phase::Approved {
+                w.phase = Phase::Aborted;
+                w.abort_reason = Some(reason.clone());
+                if let Some(id) = w.current_plan.clone() {
+                    if let Some(p) = w.plans.get_mut(&id) {
+                        p.status = PlanStatus::Aborted;
+                        aborted = Some(id);
+                    }
+                }
+            }
+            w.bump();
+            aborted
+        }
+        Err(_) => None,
+    };
+    let e = entry(who, "estop", aborted.as_deref().unwrap_or(""), None);
+    log_failed(
+        "the e-stop",
+        match &aborted {
+            Some(id) => {
+                state
+                    .db
+                    .set_plan_status(id, PlanStatus::Aborted.name(), Some(&reason), Some(&e))
+            }
+            None => state
+                .db
+                .audit(&e.user, &e.role, &e.action, &e.detail, None),
+        },
+    );
 }
 
 pub async fn audit_log(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
-    let rows = state.db.audit_log(500).map_err(AppError::internal)?;
+    let rows = state.db.audit_log(500)?;
     Ok(Json(json!({"entries": rows})))
 }
 
@@ -995,69 +1168,209 @@ pub async fn watch_cell(state: Arc<AppState>) {
                         w.bump();
                     }
                 }
-                let _ = state.db.audit(
-                    "cell",
-                    "system",
-                    "fault_suspected",
-                    &format!("joint {j}"),
-                    None,
+                log_failed(
+                    "a suspected fault",
+                    state.db.audit(
+                        "cell",
+                        "system",
+                        "fault_suspected",
+                        &format!("joint {j}"),
+                        None,
+                    ),
                 );
             }
             CellEvent::ExecutionStopped(id) => {
-                if let Ok(mut w) = state.workflow.lock() {
-                    if w.phase == Phase::Executing {
-                        w.phase = Phase::Aborted;
-                        w.abort_reason
-                            .get_or_insert_with(|| "the cell stopped the plan".into());
+                let reason = "the cell stopped the plan";
+                let mine = match state.workflow.lock() {
+                    Ok(mut w) => {
+                        if w.phase == Phase::Executing {
+                            w.phase = Phase::Aborted;
+                            w.abort_reason.get_or_insert_with(|| reason.into());
+                        }
+                        // Unless the e-stop's record already aborted it.
+                        match w.plans.get_mut(&id) {
+                            Some(p) if p.status == PlanStatus::Executing => {
+                                p.status = PlanStatus::Aborted;
+                                true
+                            }
+                            _ => false,
+                        }
                     }
+                    Err(_) => false,
+                };
+                if mine {
+                    log_failed(
+                        "an aborted plan",
+                        state.db.set_plan_status(
+                            &id,
+                            PlanStatus::Aborted.name(),
+                            Some(reason),
+                            Some(&AuditEntry::system("cell", "plan_aborted", &id)),
+                        ),
+                    );
                 }
-                let _ = state.db.set_plan_status(&id, "aborted");
-                let _ = state.db.audit("cell", "system", "plan_aborted", &id, None);
             }
             CellEvent::ExecutionDone(id) => {
-                tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-                let verdict = verify(&state, &id);
-                let ok = verdict
-                    .get("verified")
-                    .and_then(Value::as_bool)
-                    .unwrap_or(false);
-                if let Ok(mut w) = state.workflow.lock() {
-                    if w.phase == Phase::Executing {
-                        w.phase = if ok { Phase::Verified } else { Phase::Aborted };
-                        if !ok {
-                            w.abort_reason = verdict
-                                .get("reason")
-                                .and_then(Value::as_str)
-                                .map(str::to_string);
-                            // The camera disagrees with the model: no more plans on this angle
-                            // until it is recovered and accepted again.
-                            if let Some(r) = w.recovery.as_mut() {
-                                r.accepted = false;
-                            }
-                        }
-                        w.verification = Some(verdict.clone());
-                    }
-                    if let Some(p) = w.plans.get_mut(&id) {
-                        p.status = if ok { "verified" } else { "aborted" };
+                // The hold at rest can take seconds: the other events go on meanwhile.
+                tokio::spawn(finish_execution(state.clone(), id));
+            }
+        }
+    }
+}
+
+/// Frames at rest the verification waits for after the last waypoint.
+const SETTLED_FRAMES: usize = 10;
+/// How long it waits for them before it aborts, s.
+const SETTLE_TIMEOUT_SECS: f64 = 15.0;
+
+/// After the last waypoint: the arm holds until the camera has [`SETTLED_FRAMES`] frames at
+/// rest on it (and, while it sees the tag there, until it has the tag in enough frames to
+/// judge), or [`SETTLE_TIMEOUT_SECS`] pass; then the camera's verdict.
+async fn finish_execution(state: Arc<AppState>, id: String) {
+    let started = std::time::Instant::now();
+    let target = state.workflow.lock().ok().and_then(|w| {
+        let p = w.plans.get(&id)?;
+        let r = w.recovery.as_ref()?;
+        Some((*p.qs.last()?, r.joint))
+    });
+    let mut starved = None;
+    if let Some((last_q, joint)) = target {
+        loop {
+            let c = state
+                .cell
+                .observations
+                .lock()
+                .map(|o| settled_counts(&o, &last_q, joint))
+                .unwrap_or_default();
+            let enough_tag = c.with_tag >= MIN_TAG_FRAMES || c.settled_with_tag == 0;
+            if c.settled >= SETTLED_FRAMES && enough_tag {
+                break;
+            }
+            if started.elapsed().as_secs_f64() > SETTLE_TIMEOUT_SECS {
+                if c.settled < SETTLED_FRAMES {
+                    starved = Some(format!(
+                        "the camera delivered {} frames at rest on the last waypoint in {SETTLE_TIMEOUT_SECS} s ({SETTLED_FRAMES} are needed): it is starved or stopped",
+                        c.settled
+                    ));
+                }
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        }
+    }
+    let verdict = match starved {
+        Some(reason) => json!({"verified": false, "reason": reason}),
+        None => {
+            let st = state.clone();
+            let id2 = id.clone();
+            tokio::task::spawn_blocking(move || verify(&st, &id2))
+                .await
+                .unwrap_or_else(|e| json!({"verified": false, "reason": format!("the verification failed: {e}")}))
+        }
+    };
+    let ok = verdict
+        .get("verified")
+        .and_then(Value::as_bool)
+        .unwrap_or(false);
+    let status = if ok {
+        PlanStatus::Verified
+    } else {
+        PlanStatus::Aborted
+    };
+    let mine = match state.workflow.lock() {
+        Ok(mut w) => {
+            if w.phase == Phase::Executing {
+                w.phase = if ok { Phase::Verified } else { Phase::Aborted };
+                if !ok {
+                    w.abort_reason = verdict
+                        .get("reason")
+                        .and_then(Value::as_str)
+                        .map(str::to_string);
+                    // The camera disagrees with the model: no more plans on this angle until
+                    // it is recovered and accepted again.
+                    if let Some(r) = w.recovery.as_mut() {
+                        r.accepted = false;
                     }
                 }
-                let _ = state
-                    .db
-                    .set_plan_status(&id, if ok { "verified" } else { "aborted" });
-                let _ = state.db.audit(
+                w.verification = Some(verdict.clone());
+            }
+            match w.plans.get_mut(&id) {
+                Some(p) if p.status == PlanStatus::Executing => {
+                    p.status = status;
+                    true
+                }
+                _ => false,
+            }
+        }
+        Err(_) => false,
+    };
+    if mine {
+        log_failed(
+            "a verification",
+            state.db.set_plan_status(
+                &id,
+                status.name(),
+                verdict.get("reason").and_then(Value::as_str),
+                Some(&AuditEntry::system(
                     "cell",
-                    "system",
                     if ok {
                         "verified"
                     } else {
                         "verification_failed"
                     },
                     &verdict.to_string(),
-                    None,
-                );
-            }
+                )),
+            ),
+        );
+    }
+}
+
+/// The fewest frames with the tag that the verification judges on.
+const MIN_TAG_FRAMES: usize = 5;
+
+/// What the camera saw since the execution began, counted for the hold at rest.
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+struct SettledCounts {
+    /// Frames whose encoder readings are on the last waypoint (every healthy joint within
+    /// 0.002 rad).
+    settled: usize,
+    /// Of those, the ones with the tag.
+    settled_with_tag: usize,
+    /// Frames with the tag, moving or at rest.
+    with_tag: usize,
+}
+
+fn settled_counts(
+    obs: &[vlink_vision::pipeline::Observed],
+    last_q: &Joints,
+    joint: usize,
+) -> SettledCounts {
+    let mut c = SettledCounts::default();
+    for o in obs {
+        let seen = o.detection.is_some();
+        c.with_tag += usize::from(seen);
+        if healthy_deviation(&o.q_reading, last_q, joint) < 2e-3 {
+            c.settled += 1;
+            c.settled_with_tag += usize::from(seen);
         }
     }
+    c
+}
+
+/// The largest distance of a healthy joint (not the 1-based `joint`) of `reading` from
+/// `last_q`, rad, continuous joints on the nearest turn. A reading that is not a number gives
+/// not a number.
+fn healthy_deviation(reading: &Joints, last_q: &Joints, joint: usize) -> f64 {
+    (0..N_JOINTS)
+        .filter(|&i| i + 1 != joint)
+        .map(|i| (nearest_turn(reading[i], last_q[i]) - last_q[i]).abs())
+        .fold(0.0, |a: f64, b: f64| {
+            if a.is_nan() || b.is_nan() {
+                f64::NAN
+            } else {
+                a.max(b)
+            }
+        })
 }
 
 /// The camera's word on the execution. For every frame in which it saw the tag while the plan
@@ -1165,7 +1478,7 @@ fn judge(
             seen.push((&o.q_reading, p));
         }
     }
-    if px.len() < 5 || tool_mm.len() < 5 {
+    if px.len() < MIN_TAG_FRAMES || tool_mm.len() < MIN_TAG_FRAMES {
         return json!({"verified": false, "frames": px.len(), "pose_frames": tool_mm.len(),
                       "reason": format!("the camera saw the tag in {} frames of the execution and had its pose in {}: at least 5 of each are needed", px.len(), tool_mm.len())});
     }
@@ -1177,18 +1490,7 @@ fn judge(
     let (median_tool_mm, max_tool_mm) = (median(&mut tool_mm), tool_mm[tool_mm.len() - 1]);
     // The end: the frames at rest on the last waypoint (every healthy joint within 0.002 rad).
     // A reading that is not a number makes the deviation not a number, which fails.
-    let healthy_dev = |reading: &Joints| {
-        (0..N_JOINTS)
-            .filter(|&i| i + 1 != joint)
-            .map(|i| (nearest_turn(reading[i], last_q[i]) - last_q[i]).abs())
-            .fold(0.0, |a: f64, b: f64| {
-                if a.is_nan() || b.is_nan() {
-                    f64::NAN
-                } else {
-                    a.max(b)
-                }
-            })
-    };
+    let healthy_dev = |reading: &Joints| healthy_deviation(reading, last_q, joint);
     let end_dev_rad = healthy_dev(end_reading);
     let end_model_mm = (robot.fk(&believed(end_reading)).translation.vector - target).norm() * 1e3;
     let mut end_camera_mm: Vec<f64> = seen
@@ -1388,7 +1690,8 @@ pub fn add_user(
         return Err("the password must have at least 8 characters".into());
     }
     let db = super::db::Db::open(data_dir)?;
-    db.add_user(name, role, &hash_password(password)?)?;
+    db.add_user(name, role, &hash_password(password)?)
+        .map_err(|e| e.to_string())?;
     db.audit(
         "cli",
         "system",
@@ -1396,6 +1699,7 @@ pub fn add_user(
         &format!("{name} as {role}"),
         None,
     )
+    .map_err(|e| e.to_string())
 }
 
 #[cfg(test)]

@@ -146,11 +146,13 @@ pub fn start(
     let cam_recent = recent.clone();
     let events = events_tx.clone();
     let arm_robot = robot.clone();
-    tokio::spawn(async move {
+    // The arm: a thread of its own, so that nothing the server's runtime is doing (logins, plans,
+    // streams) can delay a tick, or the e-stop that the next tick applies.
+    std::thread::Builder::new().name("arm".into()).spawn(move || {
         let robot = arm_robot;
         let mut rng = SplitMix64::new(17);
-        let mut tick = tokio::time::interval(Duration::from_millis(10));
-        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let period = Duration::from_millis(10);
+        let mut next_tick = std::time::Instant::now();
         let dt = 0.01 * time_scale;
         let mut t = 0.0f64;
         let mut q_cmd = robot.home;
@@ -164,7 +166,13 @@ pub fn start(
         // the pose it stopped in, enough to expose a joint that does not follow.
         let mut cycle_centre = robot.home;
         loop {
-            tick.tick().await;
+            // Every 10 ms; a tick missed is skipped, not caught up.
+            next_tick += period;
+            let now = std::time::Instant::now();
+            match next_tick.checked_duration_since(now) {
+                Some(rest) => std::thread::sleep(rest),
+                None => next_tick = now,
+            }
             while let Ok(c) = cmd_rx.try_recv() {
                 match c {
                     Command::SetFault(f) => {
@@ -284,7 +292,8 @@ pub fn start(
                 executing: progress,
             });
         }
-    });
+    })
+    .map_err(|e| e.to_string())?;
     // The camera: its own thread (rendering and detection are CPU work; the detector is not Send).
     let cam_sim = sim.clone();
     let cam_tx = camera_tx.clone();

@@ -27,6 +27,16 @@ pub struct ServeConfig {
     /// The tag a real camera looks for, and its printed side (m).
     pub tag_id: u32,
     pub tag_size_m: f64,
+    /// A session ends after this long without a REST request (default 3600 s).
+    pub session_idle_secs: f64,
+    /// And this long after its login, whatever happens (default 43200 s: a 12-hour shift).
+    pub session_max_secs: f64,
+    /// A request's headers must arrive within this (default 10 s).
+    pub header_timeout_secs: f64,
+    /// A connection that moves no byte for this long is closed (default 60 s).
+    pub idle_timeout_secs: f64,
+    /// Connections one client address may hold open (default 64).
+    pub max_connections_per_client: usize,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -42,6 +52,11 @@ struct FileConfig {
     camera_info: Option<PathBuf>,
     tag_id: Option<u32>,
     tag_size_m: Option<f64>,
+    session_idle_secs: Option<f64>,
+    session_max_secs: Option<f64>,
+    header_timeout_secs: Option<f64>,
+    idle_timeout_secs: Option<f64>,
+    max_connections_per_client: Option<f64>,
 }
 
 /// What the command line gave.
@@ -56,7 +71,36 @@ pub struct ServeFlags {
     pub camera_info: Option<PathBuf>,
     pub tag_id: Option<u32>,
     pub tag_size_m: Option<f64>,
+    pub session_idle_secs: Option<f64>,
+    pub session_max_secs: Option<f64>,
+    pub header_timeout_secs: Option<f64>,
+    pub idle_timeout_secs: Option<f64>,
+    pub max_connections_per_client: Option<f64>,
     pub config: Option<PathBuf>,
+}
+
+/// A number from the flag, else the environment, else the file, else `default`; within
+/// `[lo, hi]`.
+fn bounded(
+    name: &str,
+    env_key: &str,
+    (flag, file): (Option<f64>, Option<f64>),
+    default: f64,
+    (lo, hi): (f64, f64),
+) -> Result<f64, String> {
+    let env = std::env::var(env_key).ok().filter(|v| !v.is_empty());
+    let from_env = match env {
+        Some(v) => Some(
+            v.parse::<f64>()
+                .map_err(|_| format!("{env_key}='{v}' is not a number"))?,
+        ),
+        None => None,
+    };
+    match flag.or(from_env).or(file) {
+        Some(v) if v.is_finite() && (lo..=hi).contains(&v) => Ok(v),
+        Some(v) => Err(format!("{name} {v} must be in [{lo}, {hi}]")),
+        None => Ok(default),
+    }
 }
 
 impl ServeConfig {
@@ -149,7 +193,51 @@ impl ServeConfig {
             Some(t) => return Err(format!("tag size {t} m must be in [0.005, 1]")),
             None => 0.03,
         };
+        let session_idle_secs = bounded(
+            "--session-idle-secs",
+            "VLINK_SESSION_IDLE_SECS",
+            (flags.session_idle_secs, file.session_idle_secs),
+            3600.0,
+            (1.0, 7.0 * 86400.0),
+        )?;
+        let session_max_secs = bounded(
+            "--session-max-secs",
+            "VLINK_SESSION_MAX_SECS",
+            (flags.session_max_secs, file.session_max_secs),
+            43200.0,
+            (1.0, 30.0 * 86400.0),
+        )?;
+        let header_timeout_secs = bounded(
+            "--header-timeout-secs",
+            "VLINK_HEADER_TIMEOUT_SECS",
+            (flags.header_timeout_secs, file.header_timeout_secs),
+            10.0,
+            (0.5, 300.0),
+        )?;
+        let idle_timeout_secs = bounded(
+            "--idle-timeout-secs",
+            "VLINK_IDLE_TIMEOUT_SECS",
+            (flags.idle_timeout_secs, file.idle_timeout_secs),
+            60.0,
+            (1.0, 3600.0),
+        )?;
+        let max_connections_per_client = bounded(
+            "--max-connections-per-client",
+            "VLINK_MAX_CONNECTIONS_PER_CLIENT",
+            (
+                flags.max_connections_per_client,
+                file.max_connections_per_client,
+            ),
+            64.0,
+            (1.0, 1024.0),
+        )?
+        .round() as usize;
         Ok(Self {
+            session_idle_secs,
+            session_max_secs,
+            header_timeout_secs,
+            idle_timeout_secs,
+            max_connections_per_client,
             camera_info,
             tag_id,
             tag_size_m,

@@ -16,6 +16,8 @@ pub struct AppError {
     pub code: &'static str,
     /// What went wrong, for people.
     pub detail: String,
+    /// For a 429: when to try again (the `Retry-After` header, seconds).
+    pub retry_after_secs: Option<u64>,
 }
 
 impl AppError {
@@ -24,6 +26,14 @@ impl AppError {
             status,
             code,
             detail: detail.into(),
+            retry_after_secs: None,
+        }
+    }
+    /// 429: too many failed attempts; try again in `secs`.
+    pub fn too_many(detail: impl Into<String>, secs: u64) -> Self {
+        Self {
+            retry_after_secs: Some(secs),
+            ..Self::new(StatusCode::TOO_MANY_REQUESTS, "too_many_attempts", detail)
         }
     }
     pub fn bad_request(code: &'static str, detail: impl Into<String>) -> Self {
@@ -62,11 +72,64 @@ impl IntoResponse for AppError {
         } else {
             self.detail
         };
-        (
+        let mut r = (
             self.status,
             axum::Json(serde_json::json!({ "error": self.code, "detail": detail })),
         )
-            .into_response()
+            .into_response();
+        if let Some(secs) = self.retry_after_secs {
+            r.headers_mut()
+                .insert(axum::http::header::RETRY_AFTER, secs.into());
+        }
+        r
+    }
+}
+
+impl From<super::db::DbError> for AppError {
+    fn from(e: super::db::DbError) -> Self {
+        AppError::internal(e)
+    }
+}
+
+/// A path parameter whose rejection (not UTF-8, not the expected type) is an [`AppError`]:
+/// 400 `bad_path`.
+pub struct ApiPath<T>(pub T);
+
+impl<S, T> axum::extract::FromRequestParts<S> for ApiPath<T>
+where
+    T: DeserializeOwned + Send,
+    S: Send + Sync,
+{
+    type Rejection = AppError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, Self::Rejection> {
+        match axum::extract::Path::<T>::from_request_parts(parts, state).await {
+            Ok(axum::extract::Path(v)) => Ok(ApiPath(v)),
+            Err(e) => Err(AppError::bad_request("bad_path", e.body_text())),
+        }
+    }
+}
+
+/// The code of an error response some layer other than a handler made (a body over the limit,
+/// a method a path does not have, a malformed upgrade): by its status.
+pub fn code_for(status: StatusCode) -> &'static str {
+    match status.as_u16() {
+        400 => "bad_request",
+        401 => "unauthorized",
+        403 => "forbidden",
+        404 => "not_found",
+        405 => "method_not_allowed",
+        408 => "timeout",
+        413 => "too_large",
+        415 => "content_type",
+        422 => "invalid_body",
+        426 => "upgrade_required",
+        429 => "too_many_attempts",
+        s if s >= 500 => "internal",
+        _ => "error",
     }
 }
 

@@ -48,6 +48,29 @@ pub struct Recovery {
     pub accepted: bool,
 }
 
+/// Where a plan is in its life. Stored as its name, one row per change (db.rs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanStatus {
+    Previewed,
+    Approved,
+    Executing,
+    Verified,
+    Aborted,
+}
+
+impl PlanStatus {
+    pub fn name(self) -> &'static str {
+        match self {
+            PlanStatus::Previewed => "previewed",
+            PlanStatus::Approved => "approved",
+            PlanStatus::Executing => "executing",
+            PlanStatus::Verified => "verified",
+            PlanStatus::Aborted => "aborted",
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct PlanRecord {
     pub id: String,
@@ -60,7 +83,7 @@ pub struct PlanRecord {
     pub target_m: [f64; 3],
     /// The workflow epoch it was planned in.
     pub epoch: u64,
-    pub status: &'static str,
+    pub status: PlanStatus,
 }
 
 #[derive(Debug)]

@@ -2,21 +2,30 @@
 //! overlay as JSON text, then its JPEG as binary). Authenticated (cookie, bearer or `?token=`)
 //! and Origin-checked. A slow client gets the newest frame: the camera is a broadcast that skips
 //! ahead when a reader lags, never a growing queue.
+//!
+//! Each socket is pinged every [`PING_SECS`] and dropped when nothing has come back for
+//! [`DEAD_SECS`]; it closes within a second of its session ending (logout or expiry).
 
-use super::auth::{token_of, Auth, Role};
+use super::auth::{authenticate, ws_token_of, Auth};
 use super::error::AppError;
 use super::AppState;
-use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{FromRequestParts, State};
 use axum::http::request::Parts;
 use axum::response::Response;
+use futures_util::stream::SplitStream;
 use futures_util::{SinkExt, StreamExt};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use tokio::sync::broadcast::error::RecvError;
 
+/// A ping this often.
+pub const PING_SECS: u64 = 10;
+/// Dropped when the client has sent nothing (not even a pong) for this long.
+pub const DEAD_SECS: u64 = 30;
+
 /// A WebSocket's caller: logged in, from an allowed Origin.
-pub struct WsAuth(#[allow(dead_code)] pub Auth);
+pub struct WsAuth(pub Auth);
 
 impl FromRequestParts<Arc<AppState>> for WsAuth {
     type Rejection = AppError;
@@ -30,94 +39,175 @@ impl FromRequestParts<Arc<AppState>> for WsAuth {
             .get(axum::http::header::ORIGIN)
             .and_then(|v| v.to_str().ok())
         {
-            let host = parts
-                .headers
-                .get(axum::http::header::HOST)
-                .and_then(|v| v.to_str().ok())
-                .unwrap_or("");
-            let same = origin
-                .strip_prefix("http://")
-                .or_else(|| origin.strip_prefix("https://"))
-                == Some(host);
-            if !same && !state.config.allowed_origins.iter().any(|o| o == origin) {
+            if !super::guard::origin_allowed(state, &parts.headers, origin) {
                 return Err(AppError::forbidden(format!(
                     "Origin {origin} may not open this socket"
                 )));
             }
         }
-        let token = token_of(parts).ok_or_else(AppError::unauthorized)?;
-        let (user, role) = state
-            .db
-            .session(&token)
-            .map_err(AppError::internal)?
-            .ok_or_else(AppError::unauthorized)?;
-        let role = Role::parse(&role).ok_or_else(|| AppError::internal("unknown role"))?;
-        Ok(WsAuth(Auth { user, role, token }))
+        let token = ws_token_of(parts).ok_or_else(AppError::unauthorized)?;
+        Ok(WsAuth(authenticate(state, &token, false)?))
     }
 }
 
 pub async fn state_ws(
     State(state): State<Arc<AppState>>,
-    _who: WsAuth,
+    WsAuth(who): WsAuth,
     ws: WebSocketUpgrade,
 ) -> Response {
-    ws.on_upgrade(move |socket| stream_state(socket, state))
+    ws.on_upgrade(move |socket| stream_state(socket, state, who.token_digest))
 }
 
-async fn stream_state(socket: WebSocket, state: Arc<AppState>) {
+/// Why a socket's loop ends.
+enum End {
+    /// The client went or broke.
+    Gone,
+    /// Its session ended: tell it.
+    SessionEnded,
+}
+
+/// The housekeeping every socket does besides its stream: pings, the client's silence, its
+/// session. Returns `Some(end)` when the socket must end.
+struct Keeper {
+    ping: tokio::time::Interval,
+    check: tokio::time::Interval,
+    last_heard: Instant,
+    digest: String,
+}
+
+impl Keeper {
+    fn new(digest: String) -> Self {
+        let mut ping = tokio::time::interval(Duration::from_secs(PING_SECS));
+        ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut check = tokio::time::interval(Duration::from_secs(1));
+        check.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        Self {
+            ping,
+            check,
+            last_heard: Instant::now(),
+            digest,
+        }
+    }
+
+    /// A message (or its absence) from the client.
+    fn heard(&mut self, msg: Option<Result<Message, axum::Error>>) -> Option<End> {
+        match msg {
+            Some(Ok(Message::Close(_))) | None | Some(Err(_)) => Some(End::Gone),
+            Some(Ok(_)) => {
+                self.last_heard = Instant::now();
+                None
+            }
+        }
+    }
+
+    fn session_ended(&self, state: &AppState) -> bool {
+        !state
+            .sessions
+            .is_live(&self.digest, super::db::now_unix())
+    }
+
+    fn dead(&self) -> bool {
+        self.last_heard.elapsed() > Duration::from_secs(DEAD_SECS)
+    }
+}
+
+/// Ends a socket: a Close frame when its session ended.
+async fn close(
+    mut tx: futures_util::stream::SplitSink<WebSocket, Message>,
+    end: End,
+) {
+    if let End::SessionEnded = end {
+        let _ = tx
+            .send(Message::Close(Some(CloseFrame {
+                code: 4001,
+                reason: "the session ended: log in again".into(),
+            })))
+            .await;
+    }
+    let _ = tx.close().await;
+}
+
+/// Waits for the next client message.
+async fn next(rx: &mut SplitStream<WebSocket>) -> Option<Result<Message, axum::Error>> {
+    rx.next().await
+}
+
+async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
     let (mut tx, mut rx) = socket.split();
+    let mut keeper = Keeper::new(digest);
     let mut tick = tokio::time::interval(Duration::from_millis(40));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    loop {
+    let end = loop {
         tokio::select! {
             _ = tick.tick() => {
                 let text = super::api::state_json(&state).to_string();
                 if tx.send(Message::Text(text.into())).await.is_err() {
-                    return;
+                    break End::Gone;
                 }
             }
-            msg = rx.next() => {
-                match msg {
-                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
-                    _ => {}
+            _ = keeper.ping.tick() => {
+                if keeper.dead() || tx.send(Message::Ping(Vec::new().into())).await.is_err() {
+                    break End::Gone;
+                }
+            }
+            _ = keeper.check.tick() => {
+                if keeper.session_ended(&state) {
+                    break End::SessionEnded;
+                }
+            }
+            msg = next(&mut rx) => {
+                if let Some(end) = keeper.heard(msg) {
+                    break end;
                 }
             }
         }
-    }
+    };
+    close(tx, end).await;
 }
 
 pub async fn camera_ws(
     State(state): State<Arc<AppState>>,
-    _who: WsAuth,
+    WsAuth(who): WsAuth,
     ws: WebSocketUpgrade,
 ) -> Response {
-    ws.on_upgrade(move |socket| stream_camera(socket, state))
+    ws.on_upgrade(move |socket| stream_camera(socket, state, who.token_digest))
 }
 
-async fn stream_camera(socket: WebSocket, state: Arc<AppState>) {
+async fn stream_camera(socket: WebSocket, state: Arc<AppState>, digest: String) {
     let (mut tx, mut rx) = socket.split();
+    let mut keeper = Keeper::new(digest);
     let mut frames = state.cell.camera.subscribe();
-    loop {
+    let end = loop {
         tokio::select! {
             f = frames.recv() => {
                 let f = match f {
                     Ok(f) => f,
                     Err(RecvError::Lagged(_)) => continue, // skip ahead to the newest frame
-                    Err(RecvError::Closed) => return,
+                    Err(RecvError::Closed) => break End::Gone,
                 };
                 if tx.send(Message::Text(f.overlay.to_string().into())).await.is_err() {
-                    return;
+                    break End::Gone;
                 }
                 if tx.send(Message::Binary(f.jpeg.as_ref().clone().into())).await.is_err() {
-                    return;
+                    break End::Gone;
                 }
             }
-            msg = rx.next() => {
-                match msg {
-                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
-                    _ => {}
+            _ = keeper.ping.tick() => {
+                if keeper.dead() || tx.send(Message::Ping(Vec::new().into())).await.is_err() {
+                    break End::Gone;
+                }
+            }
+            _ = keeper.check.tick() => {
+                if keeper.session_ended(&state) {
+                    break End::SessionEnded;
+                }
+            }
+            msg = next(&mut rx) => {
+                if let Some(end) = keeper.heard(msg) {
+                    break end;
                 }
             }
         }
-    }
+    };
+    close(tx, end).await;
 }
