@@ -241,6 +241,54 @@ pub enum IkError {
     /// Every joint is locked.
     #[error("every joint is locked: nothing can move")]
     NothingFree,
+    /// A free joint's seed is finite but larger than [`MAX_SEED_RAD`].
+    #[error(
+        "seed joint {joint} is {value_rad:e} rad, beyond the {limit_rad:e} rad a seed may have"
+    )]
+    SeedOutOfRange {
+        /// 1-based joint number.
+        joint: usize,
+        /// The seed given, rad.
+        value_rad: f64,
+        /// [`MAX_SEED_RAD`].
+        limit_rad: f64,
+    },
+}
+
+/// The largest magnitude a free joint's seed may have, rad (about 16 000 turns of a continuous
+/// joint). Doubles are spaced 1.5e-11 rad apart there, far below the solver's tolerances; at
+/// 1e16 rad they are a whole radian apart and a step would be lost.
+pub const MAX_SEED_RAD: f64 = 1e5;
+
+/// Checks a seed: every free joint (not in `locks`) finite and within [`MAX_SEED_RAD`], every
+/// lock finite. [`solve`] and the planner's start use it.
+pub fn check_seed(seed: &Joints, locks: &Locks) -> Result<(), IkError> {
+    for (i, (&s, lock)) in seed.iter().zip(&locks.0).enumerate() {
+        match lock {
+            Some(a) if !a.is_finite() => {
+                return Err(RobotError::NotFinite {
+                    what: format!("joint {} lock angle", i + 1),
+                }
+                .into())
+            }
+            Some(_) => {}
+            None if !s.is_finite() => {
+                return Err(RobotError::NotFinite {
+                    what: format!("seed joint {}", i + 1),
+                }
+                .into())
+            }
+            None if s.abs() > MAX_SEED_RAD => {
+                return Err(IkError::SeedOutOfRange {
+                    joint: i + 1,
+                    value_rad: s,
+                    limit_rad: MAX_SEED_RAD,
+                })
+            }
+            None => {}
+        }
+    }
+    Ok(())
 }
 
 /// Measures how well `q` meets `goal`.
@@ -354,15 +402,7 @@ fn validate(goal: &Goal, locks: &Locks, seed: &Joints) -> Result<(), IkError> {
     if locks.count() == N_JOINTS {
         return Err(IkError::NothingFree);
     }
-    for (i, &s) in seed.iter().enumerate() {
-        if !s.is_finite() && !locks.is_locked(i) {
-            return Err(RobotError::NotFinite {
-                what: format!("seed joint {}", i + 1),
-            }
-            .into());
-        }
-    }
-    Ok(())
+    check_seed(seed, locks)
 }
 
 fn random_restart(robot: &Robot, locks: &Locks, seed: &Joints, rng: &mut SplitMix64) -> Joints {
@@ -450,9 +490,18 @@ fn levenberg_marquardt(
         }
         let Some(chol) = a.cholesky() else {
             lambda *= 10.0;
+            if lambda > 1e6 {
+                break;
+            }
             continue;
         };
-        let dq = limit_step(chol.solve(&g));
+        let dq = chol.solve(&g);
+        if !dq.iter().all(|v| v.is_finite()) {
+            // A target near the largest double: the step overflows and cannot improve
+            // anything (the backtracking would refuse it); end the attempt now.
+            break;
+        }
+        let dq = limit_step(dq);
         let q_try = clamp_step(robot, &q, &dq, 1.0);
         let (t_try, mut jac_try) = robot.jacobian(&q_try);
         let e_try = Vector6::from(pose_error(&t_try, &goal.position, &rotation));
@@ -672,6 +721,11 @@ fn task_priority(
                 dq += clip(p3 * (SVector::<f64, 1>::new(*e3) - j3 * dq), 0.2);
             }
         }
+        if !dq.iter().all(|v| v.is_finite()) {
+            // A target near the largest double: the step overflows and cannot improve
+            // anything (the backtracking would refuse it); end the attempt now.
+            break;
+        }
         let dq = limit_step(dq);
         // Backtrack while the weighted position-and-axis error grows; progress on the position
         // alone also counts (the axis may sit at a non-zero constrained minimum).
@@ -764,9 +818,13 @@ fn explain(robot: &Robot, goal: &Goal, locks: &Locks, best: &IkSolution) -> Stri
         let d = (goal.position - robot.shoulder_in_base().coords).norm();
         let reach = robot.reach_bound_m();
         if d > reach {
+            let distance = if d < 1e6 {
+                format!("{:.0} mm", d * 1e3)
+            } else {
+                format!("{d:.1e} m")
+            };
             return format!(
-                "the target is {:.0} mm from the shoulder, beyond the arm's reach of {:.0} mm",
-                d * 1e3,
+                "the target is {distance} from the shoulder, beyond the arm's reach of {:.0} mm",
                 reach * 1e3
             );
         }

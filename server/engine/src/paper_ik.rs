@@ -29,6 +29,7 @@ fn residual(t: &Isometry3<f64>, aim: &Isometry3<f64>) -> SVector<f64, 12> {
 }
 
 /// Runs the paper's Newton-Raphson from `seed` with the locked joints reset every iteration.
+/// A target or start that is not finite does not converge, without iterating.
 pub fn solve(
     robot: &Robot,
     aim: &Isometry3<f64>,
@@ -39,6 +40,17 @@ pub fn solve(
 ) -> PaperResult {
     let start = Instant::now();
     let mut q = locks.apply(*seed);
+    let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+    if !(finite(&q)
+        && finite(aim.translation.vector.as_slice())
+        && finite(aim.rotation.coords.as_slice()))
+    {
+        return PaperResult {
+            q,
+            iterations: 0,
+            converged: false,
+        };
+    }
     for it in 1..=max_iterations {
         let (t, jac) = robot.jacobian(&q);
         let f = residual(&t, aim);

@@ -193,6 +193,23 @@ pub struct PlanComparison {
     pub adapted: Plan,
 }
 
+/// The smallest waypoint step a plan may ask for, m (the default is 5 mm).
+pub const MIN_STEP_M: f64 = 0.0005;
+
+/// The largest waypoint step a plan may ask for, m.
+pub const MAX_STEP_M: f64 = 0.05;
+
+/// The smallest speed scale a plan may ask for (1 % of the joints' limits; the server's bound
+/// too). Slower is a mistake, not a plan: 1e-9 gave a move of 3.6e9 s.
+pub const MIN_SPEED_SCALE: f64 = 0.01;
+
+/// The most waypoints one segment may have, counted before anything is allocated or solved.
+/// A straight move across the whole workspace (2 m) at [`MIN_STEP_M`] needs 4 000; the
+/// joint-space transit, whose tool path is longer than the straight line, refines up to this
+/// many. 16 384 waypoints are about 3 MB. A longer segment (at the default 5 mm step, one
+/// longer than 82 m) is refused with [`PlanError::TooManyWaypoints`].
+pub const MAX_WAYPOINTS_PER_SEGMENT: usize = 1 << 14;
+
 /// Errors in a planning request (an unreachable task is not an error: its plan fails
 /// validation with reasons).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -204,6 +221,49 @@ pub enum PlanError {
     /// A task point or option is not a finite number or out of range.
     #[error("{0}")]
     Invalid(String),
+    /// A segment would need more than [`MAX_WAYPOINTS_PER_SEGMENT`] waypoints: its end lies far
+    /// outside any arm's workspace (refused before anything is allocated).
+    #[error(
+        "the move where the arm {} is {length_m:.3e} m long and would need {needed:.0} waypoints {step_m} m apart, more than the {limit} a segment may have: the point is far outside the arm's workspace",
+        .segment.label()
+    )]
+    TooManyWaypoints {
+        /// The segment.
+        segment: Segment,
+        /// Its straight-line length, m (may be infinite).
+        length_m: f64,
+        /// The waypoint step asked for, m.
+        step_m: f64,
+        /// Waypoints it would need (may be infinite).
+        needed: f64,
+        /// [`MAX_WAYPOINTS_PER_SEGMENT`].
+        limit: usize,
+    },
+}
+
+/// How many waypoints the straight segment from `from` to `to` needs at `step_m` (at least
+/// one), or [`PlanError::TooManyWaypoints`] when that is more than
+/// [`MAX_WAYPOINTS_PER_SEGMENT`] (or not a number).
+fn waypoint_count(
+    from: &Vector3<f64>,
+    to: &Vector3<f64>,
+    step_m: f64,
+    segment: Segment,
+) -> Result<usize, PlanError> {
+    let length_m = (to - from).norm();
+    let needed = (length_m / step_m).ceil();
+    // Written so that NaN fails too (`f64::max` would swallow it).
+    if needed <= MAX_WAYPOINTS_PER_SEGMENT as f64 {
+        Ok((needed as usize).max(1))
+    } else {
+        Err(PlanError::TooManyWaypoints {
+            segment,
+            length_m,
+            step_m,
+            needed,
+            limit: MAX_WAYPOINTS_PER_SEGMENT,
+        })
+    }
 }
 
 struct Move {
@@ -234,16 +294,33 @@ fn check_options(opts: &PlanOptions) -> Result<(), PlanError> {
             )));
         }
     }
-    if opts.speed_scale > 1.0 {
+    if !(MIN_SPEED_SCALE..=1.0).contains(&opts.speed_scale) {
         return Err(PlanError::Invalid(format!(
-            "speed scale must be at most 1 (100 %), got {}",
+            "speed scale must be between {MIN_SPEED_SCALE} (1 %) and 1 (100 %), got {}",
             opts.speed_scale
         )));
     }
-    if opts.step_m > 0.05 {
+    if !(MIN_STEP_M..=MAX_STEP_M).contains(&opts.step_m) {
         return Err(PlanError::Invalid(format!(
-            "waypoint step must be at most 0.05 m, got {}",
+            "waypoint step must be between {MIN_STEP_M} m and {MAX_STEP_M} m, got {}",
             opts.step_m
+        )));
+    }
+    let finite = [
+        ("table height", opts.table_z_m),
+        ("table margin", opts.table_margin_m),
+    ];
+    for (name, v) in finite {
+        if !v.is_finite() {
+            return Err(PlanError::Invalid(format!(
+                "{name} must be a finite number, got {v}"
+            )));
+        }
+    }
+    if !(opts.max_joint_step_rad.is_finite() && opts.max_joint_step_rad > 0.0) {
+        return Err(PlanError::Invalid(format!(
+            "the largest joint step must be a positive number, got {}",
+            opts.max_joint_step_rad
         )));
     }
     Ok(())
@@ -270,6 +347,7 @@ pub fn plan(
     check_options(opts)?;
     let start = locks.apply(*start);
     robot.check_joints(&start)?;
+    ik::check_seed(&start, locks).map_err(|e| PlanError::Invalid(format!("the start: {e}")))?;
     let start_pose = robot.fk(&start);
     let down = top_down(&(start_pose.rotation * Vector3::x()));
     let up = Vector3::new(0.0, 0.0, opts.hover_m);
@@ -326,6 +404,14 @@ pub fn plan(
             vec![mv(target_m, down, false, Gripper::Open, Segment::Move)]
         }
     };
+    // The points above the task's (a huge hover height can overflow).
+    if let Some(m) = moves.iter().find(|m| !m.to.iter().all(|v| v.is_finite())) {
+        return Err(PlanError::Invalid(format!(
+            "the point where the arm {} is not finite (hover height {} m)",
+            m.segment.label(),
+            opts.hover_m
+        )));
+    }
 
     let mut wps = vec![Waypoint {
         t_secs: 0.0,
@@ -357,7 +443,9 @@ pub fn plan(
             });
             continue;
         }
-        match straight_move(robot, &from, m, locks, opts) {
+        // Counted before anything is allocated or solved.
+        let n = waypoint_count(&from.target_position_m, &m.to, opts.step_m, m.segment)?;
+        match straight_move(robot, &from, m, n, locks, opts) {
             Ok(mut path) => wps.append(&mut path),
             Err(reason) if m.axis_required => {
                 failure = Some(reason);
@@ -365,7 +453,7 @@ pub fn plan(
             Err(reason) => {
                 // A transit need not be straight: go in joint space to where the straight line
                 // would end (the locked joint stays put, so the path is feasible by construction).
-                match joint_space_move(robot, &from, m, locks, opts) {
+                match joint_space_move(robot, &from, m, n, locks, opts) {
                     Ok(mut path) => {
                         notes.push(format!(
                             "the arm {} along a joint-space path, not a straight line ({reason})",
@@ -478,17 +566,17 @@ fn planning_ik(max_attempts: usize, budget_ms: u64) -> IkOptions {
     }
 }
 
-/// The straight Cartesian segment, each waypoint seeded from the one before (never restarted,
-/// so the path cannot jump to another branch).
+/// The straight Cartesian segment in `n` waypoints (from [`waypoint_count`]), each seeded from
+/// the one before (never restarted, so the path cannot jump to another branch).
 fn straight_move(
     robot: &Robot,
     from: &Waypoint,
     m: &Move,
+    n: usize,
     locks: &Locks,
     opts: &PlanOptions,
 ) -> Result<Vec<Waypoint>, String> {
-    let length = (m.to - from.target_position_m).norm();
-    let n = ((length / opts.step_m).ceil() as usize).max(1);
+    let n = n.clamp(1, MAX_WAYPOINTS_PER_SEGMENT);
     let near = planning_ik(1, 5);
     let mut seed = from.q;
     let mut path = Vec::with_capacity(n);
@@ -536,12 +624,14 @@ fn straight_move(
     Ok(path)
 }
 
-/// A transit in joint space to the move's end pose, fine enough that the tool moves at most
-/// `step_m` between waypoints. The waypoints' target positions are where the tool then is.
+/// A transit in joint space to the move's end pose, from `n` waypoints (the straight line's
+/// count) refined until the tool moves at most `step_m` between waypoints or there are
+/// [`MAX_WAYPOINTS_PER_SEGMENT`]. The waypoints' target positions are where the tool then is.
 fn joint_space_move(
     robot: &Robot,
     from: &Waypoint,
     m: &Move,
+    n: usize,
     locks: &Locks,
     opts: &PlanOptions,
 ) -> Result<Vec<Waypoint>, String> {
@@ -562,7 +652,7 @@ fn joint_space_move(
         }
         Err(e) => return Err(e.to_string()),
     };
-    let mut n = (((m.to - from.target_position_m).norm() / opts.step_m).ceil() as usize).max(1);
+    let mut n = n.clamp(1, MAX_WAYPOINTS_PER_SEGMENT);
     loop {
         let qs: Vec<Joints> = (1..=n)
             .map(|k| {
@@ -577,7 +667,7 @@ fn joint_space_move(
             longest = longest.max((p - previous).norm());
             previous = *p;
         }
-        if longest <= opts.step_m || n >= 1 << 14 {
+        if longest <= opts.step_m || n >= MAX_WAYPOINTS_PER_SEGMENT {
             return Ok(qs
                 .iter()
                 .zip(&tool)
@@ -592,7 +682,7 @@ fn joint_space_move(
                 })
                 .collect());
         }
-        n *= 2;
+        n = (n * 2).min(MAX_WAYPOINTS_PER_SEGMENT);
     }
 }
 
@@ -658,7 +748,8 @@ pub struct NearbyTask {
 }
 
 /// Whether `task` validates from `start` with every joint 0.05 deg off, one way and the other
-/// (the locked joints stay locked): ten times the encoders' noise.
+/// (the locked joints stay locked; a joint at a limit is not pushed past it): ten times the
+/// encoders' noise.
 fn validates_from_nearby_starts(
     robot: &Robot,
     start: &Joints,
@@ -668,8 +759,9 @@ fn validates_from_nearby_starts(
 ) -> Result<bool, PlanError> {
     let off = 0.05f64.to_radians();
     for sign in [1.0, -1.0] {
-        let nearby: Joints =
-            std::array::from_fn(|i| start[i] + sign * off * if i % 2 == 0 { 1.0 } else { -1.0 });
+        let nearby: Joints = std::array::from_fn(|i| {
+            robot.joints[i].clamp(start[i] + sign * off * if i % 2 == 0 { 1.0 } else { -1.0 })
+        });
         if !plan(robot, &nearby, task, locks, opts)?.report.ok {
             return Ok(false);
         }
@@ -698,6 +790,10 @@ pub fn compare_with_offer(
 /// How far [`nearest_valid_task`] looks when vlink offers a nearby task, m.
 pub const OFFER_MAX_MOVE_M: f64 = 0.05;
 
+/// The largest `max_move_m` [`nearest_valid_task`] accepts, m: the search plans twice per 4 mm,
+/// so this bounds its work (about 125 steps).
+pub const OFFER_SEARCH_LIMIT_M: f64 = 0.5;
+
 /// The margin an offer keeps beyond the least move that validates, mm.
 pub const OFFER_MARGIN_MM: u32 = 2;
 
@@ -718,6 +814,11 @@ pub fn nearest_valid_task(
     if !(max_move_m.is_finite() && max_move_m > 0.0) {
         return Err(PlanError::Invalid(format!(
             "the largest move must be a positive number, got {max_move_m}"
+        )));
+    }
+    if max_move_m > OFFER_SEARCH_LIMIT_M {
+        return Err(PlanError::Invalid(format!(
+            "the largest move must be at most {OFFER_SEARCH_LIMIT_M} m, got {max_move_m}"
         )));
     }
     let point = match *task {
@@ -749,7 +850,14 @@ pub fn nearest_valid_task(
         let sign = if toward_base { 1.0 } else { -1.0 };
         let to = (point + inward * (sign * f64::from(mm) * 1e-3)).map(|v| (v * 1e4).round() / 1e4);
         let t = moved(to);
-        let p = plan(robot, start, &t, locks, opts)?;
+        let p = match plan(robot, start, &t, locks, opts) {
+            // Moved outward past what a segment may hold: it does not validate either.
+            Err(PlanError::TooManyWaypoints { .. }) => {
+                tried.insert((mm, toward_base), None);
+                return Ok(false);
+            }
+            other => other?,
+        };
         let found = p.report.ok.then(|| NearbyTask {
             task: t,
             point_m: to,
@@ -1146,5 +1254,251 @@ mod tests {
         )
         .expect("valid");
         assert!(p.report.ok, "{:?}", p.report.reasons);
+    }
+
+    fn point_to(target_m: Vector3<f64>) -> Task {
+        Task::PointToPoint { target_m }
+    }
+
+    #[test]
+    fn far_targets_are_refused_before_any_waypoint_is_allocated() {
+        // Issue 9: 1e7 m asked for 2e9 waypoints (336 GB) and aborted the server; 1e308
+        // overflowed the capacity. Both are refused by count; the test running is the proof
+        // that nothing was allocated for them.
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        for target in [
+            Vector3::new(1e7, 0.0, 0.3),
+            Vector3::new(1e308, 0.0, 0.3),
+            Vector3::new(-1e308, 1e308, -1e308),
+        ] {
+            let err = plan(
+                &robot,
+                &robot.home,
+                &point_to(target),
+                &Locks::none(),
+                &opts,
+            )
+            .expect_err("refused");
+            let PlanError::TooManyWaypoints {
+                segment,
+                needed,
+                limit,
+                ..
+            } = err
+            else {
+                panic!("{err:?}");
+            };
+            assert_eq!(segment, Segment::Move);
+            assert_eq!(limit, MAX_WAYPOINTS_PER_SEGMENT);
+            assert!(needed > limit as f64, "{needed}");
+            assert!(err.to_string().contains("far outside"), "{err}");
+            let lock = Locks::one(&robot, 3, 50f64.to_radians()).expect("lock");
+            assert!(matches!(
+                compare_with_offer(&robot, &robot.home, &point_to(target), &lock, &opts),
+                Err(PlanError::TooManyWaypoints { .. })
+            ));
+        }
+        // The place point far away: the pick is planned, the transfer is refused.
+        let far_place = Task::PickAndPlace {
+            pick_m: scenario::POINT_A,
+            place_m: Vector3::new(0.0, -1e7, 0.03),
+        };
+        assert!(matches!(
+            plan(&robot, &robot.home, &far_place, &Locks::none(), &opts),
+            Err(PlanError::TooManyWaypoints {
+                segment: Segment::Transfer,
+                ..
+            })
+        ));
+        // A hover height that overflows the point above the pick.
+        let high = Task::PickAndPlace {
+            pick_m: Vector3::new(0.1, 0.1, 1e308),
+            place_m: scenario::POINT_C,
+        };
+        let opts_high = PlanOptions {
+            hover_m: 1e308,
+            ..opts
+        };
+        let err = plan(&robot, &robot.home, &high, &Locks::none(), &opts_high).expect_err("bad");
+        assert!(
+            matches!(&err, PlanError::Invalid(m) if m.contains("not finite")),
+            "{err:?}"
+        );
+    }
+
+    #[test]
+    fn a_move_across_the_workspace_at_the_smallest_step_fits() {
+        let from = Vector3::new(-1.0, 0.0, 0.2);
+        let to = Vector3::new(1.0, 0.0, 0.2);
+        let n = waypoint_count(&from, &to, MIN_STEP_M, Segment::Move).expect("fits");
+        assert_eq!(n, 4000);
+        assert!(
+            4 * n <= MAX_WAYPOINTS_PER_SEGMENT,
+            "room for a longer joint-space path"
+        );
+        // Just past the limit, and not a number.
+        let past = Vector3::new(0.01 * (MAX_WAYPOINTS_PER_SEGMENT as f64 + 1.0), 0.0, 0.0);
+        assert!(waypoint_count(&Vector3::zeros(), &past, 0.01, Segment::Move).is_err());
+        let nan = Vector3::new(f64::NAN, 0.0, 0.0);
+        assert!(waypoint_count(&Vector3::zeros(), &nan, 0.01, Segment::Move).is_err());
+        assert_eq!(
+            waypoint_count(&from, &from, MIN_STEP_M, Segment::Move).expect("fits"),
+            1
+        );
+        // A real plan at the smallest step passes and keeps its waypoints that close.
+        let robot = arms::jaco2();
+        let opts = PlanOptions {
+            step_m: MIN_STEP_M,
+            ..PlanOptions::default()
+        };
+        let p = plan(
+            &robot,
+            &robot.home,
+            &point_to(scenario::P2P_END),
+            &Locks::none(),
+            &opts,
+        )
+        .expect("valid");
+        assert!(p.report.ok, "{:?}", p.report.reasons);
+        assert!(p.waypoints.len() > 500, "{}", p.waypoints.len());
+        for w in p.waypoints.windows(2) {
+            assert!((w[1].target_position_m - w[0].target_position_m).norm() <= MIN_STEP_M + 1e-12);
+        }
+    }
+
+    #[test]
+    fn the_joint_space_transit_never_refines_past_the_limit() {
+        // A step no path can meet: the refinement doubles up to the limit and stops there.
+        let robot = arms::jaco2();
+        let opts = PlanOptions {
+            step_m: 1e-12,
+            ..PlanOptions::default()
+        };
+        let pose = robot.fk(&robot.home);
+        let from = Waypoint {
+            t_secs: 0.0,
+            q: robot.home,
+            q_actual: robot.home,
+            target_position_m: pose.translation.vector,
+            target_rotation: pose.rotation,
+            axis_required: false,
+            gripper: Gripper::Open,
+            segment: Segment::Start,
+        };
+        let m = Move {
+            to: scenario::P2P_END,
+            rotation: top_down(&(pose.rotation * Vector3::x())),
+            axis_required: false,
+            end_axis_required: false,
+            gripper: Gripper::Open,
+            segment: Segment::Move,
+        };
+        let path =
+            joint_space_move(&robot, &from, &m, 3, &Locks::none(), &opts).expect("reachable");
+        assert_eq!(path.len(), MAX_WAYPOINTS_PER_SEGMENT);
+    }
+
+    #[test]
+    fn speed_scale_and_step_are_bounded() {
+        let robot = arms::jaco2();
+        let task = point_to(scenario::P2P_END);
+        let with = |speed_scale: f64, step_m: f64| PlanOptions {
+            speed_scale,
+            step_m,
+            ..PlanOptions::default()
+        };
+        for (speed, step) in [
+            (0.009, 0.005),
+            (1e-9, 0.005),
+            (1.01, 0.005),
+            (0.1, 0.0004),
+            (0.1, 1e-300),
+            (0.1, 0.051),
+        ] {
+            let err = plan(
+                &robot,
+                &robot.home,
+                &task,
+                &Locks::none(),
+                &with(speed, step),
+            )
+            .expect_err("refused");
+            let PlanError::Invalid(m) = &err else {
+                panic!("{err:?}");
+            };
+            assert!(
+                m.contains("between 0.01 (1 %) and 1") || m.contains("between 0.0005 m and 0.05 m"),
+                "{m}"
+            );
+        }
+        // The bounds themselves plan; at 1 % the move takes long, and is timed, not sampled.
+        let slow = plan(
+            &robot,
+            &robot.home,
+            &task,
+            &Locks::none(),
+            &with(MIN_SPEED_SCALE, 0.05),
+        )
+        .expect("valid");
+        assert!(slow.report.ok, "{:?}", slow.report.reasons);
+        let fast =
+            plan(&robot, &robot.home, &task, &Locks::none(), &with(1.0, 0.05)).expect("valid");
+        assert!(slow.report.duration_secs > 5.0 * fast.report.duration_secs);
+        for bad in [
+            PlanOptions {
+                table_z_m: f64::NAN,
+                ..PlanOptions::default()
+            },
+            PlanOptions {
+                table_margin_m: f64::INFINITY,
+                ..PlanOptions::default()
+            },
+            PlanOptions {
+                max_joint_step_rad: f64::NAN,
+                ..PlanOptions::default()
+            },
+        ] {
+            assert!(matches!(
+                plan(&robot, &robot.home, &task, &Locks::none(), &bad),
+                Err(PlanError::Invalid(_))
+            ));
+        }
+    }
+
+    #[test]
+    fn the_offer_search_is_bounded_and_a_start_at_a_limit_is_not_an_error() {
+        let robot = arms::jaco2();
+        let opts = PlanOptions::default();
+        let lock = Locks::one(&robot, 4, 70f64.to_radians()).expect("lock");
+        let start = lock.apply(robot.home);
+        for max_move_m in [1e308, OFFER_SEARCH_LIMIT_M * 1.01] {
+            let err = nearest_valid_task(&robot, &start, &paper_task(), &lock, &opts, max_move_m)
+                .expect_err("refused");
+            assert!(err.to_string().contains("at most 0.5 m"), "{err}");
+        }
+        // The nearby starts stay within the limits: a joint at its limit is not pushed past it.
+        let mut at_limit = start;
+        at_limit[1] = robot.joints[1].limits.expect("limited").0;
+        assert!(
+            validates_from_nearby_starts(&robot, &at_limit, &paper_task(), &lock, &opts).is_ok()
+        );
+    }
+
+    #[test]
+    fn a_start_beyond_the_seed_range_is_refused() {
+        let robot = arms::jaco2();
+        let mut start = robot.home;
+        start[0] = 1e300; // joint 1 is continuous: finite and within its (absent) limits
+        assert!(robot.check_joints(&start).is_ok());
+        let err = plan(
+            &robot,
+            &start,
+            &point_to(scenario::P2P_END),
+            &Locks::none(),
+            &PlanOptions::default(),
+        )
+        .expect_err("refused");
+        assert!(err.to_string().contains("seed joint 1"), "{err}");
     }
 }

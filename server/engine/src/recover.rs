@@ -209,6 +209,22 @@ pub enum RecoverError {
     /// The joints given are not valid.
     #[error("{0}")]
     BadJoint(String),
+    /// A frame's reading of a joint the fit uses, or a detected corner, is NaN or infinite.
+    #[error("frame {frame}: {what} is not a finite number")]
+    NotFinite {
+        /// 0-based index of the frame in the list given.
+        frame: usize,
+        /// What was not finite.
+        what: String,
+    },
+    /// The cell's calibration covariance is not the 18 x 18 matrix [`Uncertainty`] holds.
+    #[error("the calibration's covariance has {entries} entries, not {expected}")]
+    BadCovariance {
+        /// Entries it has.
+        entries: usize,
+        /// Entries it should have.
+        expected: usize,
+    },
 }
 
 fn frame_residuals(
@@ -349,7 +365,44 @@ pub fn fit(
             }
         }
     }
+    if let Some(u) = &cell.uncertainty {
+        let expected = CALIBRATION_PARAMS * CALIBRATION_PARAMS;
+        if u.covariance.len() != expected {
+            return Err(RecoverError::BadCovariance {
+                entries: u.covariance.len(),
+                expected,
+            });
+        }
+    }
     let detected: Vec<&Frame> = frames.iter().filter(|f| !f.tags.is_empty()).collect();
+    // The readings the fit uses (an unknown locked joint's reading is ignored) and the corners
+    // must be numbers: a NaN would silently stall the fit at its start.
+    let ignored = |i: usize| match unknown {
+        Unknown::Locked(j) => i == j,
+        Unknown::TwoLocked(a, b) => i == a || i == b,
+        Unknown::Offset(_) => false,
+    };
+    for (index, f) in frames.iter().enumerate() {
+        if f.tags.is_empty() {
+            continue;
+        }
+        if let Some(i) = (0..N_JOINTS).find(|&i| !ignored(i) && !f.q_reading[i].is_finite()) {
+            return Err(RecoverError::NotFinite {
+                frame: index,
+                what: format!("the reading of joint {}", i + 1),
+            });
+        }
+        let corners_finite = f
+            .tags
+            .iter()
+            .all(|(_, c)| c.iter().all(|p| p.x.is_finite() && p.y.is_finite()));
+        if !corners_finite {
+            return Err(RecoverError::NotFinite {
+                frame: index,
+                what: "a detected corner".into(),
+            });
+        }
+    }
     let d = unknown.dim();
     let needed = 2 * d;
     if detected.len() < needed {
@@ -459,7 +512,7 @@ pub fn fit(
 }
 
 /// The paper's eq. 6 for one frame, with atan2: the angle of 0-based joint `j` that the measured
-/// tag pose implies, given the other joints' readings.
+/// tag pose implies, given the other joints' readings (NaN for a joint that does not exist).
 pub fn virtual_link_angle(
     robot: &Robot,
     hand_eye: &HandEye,
@@ -467,6 +520,9 @@ pub fn virtual_link_angle(
     camera_from_tag: &Isometry3<f64>,
     j: usize,
 ) -> f64 {
+    if j >= N_JOINTS {
+        return f64::NAN;
+    }
     let base_from_tool =
         hand_eye.base_from_camera * camera_from_tag * hand_eye.tool_from_tag.inverse();
     let (before, after) = robot.split(q_reading, j);
@@ -535,7 +591,7 @@ pub struct ViewProposal {
 /// A configuration of the healthy joints near `q` from which the tag is in view for as many of
 /// the broken joint's angles in `range` as possible (13 samples), preferring small motions
 /// (candidates within 20 deg first, then 50, then anywhere).
-/// None when no candidate sees it at all.
+/// None when no candidate sees it at all, or when `broken` (0-based) is not a joint.
 pub fn propose_view(
     robot: &Robot,
     cell: &Cell,
@@ -544,6 +600,9 @@ pub fn propose_view(
     range: (f64, f64),
     seed: u64,
 ) -> Option<ViewProposal> {
+    if broken >= N_JOINTS {
+        return None;
+    }
     let samples: Vec<f64> = (0..13)
         .map(|k| range.0 + (range.1 - range.0) * k as f64 / 12.0)
         .collect();
