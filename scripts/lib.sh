@@ -137,6 +137,26 @@ ensure_chromium() {
   if [ -z "${CHROMIUM:-}" ] && [ ! -x /usr/bin/chromium ]; then apt_install chromium; fi
 }
 
+# schemathesis (the API fuzzer of the test command), pinned, in its own virtual environment in
+# ~/.cache/vlink: Debian's python3 with python3-venv (installed when missing).
+SCHEMATHESIS_VERSION=4.32.5
+ensure_schemathesis() {
+  local venv="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/schemathesis-$SCHEMATHESIS_VERSION"
+  SCHEMATHESIS="$venv/bin/schemathesis"
+  if [ -x "$SCHEMATHESIS" ]; then return 0; fi
+  local py=/usr/bin/python3
+  [ -x "$py" ] || py="$(command -v python3 || true)"
+  if [ -z "$py" ] || ! "$py" -c 'import ensurepip, venv' >/dev/null 2>&1; then
+    apt_install python3 python3-venv
+    py=/usr/bin/python3
+  fi
+  say "installing schemathesis $SCHEMATHESIS_VERSION into $venv"
+  rm -rf "$venv"
+  "$py" -m venv "$venv"
+  "$venv/bin/pip" install --quiet --disable-pip-version-check "schemathesis==$SCHEMATHESIS_VERSION"
+  [ -x "$SCHEMATHESIS" ] || { say "schemathesis did not install"; exit 1; }
+}
+
 setup() {
   ensure_apt_packages "${APT_PACKAGES[@]}"
   ensure_rust

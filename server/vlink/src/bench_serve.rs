@@ -67,31 +67,38 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() as f64 * p) as usize).min(v.len() - 1)]
 }
 
-pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, String> {
+/// The real server as a child process on a random port, with the users `(name, role)` (password
+/// "benchmark-password"), and `extra` flags. Returns it, its base URL and its data directory.
+fn spawn_server(
+    users: &[(&str, &str)],
+    extra: &[&str],
+) -> Result<(std::process::Child, String, std::path::PathBuf), String> {
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
     let data = std::env::temp_dir().join(format!("vlink-bench-serve-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
-    let mut add = Command::new(&exe)
-        .args([
-            "user",
-            "add",
-            "bench",
-            "--role",
-            "viewer",
-            "--data-dir",
-            &data.to_string_lossy(),
-        ])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .map_err(|e| e.to_string())?;
-    add.stdin
-        .take()
-        .ok_or("no stdin")?
-        .write_all(b"benchmark-password\n")
-        .map_err(|e| e.to_string())?;
-    if !add.wait().map_err(|e| e.to_string())?.success() {
-        return Err("could not add the benchmark user".into());
+    for (name, role) in users {
+        let mut add = Command::new(&exe)
+            .args([
+                "user",
+                "add",
+                name,
+                "--role",
+                role,
+                "--data-dir",
+                &data.to_string_lossy(),
+            ])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .map_err(|e| e.to_string())?;
+        add.stdin
+            .take()
+            .ok_or("no stdin")?
+            .write_all(b"benchmark-password\n")
+            .map_err(|e| e.to_string())?;
+        if !add.wait().map_err(|e| e.to_string())?.success() {
+            return Err("could not add the benchmark user".into());
+        }
     }
     let mut child = Command::new(&exe)
         .args([
@@ -101,11 +108,11 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
             "--data-dir",
             &data.to_string_lossy(),
         ])
+        .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
         .map_err(|e| e.to_string())?;
-    let pid = child.id();
     let mut line = String::new();
     BufReader::new(child.stdout.take().ok_or("no stdout")?)
         .read_line(&mut line)
@@ -115,20 +122,36 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
         .strip_prefix("vlink serving on ")
         .ok_or_else(|| format!("unexpected first line: {line}"))?
         .to_string();
+    Ok((child, base, data))
+}
+
+/// Logs `user` in from `http`'s address; the bearer token.
+async fn login(http: &reqwest::Client, base: &str, user: &str) -> Result<String, String> {
+    let r = http
+        .post(format!("{base}/api/session"))
+        .json(&serde_json::json!({"user": user, "password": "benchmark-password"}))
+        .send()
+        .await
+        .map_err(|e| e.to_string())?;
+    let v: serde_json::Value = r.json().await.map_err(|e| e.to_string())?;
+    Ok(v["token"].as_str().ok_or("no token")?.to_string())
+}
+
+pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, String> {
+    // One machine plays every viewer and the 200 concurrent requests: from one address, over
+    // the per-client connection limit that protects a real server.
+    let (mut child, base, data) = spawn_server(
+        &[("bench", "viewer")],
+        &["--max-connections-per-client", "1024"],
+    )?;
+    let pid = child.id();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;
     let result = rt.block_on(async {
         let http = reqwest::Client::new();
-        let r = http
-            .post(format!("{base}/api/session"))
-            .json(&serde_json::json!({"user": "bench", "password": "benchmark-password"}))
-            .send()
-            .await
-            .map_err(|e| e.to_string())?;
-        let v: serde_json::Value = r.json().await.map_err(|e| e.to_string())?;
-        let token = v["token"].as_str().ok_or("no token")?.to_string();
+        let token = login(&http, &base, "bench").await?;
         tokio::time::sleep(Duration::from_secs(1)).await;
         let ws = base.replacen("http://", "ws://", 1);
         // One viewer that connects and never reads.
@@ -248,4 +271,202 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
     let _ = child.wait();
     let _ = std::fs::remove_dir_all(&data);
     result
+}
+
+/// What `vlink bench flood` measured in one scenario.
+#[derive(Debug, Serialize)]
+pub struct FloodScenario {
+    /// `quiet` (no flood), `one_address` (every bad login from 127.0.0.1 for the real user's
+    /// name: the throttle answers), `many_addresses` (each loop rotates 64 loopback addresses
+    /// and user names: the hashing is kept busy).
+    pub name: String,
+    pub loops: usize,
+    pub secs: f64,
+    pub estops: usize,
+    pub estop_p50_ms: f64,
+    pub estop_p95_ms: f64,
+    pub estop_max_ms: f64,
+    pub health_p50_ms: f64,
+    pub health_p95_ms: f64,
+    pub state_ws_hz: f64,
+    pub bad_logins: usize,
+    pub bad_logins_429: usize,
+    pub bad_logins_401: usize,
+    /// The real technician logging in from its own address in the middle of the flood.
+    pub real_login_ms: f64,
+    pub real_login_status: u16,
+}
+
+#[derive(Debug, Serialize)]
+pub struct FloodBench {
+    pub scenarios: Vec<FloodScenario>,
+}
+
+/// `vlink bench flood`: the e-stop's latency (POST /api/estop by a logged-in technician, then a
+/// release, every 200 ms), `/api/health`'s and the `/ws/state` rate, while `loops` concurrent
+/// loops send wrong-password logins for `secs` each scenario.
+pub fn flood(secs: f64, loops: usize) -> Result<FloodBench, String> {
+    let (mut child, base, data) = spawn_server(&[("tech", "technician")], &[])?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    let result = rt.block_on(async {
+        let mut scenarios = Vec::new();
+        for (name, n) in [("quiet", 0), ("one_address", loops), ("many_addresses", loops)] {
+            scenarios.push(flood_scenario(&base, name, n, secs).await?);
+        }
+        Ok::<FloodBench, String>(FloodBench { scenarios })
+    });
+    let _ = child.kill();
+    let _ = child.wait();
+    let _ = std::fs::remove_dir_all(&data);
+    result
+}
+
+fn client_at(ip: [u8; 4]) -> Result<reqwest::Client, String> {
+    reqwest::Client::builder()
+        .local_address(std::net::IpAddr::from(ip))
+        .timeout(Duration::from_secs(30))
+        .build()
+        .map_err(|e| e.to_string())
+}
+
+async fn flood_scenario(
+    base: &str,
+    name: &str,
+    loops: usize,
+    secs: f64,
+) -> Result<FloodScenario, String> {
+    // The technician's own tablet: an address no flood uses.
+    let tech = client_at([127, 0, 0, 254])?;
+    let token = login(&tech, base, "tech").await?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut flood = Vec::new();
+    for l in 0..loops {
+        let stop = stop.clone();
+        let base = base.to_string();
+        let many = name == "many_addresses";
+        let clients: Vec<reqwest::Client> = if many {
+            (0..64u8)
+                .map(|i| client_at([127, 1, l as u8 + 1, i + 1]))
+                .collect::<Result<_, _>>()?
+        } else {
+            vec![client_at([127, 0, 0, 1])?]
+        };
+        flood.push(tokio::spawn(async move {
+            let (mut sent, mut n429, mut n401) = (0usize, 0usize, 0usize);
+            let mut k = 0usize;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let c = &clients[k % clients.len()];
+                let user = if many { format!("user{k}") } else { "tech".into() };
+                k += 1;
+                let r = c
+                    .post(format!("{base}/api/session"))
+                    .json(&serde_json::json!({"user": user, "password": "not the password"}))
+                    .send()
+                    .await;
+                sent += 1;
+                match r.map(|r| r.status().as_u16()) {
+                    Ok(429) => n429 += 1,
+                    Ok(401) => n401 += 1,
+                    _ => {}
+                }
+            }
+            (sent, n429, n401)
+        }));
+    }
+    // The state stream's rate.
+    let ws = base.replacen("http://", "ws://", 1);
+    let (mut sock, _) = tokio_tungstenite::connect_async(format!("{ws}/ws/state?token={token}"))
+        .await
+        .map_err(|e| e.to_string())?;
+    let ws_stop = stop.clone();
+    let ws_task = tokio::spawn(async move {
+        let mut n = 0usize;
+        while !ws_stop.load(std::sync::atomic::Ordering::Relaxed) {
+            match tokio::time::timeout(Duration::from_millis(500), sock.next()).await {
+                Ok(Some(Ok(Message::Text(_)))) => n += 1,
+                Ok(Some(Ok(_))) | Err(_) => {}
+                _ => break,
+            }
+        }
+        n
+    });
+    // Health, every 100 ms.
+    let h_stop = stop.clone();
+    let h_base = base.to_string();
+    let health = tokio::spawn(async move {
+        let c = reqwest::Client::new();
+        let mut lat = Vec::new();
+        while !h_stop.load(std::sync::atomic::Ordering::Relaxed) {
+            let t = Instant::now();
+            if c.get(format!("{h_base}/api/health")).send().await.is_ok() {
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        lat
+    });
+    let started = Instant::now();
+    let mut estop_ms = Vec::new();
+    let mut real_login = (f64::NAN, 0u16);
+    while started.elapsed().as_secs_f64() < secs {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let t = Instant::now();
+        let r = tech
+            .post(format!("{base}/api/estop"))
+            .bearer_auth(&token)
+            .json(&serde_json::json!({}))
+            .send()
+            .await
+            .map_err(|e| e.to_string())?;
+        if r.status().is_success() {
+            estop_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let _ = tech
+            .post(format!("{base}/api/estop/release"))
+            .bearer_auth(&token)
+            .json(&serde_json::json!({}))
+            .send()
+            .await;
+        if real_login.1 == 0 && started.elapsed().as_secs_f64() > secs / 2.0 {
+            let t = Instant::now();
+            let r = tech
+                .post(format!("{base}/api/session"))
+                .json(&serde_json::json!({"user": "tech", "password": "benchmark-password"}))
+                .send()
+                .await
+                .map_err(|e| e.to_string())?;
+            real_login = (t.elapsed().as_secs_f64() * 1e3, r.status().as_u16());
+        }
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let (mut bad, mut n429, mut n401) = (0, 0, 0);
+    for f in flood {
+        let (a, b, c) = f.await.unwrap_or_default();
+        bad += a;
+        n429 += b;
+        n401 += c;
+    }
+    let frames = ws_task.await.unwrap_or(0);
+    let mut health = health.await.unwrap_or_default();
+    Ok(FloodScenario {
+        name: name.into(),
+        loops,
+        secs: elapsed,
+        estops: estop_ms.len(),
+        estop_p50_ms: pct(&mut estop_ms, 0.5),
+        estop_p95_ms: pct(&mut estop_ms, 0.95),
+        estop_max_ms: pct(&mut estop_ms, 1.0),
+        health_p50_ms: pct(&mut health, 0.5),
+        health_p95_ms: pct(&mut health, 0.95),
+        state_ws_hz: frames as f64 / elapsed,
+        bad_logins: bad,
+        bad_logins_429: n429,
+        bad_logins_401: n401,
+        real_login_ms: real_login.0,
+        real_login_status: real_login.1,
+    })
 }

@@ -66,6 +66,7 @@ enum BenchKind {
     Vision,
     Recover,
     Serve,
+    Flood,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -198,7 +199,7 @@ enum Command {
         /// Recover: a tag cube on the tool instead of one tag.
         #[arg(long)]
         cube: bool,
-        /// Serve: seconds of camera streaming to measure.
+        /// Serve: seconds of camera streaming to measure; flood: seconds per scenario.
         #[arg(long, default_value_t = 20.0)]
         secs: f64,
         /// Serve: camera viewers.
@@ -652,6 +653,20 @@ fn run(command: Command) -> Result<(), Failure> {
                     Ok(())
                 }
                 BenchKind::Vision => Ok(vision_cmd::bench_vision(&robot, frames, json)?),
+                BenchKind::Flood => {
+                    if !(secs.is_finite() && (1.0..=600.0).contains(&secs)) {
+                        return Err("--secs must be in [1, 600]".to_string().into());
+                    }
+                    let b = bench_serve::flood(secs, 8)?;
+                    if json {
+                        return print_json(&b);
+                    }
+                    println!("{:<15} {:>5} {:>6} {:>8} {:>8} {:>8} {:>9} {:>9} {:>7} {:>6} {:>6} {:>6} {:>10}", "scenario", "loops", "estops", "p50 ms", "p95 ms", "max ms", "health50", "health95", "ws Hz", "bad", "429", "401", "real login");
+                    for s in &b.scenarios {
+                        println!("{:<15} {:>5} {:>6} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>7.1} {:>6} {:>6} {:>6} {:>5} {:>4.0}ms", s.name, s.loops, s.estops, s.estop_p50_ms, s.estop_p95_ms, s.estop_max_ms, s.health_p50_ms, s.health_p95_ms, s.state_ws_hz, s.bad_logins, s.bad_logins_429, s.bad_logins_401, s.real_login_status, s.real_login_ms);
+                    }
+                    Ok(())
+                }
                 BenchKind::Serve => {
                     if !(secs.is_finite() && (1.0..=3600.0).contains(&secs))
                         || viewers == 0

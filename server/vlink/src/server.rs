@@ -10,6 +10,7 @@ mod db;
 mod error;
 mod guard;
 mod net;
+mod openapi;
 mod sessions;
 mod workflow;
 mod ws;

@@ -54,6 +54,13 @@ fn log_failed(what: &str, r: Result<(), DbError>) {
     }
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/health",
+    tag = "system",
+    summary = "Liveness: the server, its camera and arm",
+    responses((status = 200, description = "the server is up", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+)]
 pub async fn health(State(state): S) -> Json<Value> {
     Json(
         json!({"status": "ok", "version": env!("CARGO_PKG_VERSION"), "camera": state.config.camera, "arm": state.robot.name}),
@@ -78,14 +85,24 @@ pub fn state_json(state: &AppState) -> Value {
     json!({"workflow": wf.unwrap_or(Value::Null), "joints": js})
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/state",
+    tag = "system",
+    summary = "The workflow's state, the joints, the fault, the calibration, the recovery and the current plan",
+    responses((status = 200, description = "the state", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn get_state(State(state): S, _who: Auth) -> Json<Value> {
     Json(state_json(&state))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Login {
+    /// The user's name.
     user: String,
+    /// The password.
     password: String,
 }
 
@@ -99,6 +116,14 @@ fn dummy_hash() -> &'static str {
 /// User names are at most this long (`vlink user add`).
 const MAX_USER_NAME: usize = 64;
 
+#[utoipa::path(
+    post,
+    path = "/api/session",
+    tag = "session",
+    summary = "Log in: sets the session cookie and returns a bearer token; failed logins are throttled (429 with Retry-After)",
+    request_body = Login,
+    responses((status = 200, description = "logged in", body = Object), (status = 429, description = "too many failed logins: see Retry-After", body = super::openapi::ErrorBody, headers(("Retry-After" = u64, description = "seconds to wait"))), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+)]
 pub async fn login(
     State(state): S,
     super::auth::ClientAddr(address): super::auth::ClientAddr,
@@ -180,6 +205,13 @@ async fn login_from(
         .into_response())
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/session",
+    tag = "session",
+    summary = "Who this session is: {user, role}, nulls without a session",
+    responses((status = 200, description = "the session's user, or nulls", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+)]
 /// Who this session is: `{"user", "role"}`, or `{"user": null, "role": null}` without a valid
 /// session (the console asks on load; an answer, not a 401, for a page that is not logged in yet).
 pub async fn whoami(State(state): S, req: axum::extract::Request) -> Result<Json<Value>, AppError> {
@@ -192,6 +224,14 @@ pub async fn whoami(State(state): S, req: axum::extract::Request) -> Result<Json
     }))
 }
 
+#[utoipa::path(
+    delete,
+    path = "/api/session",
+    tag = "session",
+    summary = "Log out: ends the session and closes its WebSockets",
+    responses((status = 204, description = "logged out"), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn logout(State(state): S, who: Auth) -> Result<Response, AppError> {
     state
         .db
@@ -213,15 +253,31 @@ fn check_joint(j: i64) -> Result<usize, AppError> {
     }
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FaultBody {
+    /// The joint, 1 to 6.
+    #[schema(minimum = 1, maximum = 6)]
     joint: i64,
+    /// `locked` (at `angle_deg`, its encoder dead) or `encoder_offset` (by `offset_deg`).
+    #[schema(pattern = "^(locked|encoder_offset)$")]
     kind: String,
+    /// Where a locked joint is stuck, actuator degrees within its limits.
     angle_deg: Option<f64>,
+    /// How far an encoder reads off, degrees within +-90.
+    #[schema(minimum = -90.0, maximum = 90.0)]
     offset_deg: Option<f64>,
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/faults",
+    tag = "faults",
+    summary = "Trainer, simulation: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}",
+    request_body = FaultBody,
+    responses((status = 200, description = "staged", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn stage_fault(
     State(state): S,
     who: Auth,
@@ -288,6 +344,14 @@ pub async fn stage_fault(
     Ok(Json(json!({"staged": {"joint": j, "kind": b.kind}})))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/sim/reset",
+    tag = "faults",
+    summary = "Trainer, simulation: clear the fault and put the arm at home",
+    responses((status = 200, description = "reset", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 /// Trainer, simulation only: clears any fault and puts the simulated arm back at home, so that
 /// a scenario starts where the paper's do. Refused while a plan is approved or executing.
 pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
@@ -309,6 +373,14 @@ pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppErr
     Ok(Json(json!({"phase": "normal"})))
 }
 
+#[utoipa::path(
+    delete,
+    path = "/api/faults",
+    tag = "faults",
+    summary = "Trainer: clear the fault",
+    responses((status = 200, description = "cleared", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Trainer], "clearing a fault")?;
     {
@@ -337,12 +409,23 @@ pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppE
     Ok(Json(json!({"phase": "normal"})))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct JointBody {
+    /// The joint, 1 to 6.
+    #[schema(minimum = 1, maximum = 6)]
     joint: i64,
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/fault/confirm",
+    tag = "faults",
+    summary = "Technician: confirm the broken joint",
+    request_body = JointBody,
+    responses((status = 200, description = "confirmed", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn confirm_joint(
     State(state): S,
     who: Auth,
@@ -361,6 +444,14 @@ pub async fn confirm_joint(
     Ok(Json(json!({"phase": "joint_confirmed", "joint": j})))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/calibration/hand-eye",
+    tag = "calibration",
+    summary = "Technician: calibrate the healthy arm, or reuse its calibration once a joint is confirmed",
+    responses((status = 200, description = "calibrated or reused", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "hand-eye calibration")?;
     let phase = state.workflow.lock().map_err(AppError::internal)?.phase;
@@ -445,6 +536,14 @@ fn pipeline_cell(c: &Calibration, sim: &vlink_vision::sim::SimCell) -> Cell {
     }
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/recovery",
+    tag = "recovery",
+    summary = "Technician: recover the locked joint's angle from 30 camera frames",
+    responses((status = 200, description = "the recovered angle, its interval and the joint ranking", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "recovering the angle")?;
     let (joint, cal) = {
@@ -629,6 +728,15 @@ fn write_recording(
         .map_err(|e| e.to_string())
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/recordings/{id}",
+    tag = "recovery",
+    summary = "A recovery's frames and readings as a bundle (tar)",
+    params(("id" = String, Path, description = "a recording id such as rec-1")),
+    responses((status = 200, description = "the bundle", content_type = "application/x-tar", body = Vec<u8>), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn recording(
     State(state): S,
     _who: Auth,
@@ -658,6 +766,14 @@ pub async fn recording(
     Ok(([(header::CONTENT_TYPE, "application/x-tar")], tar).into_response())
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/recovery",
+    tag = "recovery",
+    summary = "The latest recovery",
+    responses((status = 200, description = "the recovery", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
     let w = state.workflow.lock().map_err(AppError::internal)?;
     match &w.recovery {
@@ -666,6 +782,14 @@ pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, Ap
     }
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/recovery/accept",
+    tag = "recovery",
+    summary = "Technician: accept the recovered angle",
+    responses((status = 200, description = "accepted", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "accepting the recovered angle")?;
     {
@@ -684,13 +808,23 @@ pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, 
     Ok(Json(json!({"phase": "angle_accepted"})))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlanBody {
+    /// `pick_and_place` (with `pick_m` and `place_m`) or `point_to_point` (with `target_m`).
+    #[schema(pattern = "^(pick_and_place|point_to_point)$")]
     task: String,
+    /// The pick point in the arm's base frame, m (within its reach plus 0.2 m).
+    #[schema(min_items = 3, max_items = 3)]
     pick_m: Option<[f64; 3]>,
+    /// The place point, m.
+    #[schema(min_items = 3, max_items = 3)]
     place_m: Option<[f64; 3]>,
+    /// The point-to-point target, m.
+    #[schema(min_items = 3, max_items = 3)]
     target_m: Option<[f64; 3]>,
+    /// The fraction of the arm's joint speed and acceleration limits (default 0.1).
+    #[schema(minimum = 0.01, maximum = 1.0)]
     speed_scale: Option<f64>,
 }
 
@@ -780,6 +914,15 @@ fn checked_task(robot: &vlink_engine::Robot, b: &PlanBody) -> Result<(Task, f64)
     Ok((task, speed_scale))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/plans",
+    tag = "plans",
+    summary = "Technician: plan a task from where the arm is (the healthy, unadapted and adapted plans with a validation report, and an offer when the adapted one fails)",
+    request_body = PlanBody,
+    responses((status = 201, description = "the previewed plan: its id and content hash", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn create_plan(
     State(state): S,
     who: Auth,
@@ -880,6 +1023,15 @@ pub async fn create_plan(
     ))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/plans/{id}",
+    tag = "plans",
+    summary = "A plan: its three plans, validation report and latest status",
+    params(("id" = String, Path, description = "a plan id such as plan-1")),
+    responses((status = 200, description = "the plan", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn get_plan(
     State(state): S,
     _who: Auth,
@@ -909,9 +1061,10 @@ pub async fn get_plan(
     }
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ApproveBody {
+    /// The previewed plan's content hash: what the technician saw is what runs.
     hash: String,
 }
 
@@ -931,6 +1084,16 @@ fn refuse_stale(p: &PlanRecord, epoch: u64) -> Result<(), AppError> {
     Ok(())
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/plans/{id}/approve",
+    tag = "plans",
+    summary = "Technician: approve the plan being previewed by its content hash",
+    request_body = ApproveBody,
+    params(("id" = String, Path, description = "a plan id such as plan-1")),
+    responses((status = 200, description = "approved", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn approve(
     State(state): S,
     who: Auth,
@@ -973,6 +1136,15 @@ pub async fn approve(
     Ok(Json(json!({"phase": "approved", "id": id})))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/plans/{id}/execute",
+    tag = "plans",
+    summary = "Technician: execute the approved plan",
+    params(("id" = String, Path, description = "a plan id such as plan-1")),
+    responses((status = 200, description = "executing", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn execute(
     State(state): S,
     who: Auth,
@@ -1063,6 +1235,14 @@ fn refuse_if_estopped(state: &AppState, what: &str) -> Result<(), AppError> {
     Ok(())
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/estop/release",
+    tag = "estop",
+    summary = "Technician: release the e-stop (nothing moves)",
+    responses((status = 200, description = "released", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 /// A technician releases the e-stop: the cell accepts commands again. Nothing moves: a plan
 /// still has to be previewed, approved and executed. Refused while nothing is stopped.
 pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
@@ -1087,6 +1267,14 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
     ))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/estop",
+    tag = "estop",
+    summary = "Every role: stop the arm now; never refused",
+    responses((status = 200, description = "stopped", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 /// Every logged-in role, never refused: the arm is told first and the answer comes once it has
 /// stopped. Its path reads only the sessions in memory and the cell's state: the workflow's
 /// lock and the database (which a login or a plan may be holding) are for the record, written
@@ -1142,6 +1330,14 @@ fn record_estop(state: &AppState, who: &Auth) {
     );
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/audit",
+    tag = "system",
+    summary = "The audit log, newest first (500 rows)",
+    responses((status = 200, description = "the entries", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 pub async fn audit_log(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
     let rows = state.db.audit_log(500)?;
     Ok(Json(json!({"entries": rows})))
@@ -1575,6 +1771,14 @@ fn refusal(f: &Figures) -> Option<String> {
 /// 10 cm from the tool, and the hand-eye calibration) is a few millimetres (docs/API.md).
 const TOOL_TOLERANCE_MM: f64 = 10.0;
 
+#[utoipa::path(
+    get,
+    path = "/api/robot.urdf",
+    tag = "system",
+    summary = "The arm as URDF (joint positions: actuator angles, rad)",
+    responses((status = 200, description = "the URDF", content_type = "application/xml", body = String), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 /// The arm the server runs, as URDF (joint positions are actuator angles, rad): what the web
 /// console draws.
 pub async fn robot_urdf(State(state): S, _who: Auth) -> Response {
@@ -1585,6 +1789,14 @@ pub async fn robot_urdf(State(state): S, _who: Auth) -> Response {
         .into_response()
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/scenarios",
+    tag = "faults",
+    summary = "The paper's scenarios: fault and task for each, points A, B, C",
+    responses((status = 200, description = "the scenarios", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 /// The paper's scenarios, for the trainer: which joint to lock where, and the task.
 pub async fn scenarios(_who: Auth) -> Json<Value> {
     use vlink_engine::scenario::{P2P_END, POINT_A, POINT_C};
@@ -1608,6 +1820,14 @@ pub async fn scenarios(_who: Auth) -> Json<Value> {
     }))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/sweep",
+    tag = "plans",
+    summary = "Technician or trainer: the paper's Table II sweep (planning only; nothing moves)",
+    responses((status = 200, description = "the sweep", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
 /// The Table II sweep (technician or trainer): planning only, nothing moves.
 pub async fn sweep(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician, Role::Trainer], "running the sweep")?;
@@ -1632,36 +1852,15 @@ pub async fn sweep(State(state): S, who: Auth) -> Result<Json<Value>, AppError> 
     Ok(Json(v))
 }
 
-pub async fn openapi() -> Json<Value> {
-    let op = |summary: &str| json!({"summary": summary, "responses": {"200": {"description": "ok"}, "4XX": {"description": "{\"error\": code, \"detail\": text}"}}});
-    Json(json!({
-        "openapi": "3.0.3",
-        "info": {"title": "vlink console API", "version": env!("CARGO_PKG_VERSION")},
-        "paths": {
-            "/api/health": {"get": op("liveness")},
-            "/api/state": {"get": op("workflow state, joints, fault, calibration, recovery, current plan")},
-            "/api/session": {"post": op("log in: {user, password} -> cookie and {token}"), "get": op("who am I: {user, role}, nulls without a session"), "delete": op("log out")},
-            "/api/robot.urdf": {"get": op("the arm as URDF (joint positions: actuator angles, rad)")},
-            "/api/scenarios": {"get": op("the paper's scenarios: fault and task for each, points A, B, C")},
-            "/api/sweep": {"post": op("technician or trainer: the Table II sweep (planning only)")},
-            "/api/estop/release": {"post": op("technician: release the e-stop (nothing moves)")},
-            "/api/sim/reset": {"post": op("trainer, simulation: clear the fault and put the arm at home")},
-            "/api/faults": {"post": op("trainer: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}"), "delete": op("trainer: clear the fault")},
-            "/api/fault/confirm": {"post": op("technician: confirm the broken joint {joint}")},
-            "/api/calibration/hand-eye": {"post": op("technician: calibrate (healthy arm) or reuse (joint confirmed)")},
-            "/api/recovery": {"post": op("technician: recover the locked angle from 30 camera frames"), "get": op("the latest recovery")},
-            "/api/recovery/accept": {"post": op("technician: accept the recovered angle")},
-            "/api/plans": {"post": op("technician: plan {task: pick_and_place, pick_m, place_m} or {task: point_to_point, target_m}; speed_scale?")},
-            "/api/plans/{id}": {"get": op("a plan: the three plans and the validation report")},
-            "/api/plans/{id}/approve": {"post": op("technician: approve {hash}")},
-            "/api/plans/{id}/execute": {"post": op("technician: execute an approved plan")},
-            "/api/estop": {"post": op("every role: stop now; never refused")},
-            "/api/audit": {"get": op("the audit log, newest first")},
-            "/api/recordings/{id}": {"get": op("a recovery's frames and readings as a bundle (tar)")},
-            "/ws/state": {"get": op("WebSocket: joints at 25 Hz and the workflow (JSON)")},
-            "/ws/camera": {"get": op("WebSocket: each frame's overlay (JSON text) then its JPEG (binary)")}
-        }
-    }))
+#[utoipa::path(
+    get,
+    path = "/api/openapi.json",
+    tag = "system",
+    summary = "This document",
+    responses((status = 200, description = "the OpenAPI document", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+)]
+pub async fn openapi() -> Json<utoipa::openapi::OpenApi> {
+    Json(super::openapi::document())
 }
 
 /// `vlink user add`: hashes a password read from standard input.

@@ -415,6 +415,14 @@ impl Db {
                 AuditEntry::system("server", "plan_aborted", &format!("{id}: the server restarted"))
                     .insert(&tx, t)?;
             }
+            if !ids.is_empty() {
+                AuditEntry::system(
+                    "server",
+                    "restart",
+                    &format!("{} interrupted plan(s) aborted: {}", ids.len(), ids.join(", ")),
+                )
+                .insert(&tx, t)?;
+            }
             tx.commit()?;
             Ok(ids)
         })

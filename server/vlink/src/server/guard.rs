@@ -144,6 +144,12 @@ pub async fn guard(State(state): State<Arc<AppState>>, req: Request, next: Next)
         r.headers_mut()
             .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
     }
+    if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        // The body is left unread: the connection cannot carry another request, and the client
+        // must know before it tries.
+        r.headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+    }
     r
 }
 

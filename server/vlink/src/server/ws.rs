@@ -50,6 +50,15 @@ impl FromRequestParts<Arc<AppState>> for WsAuth {
     }
 }
 
+#[utoipa::path(
+    get,
+    path = "/ws/state",
+    tag = "streams",
+    summary = "WebSocket: the joints at 25 Hz and the workflow (JSON text)",
+    params(("token" = Option<String>, Query, description = "the session token, for browsers (which cannot give a WebSocket headers)")),
+    responses((status = 101, description = "switching to the WebSocket protocol"), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = []), ("token" = [])),
+)]
 pub async fn state_ws(
     State(state): State<Arc<AppState>>,
     WsAuth(who): WsAuth,
@@ -165,6 +174,15 @@ async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
     close(tx, end).await;
 }
 
+#[utoipa::path(
+    get,
+    path = "/ws/camera",
+    tag = "streams",
+    summary = "WebSocket: each frame's overlay (JSON text) then its JPEG (binary)",
+    params(("token" = Option<String>, Query, description = "the session token, for browsers (which cannot give a WebSocket headers)")),
+    responses((status = 101, description = "switching to the WebSocket protocol"), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = []), ("token" = [])),
+)]
 pub async fn camera_ws(
     State(state): State<Arc<AppState>>,
     WsAuth(who): WsAuth,
