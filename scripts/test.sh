@@ -20,14 +20,22 @@ status="${PIPESTATUS[0]}"
 say "browser tests (node --test tests/web, Chromium headless)"
 node --test --test-reporter=spec --test-concurrency=1 tests/web/*.test.mjs 2>&1 | tee "$weblog"
 webstatus="${PIPESTATUS[0]}"
+# The API fuzzer against the same binary: one test, passed or failed.
+say "API fuzzing (scripts/api-fuzz.sh: schemathesis against the real binary)"
+bash scripts/api-fuzz.sh target/release/vlink
+fuzzstatus=$?
+fuzz_p=$(( fuzzstatus == 0 ? 1 : 0 ))
+fuzz_f=$(( fuzzstatus == 0 ? 0 : 1 ))
 set -e
 # One closing line over every suite, in the plain form CI reads.
 awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
      END { printf "cargo: %d passed, %d failed\n", p, f }' "$log" >&2
 awk 'NF == 3 && $2 == "pass" { p += $3 } NF == 3 && $2 == "fail" { f += $3 }
      END { printf "browser: %d passed, %d failed\n", p, f }' "$weblog" >&2
-awk -v out="$weblog" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
+printf 'api fuzzing: %d passed, %d failed\n' "$fuzz_p" "$fuzz_f" >&2
+awk -v out="$weblog" -v fp="$fuzz_p" -v ff="$fuzz_f" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
      END { while ((getline line < out) > 0) { n = split(line, w, " "); if (n == 3 && w[2] == "pass") p += w[3]; if (n == 3 && w[2] == "fail") f += w[3] }
-           printf "tests: %d passed, %d failed\n", p, f }' "$log"
+           printf "tests: %d passed, %d failed\n", p + fp, f + ff }' "$log"
 if [ "$status" -ne 0 ]; then exit "$status"; fi
-exit "$webstatus"
+if [ "$webstatus" -ne 0 ]; then exit "$webstatus"; fi
+exit "$fuzzstatus"

@@ -313,7 +313,11 @@ pub fn flood(secs: f64, loops: usize) -> Result<FloodBench, String> {
         .map_err(|e| e.to_string())?;
     let result = rt.block_on(async {
         let mut scenarios = Vec::new();
-        for (name, n) in [("quiet", 0), ("one_address", loops), ("many_addresses", loops)] {
+        for (name, n) in [
+            ("quiet", 0),
+            ("one_address", loops),
+            ("many_addresses", loops),
+        ] {
             scenarios.push(flood_scenario(&base, name, n, secs).await?);
         }
         Ok::<FloodBench, String>(FloodBench { scenarios })
@@ -359,7 +363,11 @@ async fn flood_scenario(
             let mut k = 0usize;
             while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                 let c = &clients[k % clients.len()];
-                let user = if many { format!("user{k}") } else { "tech".into() };
+                let user = if many {
+                    format!("user{k}")
+                } else {
+                    "tech".into()
+                };
                 k += 1;
                 let r = c
                     .post(format!("{base}/api/session"))

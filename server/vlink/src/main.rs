@@ -421,9 +421,10 @@ fn plan_options(p: &PlanArgs) -> Result<PlanOptions, String> {
             opts.hover_m
         ));
     }
-    if !(opts.speed_scale > 0.0 && opts.speed_scale <= 1.0) {
+    if !(vlink_engine::plan::MIN_SPEED_SCALE..=1.0).contains(&opts.speed_scale) {
         return Err(format!(
-            "--speed-scale: must be in (0, 1], got {}",
+            "--speed-scale: must be in [{}, 1], got {}",
+            vlink_engine::plan::MIN_SPEED_SCALE,
             opts.speed_scale
         ));
     }

@@ -87,7 +87,9 @@ pub fn app(state: Arc<AppState>) -> Router {
         .merge(plans)
         .merge(misc)
         .fallback_service(web(&state.config.web_dir))
-        .layer(tower_http::limit::RequestBodyLimitLayer::new(BODY_LIMIT_BYTES))
+        .layer(tower_http::limit::RequestBodyLimitLayer::new(
+            BODY_LIMIT_BYTES,
+        ))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(
             guard::panic_response,
         ))

@@ -162,23 +162,22 @@ async fn login_from(
         None => (String::new(), dummy_hash().to_string()),
     };
     // Off the async runtime, one at a time.
-    let permit = state
-        .hashing
-        .acquire()
-        .await
-        .map_err(AppError::internal)?;
+    let permit = state.hashing.acquire().await.map_err(AppError::internal)?;
     let password = body.password.clone();
     let ok = tokio::task::spawn_blocking(move || verify_password(&password, &hash))
         .await
         .map_err(AppError::internal)?;
     drop(permit);
     if !ok || user.is_none() {
-        state.throttle.failed(&body.user, address, super::db::now_unix());
+        state
+            .throttle
+            .failed(&body.user, address, super::db::now_unix());
         return Err(refused());
     }
     state.throttle.succeeded(&body.user, address);
-    let role_parsed = Role::parse(&role)
-        .ok_or_else(|| AppError::internal(format!("user {} has an unknown role {role}", body.user)))?;
+    let role_parsed = Role::parse(&role).ok_or_else(|| {
+        AppError::internal(format!("user {} has an unknown role {role}", body.user))
+    })?;
     let token = new_token().map_err(AppError::internal)?;
     let digest = super::db::token_digest(&token);
     let now = super::db::now_unix();
@@ -842,8 +841,8 @@ fn believed_joints(state: &AppState, joint: usize, angle: f64) -> Joints {
 /// offer the nearest point that validates).
 const REACH_MARGIN_M: f64 = 0.2;
 
-/// The slowest and fastest speed scales a plan may ask for.
-const SPEED_SCALE_RANGE: (f64, f64) = (0.01, 1.0);
+/// The slowest and fastest speed scales a plan may ask for (the engine's own bounds).
+const SPEED_SCALE_RANGE: (f64, f64) = (vlink_engine::plan::MIN_SPEED_SCALE, 1.0);
 
 /// A plan request checked field by field: the fields of its task and no other, every point
 /// finite and within the arm's reach plus [`REACH_MARGIN_M`], the speed scale within
@@ -858,7 +857,7 @@ fn checked_task(robot: &vlink_engine::Robot, b: &PlanBody) -> Result<(Task, f64)
         finite(name, &p)?;
         let v = nalgebra::Vector3::from(p);
         let d = (v - shoulder).norm();
-        if !(d <= limit_m) {
+        if !(d.is_finite() && d <= limit_m) {
             return Err(AppError::bad_request(
                 "out_of_range",
                 format!(
@@ -994,7 +993,12 @@ pub async fn create_plan(
             &id,
             &hash,
             &serde_json::to_string(&json).map_err(AppError::internal)?,
-            &entry(&who, "plan_previewed", &format!("{id} ok={ok}"), Some(&hash)),
+            &entry(
+                &who,
+                "plan_previewed",
+                &format!("{id} ok={ok}"),
+                Some(&hash),
+            ),
         )?;
         w.next_plan += 1;
         w.plans.insert(
@@ -1017,9 +1021,7 @@ pub async fn create_plan(
     };
     Ok((
         StatusCode::CREATED,
-        Json(
-            json!({"id": id, "hash": hash, "ok": ok, "plans": json, "offer": json.get("offer")}),
-        ),
+        Json(json!({"id": id, "hash": hash, "ok": ok, "plans": json, "offer": json.get("offer")})),
     ))
 }
 
@@ -1323,9 +1325,7 @@ fn record_estop(state: &AppState, who: &Auth) {
                     .db
                     .set_plan_status(id, PlanStatus::Aborted.name(), Some(&reason), Some(&e))
             }
-            None => state
-                .db
-                .audit(&e.user, &e.role, &e.action, &e.detail, None),
+            None => state.db.audit(&e.user, &e.role, &e.action, &e.detail, None),
         },
     );
 }

@@ -148,152 +148,155 @@ pub fn start(
     let arm_robot = robot.clone();
     // The arm: a thread of its own, so that nothing the server's runtime is doing (logins, plans,
     // streams) can delay a tick, or the e-stop that the next tick applies.
-    std::thread::Builder::new().name("arm".into()).spawn(move || {
-        let robot = arm_robot;
-        let mut rng = SplitMix64::new(17);
-        let period = Duration::from_millis(10);
-        let mut next_tick = std::time::Instant::now();
-        let dt = 0.01 * time_scale;
-        let mut t = 0.0f64;
-        let mut q_cmd = robot.home;
-        let mut fault: Option<Fault> = None;
-        let mut dead_reading = 0.0;
-        let mut executing: Option<(String, Vec<f64>, Vec<Joints>, f64)> = None;
-        let mut estopped = false;
-        let mut suspected: Option<usize> = None;
-        let mut mismatch_secs = [0.0f64; N_JOINTS];
-        // The production cycle the line runs until something is wrong: a gentle motion about
-        // the pose it stopped in, enough to expose a joint that does not follow.
-        let mut cycle_centre = robot.home;
-        loop {
-            // Every 10 ms; a tick missed is skipped, not caught up.
-            next_tick += period;
-            let now = std::time::Instant::now();
-            match next_tick.checked_duration_since(now) {
-                Some(rest) => std::thread::sleep(rest),
-                None => next_tick = now,
-            }
-            while let Ok(c) = cmd_rx.try_recv() {
-                match c {
-                    Command::SetFault(f) => {
-                        fault = f;
-                        suspected = None;
-                        mismatch_secs = [0.0; N_JOINTS];
-                        dead_reading = rng.range(-std::f64::consts::PI, std::f64::consts::PI);
-                        cycle_centre = q_cmd;
-                    }
-                    Command::Execute { plan_id, times, qs } => {
-                        if !estopped && !qs.is_empty() {
-                            executing = Some((plan_id, times, qs, t));
+    std::thread::Builder::new()
+        .name("arm".into())
+        .spawn(move || {
+            let robot = arm_robot;
+            let mut rng = SplitMix64::new(17);
+            let period = Duration::from_millis(10);
+            let mut next_tick = std::time::Instant::now();
+            let dt = 0.01 * time_scale;
+            let mut t = 0.0f64;
+            let mut q_cmd = robot.home;
+            let mut fault: Option<Fault> = None;
+            let mut dead_reading = 0.0;
+            let mut executing: Option<(String, Vec<f64>, Vec<Joints>, f64)> = None;
+            let mut estopped = false;
+            let mut suspected: Option<usize> = None;
+            let mut mismatch_secs = [0.0f64; N_JOINTS];
+            // The production cycle the line runs until something is wrong: a gentle motion about
+            // the pose it stopped in, enough to expose a joint that does not follow.
+            let mut cycle_centre = robot.home;
+            loop {
+                // Every 10 ms; a tick missed is skipped, not caught up.
+                next_tick += period;
+                let now = std::time::Instant::now();
+                match next_tick.checked_duration_since(now) {
+                    Some(rest) => std::thread::sleep(rest),
+                    None => next_tick = now,
+                }
+                while let Ok(c) = cmd_rx.try_recv() {
+                    match c {
+                        Command::SetFault(f) => {
+                            fault = f;
+                            suspected = None;
+                            mismatch_secs = [0.0; N_JOINTS];
+                            dead_reading = rng.range(-std::f64::consts::PI, std::f64::consts::PI);
+                            cycle_centre = q_cmd;
+                        }
+                        Command::Execute { plan_id, times, qs } => {
+                            if !estopped && !qs.is_empty() {
+                                executing = Some((plan_id, times, qs, t));
+                            }
+                        }
+                        Command::EStop => {
+                            estopped = true;
+                            if let Some((id, ..)) = executing.take() {
+                                let _ = events.send(CellEvent::ExecutionStopped(id));
+                            }
+                        }
+                        Command::ClearStop => estopped = false,
+                        Command::ResetHome => {
+                            if executing.is_none() {
+                                q_cmd = robot.home;
+                                cycle_centre = q_cmd;
+                            }
                         }
                     }
-                    Command::EStop => {
-                        estopped = true;
+                }
+                t += dt;
+                let mut progress = None;
+                if estopped {
+                    // Hold.
+                } else if let Some((id, times, qs, t0)) = &executing {
+                    let s = t - t0;
+                    let duration = *times.last().unwrap_or(&0.0);
+                    let k = times.partition_point(|&x| x <= s);
+                    q_cmd = if k == 0 {
+                        qs[0]
+                    } else if k >= qs.len() {
+                        qs[qs.len() - 1]
+                    } else {
+                        let f = (s - times[k - 1]) / (times[k] - times[k - 1]).max(1e-9);
+                        std::array::from_fn(|i| qs[k - 1][i] + f * (qs[k][i] - qs[k - 1][i]))
+                    };
+                    progress = Some(Progress {
+                        plan_id: id.clone(),
+                        t_secs: s.min(duration),
+                        duration_secs: duration,
+                        fraction: (s / duration.max(1e-9)).min(1.0),
+                    });
+                    if s >= duration {
+                        let _ = events.send(CellEvent::ExecutionDone(id.clone()));
+                        executing = None;
+                    }
+                } else if suspected.is_none() && fault.is_some() {
+                    for (i, q) in q_cmd.iter_mut().enumerate() {
+                        *q = cycle_centre[i]
+                            + 0.8f64.to_radians()
+                                * (2.0 * std::f64::consts::PI * 0.25 * t + i as f64).sin();
+                    }
+                }
+                // The true joints: healthy ones follow their commands; a locked one stays.
+                let mut q_true = q_cmd;
+                if let Some(Fault {
+                    joint,
+                    locked_at: Some(a),
+                    ..
+                }) = fault
+                {
+                    q_true[joint] = a;
+                }
+                let noise = 0.01f64.to_radians();
+                let mut measured: Joints =
+                    std::array::from_fn(|i| q_true[i] + noise * rng.normal());
+                match fault {
+                    Some(Fault {
+                        joint,
+                        locked_at: Some(_),
+                        ..
+                    }) => measured[joint] = dead_reading,
+                    Some(Fault {
+                        joint,
+                        offset: Some(o),
+                        ..
+                    }) => measured[joint] += o,
+                    _ => {}
+                }
+                // Commanded versus encoder: 0.5 deg for 0.2 s raises a suspicion and holds the arm.
+                if suspected.is_none() {
+                    for i in 0..N_JOINTS {
+                        let gap = vlink_engine::robot::wrap_pi(q_cmd[i] - measured[i]).abs();
+                        mismatch_secs[i] = if gap > 0.5f64.to_radians() {
+                            mismatch_secs[i] + dt
+                        } else {
+                            0.0
+                        };
+                    }
+                    if let Some(j) = (0..N_JOINTS)
+                        .filter(|&i| mismatch_secs[i] > 0.2)
+                        .max_by(|&a, &b| mismatch_secs[a].total_cmp(&mismatch_secs[b]))
+                    {
+                        suspected = Some(j + 1);
                         if let Some((id, ..)) = executing.take() {
                             let _ = events.send(CellEvent::ExecutionStopped(id));
                         }
-                    }
-                    Command::ClearStop => estopped = false,
-                    Command::ResetHome => {
-                        if executing.is_none() {
-                            q_cmd = robot.home;
-                            cycle_centre = q_cmd;
-                        }
+                        let _ = events.send(CellEvent::FaultSuspected(j + 1));
                     }
                 }
-            }
-            t += dt;
-            let mut progress = None;
-            if estopped {
-                // Hold.
-            } else if let Some((id, times, qs, t0)) = &executing {
-                let s = t - t0;
-                let duration = *times.last().unwrap_or(&0.0);
-                let k = times.partition_point(|&x| x <= s);
-                q_cmd = if k == 0 {
-                    qs[0]
-                } else if k >= qs.len() {
-                    qs[qs.len() - 1]
-                } else {
-                    let f = (s - times[k - 1]) / (times[k] - times[k - 1]).max(1e-9);
-                    std::array::from_fn(|i| qs[k - 1][i] + f * (qs[k][i] - qs[k - 1][i]))
-                };
-                progress = Some(Progress {
-                    plan_id: id.clone(),
-                    t_secs: s.min(duration),
-                    duration_secs: duration,
-                    fraction: (s / duration.max(1e-9)).min(1.0),
+                let _ = truth_tx.send(q_true);
+                let _ = state_tx.send(JointState {
+                    t_secs: t,
+                    q_cmd_deg: deg(&q_cmd),
+                    q_measured_deg: deg(&measured),
+                    moving: progress.is_some(),
+                    estopped,
+                    suspected_joint: suspected,
+                    executing: progress,
                 });
-                if s >= duration {
-                    let _ = events.send(CellEvent::ExecutionDone(id.clone()));
-                    executing = None;
-                }
-            } else if suspected.is_none() && fault.is_some() {
-                for (i, q) in q_cmd.iter_mut().enumerate() {
-                    *q = cycle_centre[i]
-                        + 0.8f64.to_radians()
-                            * (2.0 * std::f64::consts::PI * 0.25 * t + i as f64).sin();
-                }
             }
-            // The true joints: healthy ones follow their commands; a locked one stays.
-            let mut q_true = q_cmd;
-            if let Some(Fault {
-                joint,
-                locked_at: Some(a),
-                ..
-            }) = fault
-            {
-                q_true[joint] = a;
-            }
-            let noise = 0.01f64.to_radians();
-            let mut measured: Joints = std::array::from_fn(|i| q_true[i] + noise * rng.normal());
-            match fault {
-                Some(Fault {
-                    joint,
-                    locked_at: Some(_),
-                    ..
-                }) => measured[joint] = dead_reading,
-                Some(Fault {
-                    joint,
-                    offset: Some(o),
-                    ..
-                }) => measured[joint] += o,
-                _ => {}
-            }
-            // Commanded versus encoder: 0.5 deg for 0.2 s raises a suspicion and holds the arm.
-            if suspected.is_none() {
-                for i in 0..N_JOINTS {
-                    let gap = vlink_engine::robot::wrap_pi(q_cmd[i] - measured[i]).abs();
-                    mismatch_secs[i] = if gap > 0.5f64.to_radians() {
-                        mismatch_secs[i] + dt
-                    } else {
-                        0.0
-                    };
-                }
-                if let Some(j) = (0..N_JOINTS)
-                    .filter(|&i| mismatch_secs[i] > 0.2)
-                    .max_by(|&a, &b| mismatch_secs[a].total_cmp(&mismatch_secs[b]))
-                {
-                    suspected = Some(j + 1);
-                    if let Some((id, ..)) = executing.take() {
-                        let _ = events.send(CellEvent::ExecutionStopped(id));
-                    }
-                    let _ = events.send(CellEvent::FaultSuspected(j + 1));
-                }
-            }
-            let _ = truth_tx.send(q_true);
-            let _ = state_tx.send(JointState {
-                t_secs: t,
-                q_cmd_deg: deg(&q_cmd),
-                q_measured_deg: deg(&measured),
-                moving: progress.is_some(),
-                estopped,
-                suspected_joint: suspected,
-                executing: progress,
-            });
-        }
-    })
-    .map_err(|e| e.to_string())?;
+        })
+        .map_err(|e| e.to_string())?;
     // The camera: its own thread (rendering and detection are CPU work; the detector is not Send).
     let cam_sim = sim.clone();
     let cam_tx = camera_tx.clone();

@@ -286,11 +286,9 @@ impl Db {
     /// only one recovery is saved at a time, under the workflow's lock).
     pub fn next_recovery_id(&self) -> Result<i64, DbError> {
         self.with(|c| {
-            c.query_row(
-                "SELECT coalesce(max(id), 0) + 1 FROM recoveries",
-                [],
-                |r| r.get(0),
-            )
+            c.query_row("SELECT coalesce(max(id), 0) + 1 FROM recoveries", [], |r| {
+                r.get(0)
+            })
         })
     }
 
@@ -385,7 +383,10 @@ impl Db {
             let ids = st.query_map([], |r| r.get::<_, String>(0))?;
             let mut last = 0u64;
             for id in ids {
-                if let Some(n) = id?.strip_prefix("plan-").and_then(|n| n.parse::<u64>().ok()) {
+                if let Some(n) = id?
+                    .strip_prefix("plan-")
+                    .and_then(|n| n.parse::<u64>().ok())
+                {
                     last = last.max(n);
                 }
             }

@@ -31,7 +31,10 @@ pub fn origin_allowed(state: &AppState, headers: &axum::http::HeaderMap, origin:
 }
 
 fn changes_state(m: &Method) -> bool {
-    matches!(*m, Method::POST | Method::PUT | Method::PATCH | Method::DELETE)
+    matches!(
+        *m,
+        Method::POST | Method::PUT | Method::PATCH | Method::DELETE
+    )
 }
 
 /// The checks before the handler; `Err` is the answer.
@@ -46,7 +49,9 @@ fn check(state: &AppState, req: &Request) -> Result<(), AppError> {
         return Ok(());
     }
     let headers = req.headers();
-    let origin = headers.get(header::ORIGIN).map(|v| v.to_str().unwrap_or(""));
+    let origin = headers
+        .get(header::ORIGIN)
+        .map(|v| v.to_str().unwrap_or(""));
     if let Some(o) = origin {
         if !origin_allowed(state, headers, o) {
             return Err(AppError::new(
@@ -106,14 +111,10 @@ async fn as_json(r: Response) -> Response {
         .unwrap_or_default();
     let detail = match (status, text.trim()) {
         (StatusCode::METHOD_NOT_ALLOWED, _) => {
-            "this path does not take that method (its Allow header says which it takes)"
-                .to_string()
+            "this path does not take that method (its Allow header says which it takes)".to_string()
         }
         (StatusCode::PAYLOAD_TOO_LARGE, _) => "the request body is over 64 KiB".to_string(),
-        (_, "") => status
-            .canonical_reason()
-            .unwrap_or("refused")
-            .to_string(),
+        (_, "") => status.canonical_reason().unwrap_or("refused").to_string(),
         (_, t) => t.to_string(),
     };
     let mut out = AppError::new(status, code_for(status), detail).into_response();
@@ -133,7 +134,11 @@ pub async fn guard(State(state): State<Arc<AppState>>, req: Request, next: Next)
     }
     let api = req.uri().path().starts_with("/api/");
     let mut r = as_json(next.run(req).await).await;
-    if let Some(loc) = r.headers().get(header::LOCATION).and_then(|v| v.to_str().ok()) {
+    if let Some(loc) = r
+        .headers()
+        .get(header::LOCATION)
+        .and_then(|v| v.to_str().ok())
+    {
         let b = loc.as_bytes();
         let local = b.first() == Some(&b'/') && !matches!(b.get(1), Some(b'/') | Some(b'\\'));
         if !local {

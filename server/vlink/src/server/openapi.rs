@@ -103,7 +103,9 @@ mod tests {
         let approve = &d["paths"]["/api/plans/{id}/approve"]["post"];
         assert_eq!(approve["parameters"][0]["name"], "id", "{approve}");
         assert_eq!(approve["parameters"][0]["in"], "path", "{approve}");
-        let schemes = d["components"]["securitySchemes"].as_object().expect("schemes");
+        let schemes = d["components"]["securitySchemes"]
+            .as_object()
+            .expect("schemes");
         for s in ["bearer", "cookie", "token"] {
             assert!(schemes.contains_key(s), "{s}");
         }
@@ -111,7 +113,9 @@ mod tests {
         let public = ["/api/health", "/api/session", "/api/openapi.json"];
         for (path, ops) in paths {
             for (method, op) in ops.as_object().expect("ops") {
-                if public.contains(&path.as_str()) && !(path == "/api/session" && method == "delete") {
+                if public.contains(&path.as_str())
+                    && !(path == "/api/session" && method == "delete")
+                {
                     continue;
                 }
                 assert!(op["security"].is_array(), "{method} {path} has no security");

@@ -148,7 +148,8 @@ impl Failures {
         self.times.push_back(now);
         if self.times.len() >= limit {
             self.lockouts = (self.lockouts + 1).min(16);
-            let secs = (FIRST_LOCKOUT_SECS * 2f64.powi(self.lockouts as i32 - 1)).min(MAX_LOCKOUT_SECS);
+            let secs =
+                (FIRST_LOCKOUT_SECS * 2f64.powi(self.lockouts as i32 - 1)).min(MAX_LOCKOUT_SECS);
             self.locked_until = now + secs;
             self.times.clear();
         }
@@ -272,7 +273,10 @@ mod tests {
         }
         let wait = t.check("tech", attacker, 5.0).expect_err("locked");
         assert!((25..=30).contains(&wait), "{wait}");
-        assert!(t.check("tech", user, 5.0).is_ok(), "another address still may");
+        assert!(
+            t.check("tech", user, 5.0).is_ok(),
+            "another address still may"
+        );
         assert!(t.check("tech", attacker, 40.0).is_ok(), "the lockout ends");
         for k in 0..USER_ADDRESS_LIMIT {
             t.failed("tech", attacker, 40.0 + k as f64);

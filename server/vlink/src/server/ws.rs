@@ -110,9 +110,7 @@ impl Keeper {
     }
 
     fn session_ended(&self, state: &AppState) -> bool {
-        !state
-            .sessions
-            .is_live(&self.digest, super::db::now_unix())
+        !state.sessions.is_live(&self.digest, super::db::now_unix())
     }
 
     fn dead(&self) -> bool {
@@ -121,10 +119,7 @@ impl Keeper {
 }
 
 /// Ends a socket: a Close frame when its session ended.
-async fn close(
-    mut tx: futures_util::stream::SplitSink<WebSocket, Message>,
-    end: End,
-) {
+async fn close(mut tx: futures_util::stream::SplitSink<WebSocket, Message>, end: End) {
     if let End::SessionEnded = end {
         let _ = tx
             .send(Message::Close(Some(CloseFrame {
