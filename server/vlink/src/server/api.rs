@@ -841,6 +841,10 @@ fn believed_joints(state: &AppState, joint: usize, angle: f64) -> Joints {
 /// offer the nearest point that validates).
 const REACH_MARGIN_M: f64 = 0.2;
 
+/// How far below the table a task point may be asked for, m: lower is refused before planning
+/// (nearer, the planner's table check refuses it with its reason).
+const BELOW_TABLE_M: f64 = 0.5;
+
 /// The slowest and fastest speed scales a plan may ask for (the engine's own bounds).
 const SPEED_SCALE_RANGE: (f64, f64) = (vlink_engine::plan::MIN_SPEED_SCALE, 1.0);
 
@@ -856,6 +860,16 @@ fn checked_task(robot: &vlink_engine::Robot, b: &PlanBody) -> Result<(Task, f64)
         })?;
         finite(name, &p)?;
         let v = nalgebra::Vector3::from(p);
+        let floor_m = PlanOptions::default().table_z_m - BELOW_TABLE_M;
+        if v.z < floor_m {
+            return Err(AppError::bad_request(
+                "out_of_range",
+                format!(
+                    "{name} ({:.3}, {:.3}, {:.3}) m is more than {BELOW_TABLE_M} m below the table the arm stands on",
+                    p[0], p[1], p[2]
+                ),
+            ));
+        }
         let d = (v - shoulder).norm();
         if !(d.is_finite() && d <= limit_m) {
             return Err(AppError::bad_request(
@@ -1129,7 +1143,7 @@ pub async fn approve(
         &id,
         PlanStatus::Approved.name(),
         None,
-        Some(&entry(&who, "plan_approved", &id, Some(&p.hash))),
+        &[entry(&who, "plan_approved", &id, Some(&p.hash))],
     )?;
     w.phase = Phase::Approved;
     if let Some(x) = w.plans.get_mut(&id) {
@@ -1207,7 +1221,7 @@ pub async fn execute(
         &id,
         PlanStatus::Executing.name(),
         None,
-        Some(&entry(&who, "plan_executing", &id, Some(&p.hash))),
+        &[entry(&who, "plan_executing", &id, Some(&p.hash))],
     )?;
     w.phase = Phase::Executing;
     if let Some(x) = w.plans.get_mut(&id) {
@@ -1320,11 +1334,15 @@ fn record_estop(state: &AppState, who: &Auth) {
     log_failed(
         "the e-stop",
         match &aborted {
-            Some(id) => {
-                state
-                    .db
-                    .set_plan_status(id, PlanStatus::Aborted.name(), Some(&reason), Some(&e))
-            }
+            Some(id) => state.db.set_plan_status(
+                id,
+                PlanStatus::Aborted.name(),
+                Some(&reason),
+                &[
+                    e.clone(),
+                    entry(who, "plan_aborted", &format!("{id}: {reason}"), None),
+                ],
+            ),
             None => state.db.audit(&e.user, &e.role, &e.action, &e.detail, None),
         },
     );
@@ -1401,7 +1419,7 @@ pub async fn watch_cell(state: Arc<AppState>) {
                             &id,
                             PlanStatus::Aborted.name(),
                             Some(reason),
-                            Some(&AuditEntry::system("cell", "plan_aborted", &id)),
+                            &[AuditEntry::system("cell", "plan_aborted", &id)],
                         ),
                     );
                 }
@@ -1440,6 +1458,7 @@ async fn finish_execution(state: Arc<AppState>, id: String) {
                 .unwrap_or_default();
             let enough_tag = c.with_tag >= MIN_TAG_FRAMES || c.settled_with_tag == 0;
             if c.settled >= SETTLED_FRAMES && enough_tag {
+                tracing::info!(plan = %id, ?c, held_secs = started.elapsed().as_secs_f64(), "at rest: judging");
                 break;
             }
             if started.elapsed().as_secs_f64() > SETTLE_TIMEOUT_SECS {
@@ -1507,7 +1526,7 @@ async fn finish_execution(state: Arc<AppState>, id: String) {
                 &id,
                 status.name(),
                 verdict.get("reason").and_then(Value::as_str),
-                Some(&AuditEntry::system(
+                &[AuditEntry::system(
                     "cell",
                     if ok {
                         "verified"
@@ -1515,7 +1534,7 @@ async fn finish_execution(state: Arc<AppState>, id: String) {
                         "verification_failed"
                     },
                     &verdict.to_string(),
-                )),
+                )],
             ),
         );
     }
@@ -1675,7 +1694,7 @@ fn judge(
         }
     }
     if px.len() < MIN_TAG_FRAMES || tool_mm.len() < MIN_TAG_FRAMES {
-        return json!({"verified": false, "frames": px.len(), "pose_frames": tool_mm.len(),
+        return json!({"verified": false, "frames": px.len(), "pose_frames": tool_mm.len(), "frames_total": obs.len(),
                       "reason": format!("the camera saw the tag in {} frames of the execution and had its pose in {}: at least 5 of each are needed", px.len(), tool_mm.len())});
     }
     let median = |v: &mut Vec<f64>| {

@@ -4,6 +4,7 @@
 //! module and the simulator see the true joints; the rest of the server sees encoder readings
 //! and camera frames.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::{broadcast, mpsc, watch};
@@ -14,6 +15,10 @@ use vlink_vision::detect::{DetectorConfig, TagDetector};
 use vlink_vision::pipeline::{Observed, Tracker};
 use vlink_vision::sim::{SimCell, SimConfig};
 use vlink_vision::source::{CaptureSource, FolderSource, FrameSource};
+
+/// While a plan runs, the simulated world runs at most this far (s of simulated time) ahead of
+/// the simulated camera's last frame.
+pub const MAX_UNSEEN_SIM_SECS: f64 = 0.25;
 
 /// A fault the trainer staged.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -137,6 +142,11 @@ pub fn start(
     };
     let (state_tx, state_rx) = watch::channel(initial);
     let (truth_tx, truth_rx) = watch::channel(robot.home);
+    // The simulated time of the camera's last frame (f64 bits), for the arm to keep within
+    // [`MAX_UNSEEN_SIM_SECS`] of it.
+    let camera_sim_t = Arc::new(AtomicU64::new(0f64.to_bits()));
+    let arm_camera_t = camera_sim_t.clone();
+    let simulated_camera = camera == "sim";
     let (events_tx, _) = broadcast::channel(64);
     let (camera_tx, _) = broadcast::channel::<CameraFrame>(4);
     let (prediction_tx, prediction_rx) = watch::channel::<Option<Prediction>>(None);
@@ -202,6 +212,19 @@ pub fn start(
                                 cycle_centre = q_cmd;
                             }
                         }
+                    }
+                }
+                // A simulated camera sees only as fast as it is rendered: while a plan runs, the
+                // simulated world waits for it rather than move where it has not looked (a
+                // starved camera slows the simulation down; a real camera sees in real time).
+                if simulated_camera && executing.is_some() && !estopped {
+                    let give_up = std::time::Instant::now() + Duration::from_secs(1);
+                    while t - f64::from_bits(arm_camera_t.load(Ordering::Acquire))
+                        > MAX_UNSEEN_SIM_SECS
+                        && std::time::Instant::now() < give_up
+                        && cmd_rx.is_empty()
+                    {
+                        std::thread::sleep(Duration::from_millis(1));
                     }
                 }
                 t += dt;
@@ -333,6 +356,7 @@ pub fn start(
             };
             loop {
                 let start = std::time::Instant::now();
+                let t_sim = state_for_cam.borrow().t_secs;
                 let q_true = *truth_rx.borrow();
                 let reading = state_for_cam.borrow().q_measured_deg.map(f64::to_radians);
                 let image = if camera == "sim" {
@@ -413,6 +437,7 @@ pub fn start(
                 if let Ok(jpeg) = image.encode_jpeg(80) {
                     let _ = cam_tx.send(CameraFrame { jpeg: Arc::new(jpeg), overlay });
                 }
+                camera_sim_t.store(t_sim.to_bits(), Ordering::Release);
                 seq += 1;
                 if let Some(rest) = period.checked_sub(start.elapsed()) {
                     std::thread::sleep(rest);

@@ -332,14 +332,13 @@ impl Db {
         })
     }
 
-    /// A new status for a plan, with the audit row that records it (when given), in one
-    /// transaction.
+    /// A new status for a plan, with the audit rows that record it, in one transaction.
     pub fn set_plan_status(
         &self,
         id: &str,
         status: &str,
         reason: Option<&str>,
-        audit: Option<&AuditEntry>,
+        audit: &[AuditEntry],
     ) -> Result<(), DbError> {
         self.with(|c| {
             let tx = c.unchecked_transaction()?;
@@ -348,7 +347,7 @@ impl Db {
                 "INSERT INTO plan_status (plan_id, t, status, reason) VALUES (?1, ?2, ?3, ?4)",
                 params![id, t, status, reason],
             )?;
-            if let Some(a) = audit {
+            for a in audit {
                 a.insert(&tx, t)?;
             }
             tx.commit()
@@ -480,7 +479,7 @@ mod tests {
         let db = Db::open(&dir).expect("db");
         db.save_plan("plan-1", "abc", "{}", &entry()).expect("plan");
         assert!(db.save_plan("plan-1", "def", "{}", &entry()).is_err());
-        db.set_plan_status("plan-1", "approved", None, Some(&entry()))
+        db.set_plan_status("plan-1", "approved", None, &[entry()])
             .expect("status");
         let p = db.plan("plan-1").expect("read").expect("plan");
         assert_eq!((p.hash.as_str(), p.status.as_str()), ("abc", "approved"));
@@ -505,7 +504,7 @@ mod tests {
         assert_eq!(db.last_plan_number().expect("n"), 0);
         for (id, status) in [("plan-2", "verified"), ("plan-9", "executing")] {
             db.save_plan(id, "h", "{}", &entry()).expect("plan");
-            db.set_plan_status(id, status, None, None).expect("status");
+            db.set_plan_status(id, status, None, &[]).expect("status");
         }
         drop(db);
         let db = Db::open(&dir).expect("again");

@@ -129,11 +129,11 @@ async fn as_json(r: Response) -> Response {
 /// The middleware: [`check`], the handler, then JSON errors, `no-store` on the API, and no
 /// redirect off this host.
 pub async fn guard(State(state): State<Arc<AppState>>, req: Request, next: Next) -> Response {
-    if let Err(e) = check(&state, &req) {
-        return e.into_response();
-    }
     let api = req.uri().path().starts_with("/api/");
-    let mut r = as_json(next.run(req).await).await;
+    let mut r = match check(&state, &req) {
+        Err(e) => e.into_response(),
+        Ok(()) => as_json(next.run(req).await).await,
+    };
     if let Some(loc) = r
         .headers()
         .get(header::LOCATION)
