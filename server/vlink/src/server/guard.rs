@@ -167,3 +167,42 @@ pub fn panic_response(err: Box<dyn std::any::Any + Send + 'static>) -> Response 
         .unwrap_or_else(|| "a panic".into());
     AppError::internal(format!("a handler panicked: {what}")).into_response()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::routing::get;
+
+    /// A handler that panics gets a 500 with the JSON body (and a log line), not a connection
+    /// closed without an answer: the layer [`super::super::app`] puts around every route.
+    #[tokio::test]
+    async fn a_panicking_handler_is_a_json_500() {
+        let app: axum::Router = axum::Router::new()
+            .route(
+                "/boom",
+                get(|| async {
+                    let v: Vec<u8> = Vec::new();
+                    // An index out of bounds, as a bug in a handler would be.
+                    format!("{}", std::hint::black_box(&v)[3])
+                }),
+            )
+            .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+                panic_response,
+            ));
+        let r = tower::ServiceExt::oneshot(
+            app,
+            axum::http::Request::get("/boom")
+                .body(axum::body::Body::empty())
+                .expect("request"),
+        )
+        .await
+        .expect("an answer");
+        assert_eq!(r.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        let body = axum::body::to_bytes(r.into_body(), 4096)
+            .await
+            .expect("body");
+        let v: serde_json::Value = serde_json::from_slice(&body).expect("JSON");
+        assert_eq!(v["error"], "internal");
+        assert_eq!(v["detail"], "internal error; see the server log");
+    }
+}
