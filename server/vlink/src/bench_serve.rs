@@ -73,7 +73,11 @@ fn spawn_server(
     users: &[(&str, &str)],
     extra: &[&str],
 ) -> Result<(std::process::Child, String, std::path::PathBuf), String> {
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    // VLINK_BENCH_SERVER: another vlink binary to measure (an older build, for a before/after).
+    let exe = match std::env::var_os("VLINK_BENCH_SERVER") {
+        Some(p) => std::path::PathBuf::from(p),
+        None => std::env::current_exe().map_err(|e| e.to_string())?,
+    };
     let data = std::env::temp_dir().join(format!("vlink-bench-serve-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&data);
     for (name, role) in users {
