@@ -136,17 +136,22 @@ async fn next(rx: &mut SplitStream<WebSocket>) -> Option<Result<Message, axum::E
     rx.next().await
 }
 
-async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
+/// Sends what `source` yields, message batch by batch, with the socket's housekeeping (pings,
+/// the client's silence, its session) beside it, until either side ends.
+async fn serve_socket<S>(socket: WebSocket, state: Arc<AppState>, digest: String, mut source: S)
+where
+    S: futures_util::Stream<Item = Vec<Message>> + Unpin,
+{
     let (mut tx, mut rx) = socket.split();
     let mut keeper = Keeper::new(digest);
-    let mut tick = tokio::time::interval(Duration::from_millis(40));
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let end = loop {
+    let end = 'serve: loop {
         tokio::select! {
-            _ = tick.tick() => {
-                let text = super::api::state_json(&state).to_string();
-                if tx.send(Message::Text(text.into())).await.is_err() {
-                    break End::Gone;
+            batch = source.next() => {
+                let Some(batch) = batch else { break End::Gone };
+                for m in batch {
+                    if tx.send(m).await.is_err() {
+                        break 'serve End::Gone;
+                    }
                 }
             }
             _ = keeper.ping.tick() => {
@@ -167,6 +172,19 @@ async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
         }
     };
     close(tx, end).await;
+}
+
+/// The state document every 40 ms (a tick missed is skipped).
+async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
+    let mut tick = tokio::time::interval(Duration::from_millis(40));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let st = state.clone();
+    let source = futures_util::stream::unfold((tick, st), |(mut tick, st)| async move {
+        tick.tick().await;
+        let text = super::api::state_json(&st).to_string();
+        Some((vec![Message::Text(text.into())], (tick, st)))
+    });
+    serve_socket(socket, state, digest, Box::pin(source)).await;
 }
 
 #[utoipa::path(
@@ -186,41 +204,23 @@ pub async fn camera_ws(
     ws.on_upgrade(move |socket| stream_camera(socket, state, who.token_digest))
 }
 
+/// Each frame's overlay, then its JPEG; a lagging reader skips ahead to the newest frame.
 async fn stream_camera(socket: WebSocket, state: Arc<AppState>, digest: String) {
-    let (mut tx, mut rx) = socket.split();
-    let mut keeper = Keeper::new(digest);
-    let mut frames = state.cell.camera.subscribe();
-    let end = loop {
-        tokio::select! {
-            f = frames.recv() => {
-                let f = match f {
-                    Ok(f) => f,
-                    Err(RecvError::Lagged(_)) => continue, // skip ahead to the newest frame
-                    Err(RecvError::Closed) => break End::Gone,
-                };
-                if tx.send(Message::Text(f.overlay.to_string().into())).await.is_err() {
-                    break End::Gone;
+    let frames = state.cell.camera.subscribe();
+    let source = futures_util::stream::unfold(frames, |mut frames| async move {
+        loop {
+            match frames.recv().await {
+                Ok(f) => {
+                    let batch = vec![
+                        Message::Text(f.overlay.to_string().into()),
+                        Message::Binary(f.jpeg.as_ref().clone().into()),
+                    ];
+                    return Some((batch, frames));
                 }
-                if tx.send(Message::Binary(f.jpeg.as_ref().clone().into())).await.is_err() {
-                    break End::Gone;
-                }
-            }
-            _ = keeper.ping.tick() => {
-                if keeper.dead() || tx.send(Message::Ping(Vec::new().into())).await.is_err() {
-                    break End::Gone;
-                }
-            }
-            _ = keeper.check.tick() => {
-                if keeper.session_ended(&state) {
-                    break End::SessionEnded;
-                }
-            }
-            msg = next(&mut rx) => {
-                if let Some(end) = keeper.heard(msg) {
-                    break end;
-                }
+                Err(RecvError::Lagged(_)) => continue,
+                Err(RecvError::Closed) => return None,
             }
         }
-    };
-    close(tx, end).await;
+    });
+    serve_socket(socket, state, digest, Box::pin(source)).await;
 }
