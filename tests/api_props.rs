@@ -2,95 +2,33 @@
 //! arbitrary numbers (finite, huge, subnormal, overflowing to infinity in the JSON text, not
 //! numbers at all) always get an answer, never a 5xx, a dropped connection or a dead server.
 
+mod common;
+
+use common::serve::{add_user, scratch, start, Client, Server};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed, TestRunner};
 use serde_json::{json, Value};
-use std::io::{BufRead, BufReader, Write};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_vlink");
-const PASSWORD: &str = "correct horse battery";
-
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn start() -> (Server, String) {
-    let data = std::env::temp_dir().join(format!("vlink-api-props-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&data);
+/// A server at `--time-scale 5` with a technician and a trainer.
+fn start_server() -> Server {
+    let (_, data) = scratch("fuzz");
     for (name, role) in [("tech", "technician"), ("train", "trainer")] {
-        let mut c = Command::new(BIN)
-            .args(["user", "add", name, "--role", role, "--data-dir"])
-            .arg(&data)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("vlink user add");
-        c.stdin
-            .take()
-            .expect("stdin")
-            .write_all(format!("{PASSWORD}\n").as_bytes())
-            .expect("write");
-        assert!(c.wait().expect("wait").success());
+        add_user(&data, name, role);
     }
-    let mut child = Command::new(BIN)
-        .args([
-            "serve",
-            "--addr",
-            "127.0.0.1:0",
-            "--time-scale",
-            "5",
-            "--data-dir",
-        ])
-        .arg(&data)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("vlink serve");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("stdout"))
-        .read_line(&mut line)
-        .expect("address line");
-    let base = line
-        .trim()
-        .strip_prefix("vlink serving on ")
-        .expect("address line")
-        .to_string();
-    (Server(child), base)
+    start(&data)
 }
 
-struct Client {
-    http: reqwest::Client,
-    base: String,
-    token: String,
-}
-
-impl Client {
-    async fn login(base: &str, user: &str) -> Client {
-        let http = reqwest::Client::new();
-        let v: Value = http
-            .post(format!("{base}/api/session"))
-            .json(&json!({"user": user, "password": PASSWORD}))
-            .send()
-            .await
-            .expect("login")
-            .json()
-            .await
-            .expect("json");
-        Client {
-            http,
-            base: base.into(),
-            token: v["token"].as_str().expect("token").into(),
-        }
-    }
-
+/// This suite's requests: whatever is sent, the answer's body must be JSON.
+trait JsonAnswers {
     /// POSTs `body` as it is (raw JSON text); the status and the body as JSON.
+    async fn post_raw(&self, path: &str, body: String) -> (u16, Value);
+
+    async fn post_json(&self, path: &str, body: Value) -> (u16, Value) {
+        self.post_raw(path, body.to_string()).await
+    }
+}
+
+impl JsonAnswers for Client {
     async fn post_raw(&self, path: &str, body: String) -> (u16, Value) {
         let r = self
             .http
@@ -105,32 +43,6 @@ impl Client {
         let text = r.text().await.expect("a body");
         let v = serde_json::from_str(&text).unwrap_or_else(|_| panic!("{path}: not JSON: {text}"));
         (s, v)
-    }
-
-    async fn post(&self, path: &str, body: Value) -> (u16, Value) {
-        self.post_raw(path, body.to_string()).await
-    }
-
-    async fn phase(&self) -> String {
-        let v: Value = self
-            .http
-            .get(format!("{}/api/state", self.base))
-            .bearer_auth(&self.token)
-            .send()
-            .await
-            .expect("state")
-            .json()
-            .await
-            .expect("json");
-        v["workflow"]["phase"].as_str().unwrap_or("").to_string()
-    }
-
-    async fn wait_phase(&self, want: &str, secs: u64) {
-        let end = Instant::now() + Duration::from_secs(secs);
-        while self.phase().await != want {
-            assert!(Instant::now() < end, "never reached {want}");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
     }
 }
 
@@ -211,29 +123,34 @@ fn check_answer(what: &str, body: &str, (s, v): &(u16, Value)) -> Result<(), Tes
 
 #[test]
 fn plan_and_fault_requests_made_of_any_numbers_always_get_an_answer() {
-    let (_server, base) = start();
+    let server = start_server();
+    let base = server.base.clone();
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let (tech, train) = rt.block_on(async {
         let tech = Client::login(&base, "tech").await;
         let train = Client::login(&base, "train").await;
         // To angle_accepted, so that a request within bounds reaches the planner.
-        let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
+        let (s, v) = tech.post_json("/api/calibration/hand-eye", json!({})).await;
         assert_eq!(s, 200, "{v}");
         let (s, v) = train
-            .post(
+            .post_json(
                 "/api/faults",
                 json!({"joint": 4, "kind": "locked", "angle_deg": 200.0}),
             )
             .await;
         assert_eq!(s, 200, "{v}");
-        tech.wait_phase("fault_suspected", 10).await;
+        assert_eq!(
+            tech.wait_phase(&["fault_suspected"], 10).await,
+            "fault_suspected",
+            "never reached fault_suspected"
+        );
         for (path, body) in [
             ("/api/fault/confirm", json!({"joint": 4})),
             ("/api/calibration/hand-eye", json!({})),
             ("/api/recovery", json!({})),
             ("/api/recovery/accept", json!({})),
         ] {
-            let (s, v) = tech.post(path, body).await;
+            let (s, v) = tech.post_json(path, body).await;
             assert_eq!(s, 200, "{path}: {v}");
         }
         (tech, train)

@@ -5,14 +5,19 @@
 //! `--time-scale 5`. Every client stays on loopback (127.0.0.0/8: other client addresses are
 //! other loopback addresses), and every request loop is bounded in count and in time.
 
+mod common;
+
+use common::serve::{
+    add_user, approve_and_execute, confirm_and_recover, http, http_from, lock_until_suspected,
+    loopback, scratch, setup, start_full, start_with, try_login, users, Client, PASSWORD,
+};
 use futures_util::StreamExt;
 use serde_json::{json, Value};
 use sha2::Digest;
-use std::io::{BufRead, BufReader, Write};
-use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::net::{IpAddr, SocketAddr};
 use std::os::unix::fs::PermissionsExt;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -20,279 +25,8 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::Message;
 
-const BIN: &str = env!("CARGO_BIN_EXE_vlink");
-const PASSWORD: &str = "correct horse battery";
-
 /// One server at a time: each runs a camera at 30 fps on a 2-core machine.
 static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
-
-// ---------------------------------------------------------------------------------------------
-// The server and its users.
-
-struct Server {
-    child: Child,
-    base: String,
-    addr: SocketAddr,
-    data: PathBuf,
-    log: PathBuf,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Server {
-    /// What the server wrote on stderr so far.
-    fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-
-    /// Kills the server (SIGKILL) and waits for it.
-    fn kill(&mut self) {
-        self.child.kill().expect("kill");
-        self.child.wait().expect("wait");
-    }
-}
-
-/// A scratch folder `vlink-hardening-NAME-PID` with the data directory `data` inside (not created:
-/// whoever first opens the database creates it).
-fn scratch(name: &str) -> (PathBuf, PathBuf) {
-    let root = std::env::temp_dir().join(format!("vlink-hardening-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    std::fs::create_dir_all(&root).expect("scratch dir");
-    let data = root.join("data");
-    (root, data)
-}
-
-fn add_user(data: &Path, name: &str, role: &str) {
-    let mut c = Command::new(BIN)
-        .args([
-            "user",
-            "add",
-            name,
-            "--role",
-            role,
-            "--data-dir",
-            &data.to_string_lossy(),
-        ])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("vlink user add");
-    c.stdin
-        .take()
-        .expect("stdin")
-        .write_all(format!("{PASSWORD}\n").as_bytes())
-        .expect("write the password");
-    assert!(c.wait().expect("wait").success(), "vlink user add {name}");
-}
-
-/// The real binary on 127.0.0.1, a random port, with `extra` flags and `env` variables (none of
-/// the test process's own VLINK_* variables); its stderr goes to `log` next to the data directory.
-fn start_full(data: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
-    static STARTS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-    let n = STARTS.fetch_add(1, Ordering::Relaxed);
-    let log = data.with_file_name(format!("stderr-{n}.log"));
-    let err = std::fs::File::create(&log).expect("stderr log");
-    let mut cmd = Command::new(BIN);
-    cmd.args([
-        "serve",
-        "--addr",
-        "127.0.0.1:0",
-        "--data-dir",
-        &data.to_string_lossy(),
-    ])
-    .args(extra)
-    .stdout(Stdio::piped())
-    .stderr(Stdio::from(err));
-    for (k, _) in std::env::vars() {
-        if k.starts_with("VLINK_") {
-            cmd.env_remove(k);
-        }
-    }
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    let mut child = cmd.spawn().expect("vlink serve");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("stdout"))
-        .read_line(&mut line)
-        .expect("the address line");
-    let Some(base) = line.trim().strip_prefix("vlink serving on ") else {
-        let _ = child.kill();
-        let _ = child.wait();
-        panic!(
-            "vlink serve {extra:?} did not start: {}",
-            std::fs::read_to_string(&log).unwrap_or_default().trim()
-        );
-    };
-    let base = base.to_string();
-    let addr: SocketAddr = base
-        .strip_prefix("http://")
-        .expect("http")
-        .parse()
-        .expect("host:port");
-    Server {
-        child,
-        base,
-        addr,
-        data: data.to_path_buf(),
-        log,
-    }
-}
-
-fn start_with(data: &Path, extra: &[&str]) -> Server {
-    start_full(data, extra, &[])
-}
-
-/// A data directory with a technician, a viewer and a trainer.
-fn users(name: &str) -> (PathBuf, PathBuf) {
-    let (root, data) = scratch(name);
-    add_user(&data, "tech", "technician");
-    add_user(&data, "view", "viewer");
-    add_user(&data, "train", "trainer");
-    (root, data)
-}
-
-fn setup(name: &str) -> Server {
-    let (_, data) = users(name);
-    start_with(&data, &["--time-scale", "5"])
-}
-
-fn loopback(last: u8) -> IpAddr {
-    IpAddr::V4(Ipv4Addr::new(127, 0, 0, last))
-}
-
-fn http_from(ip: IpAddr) -> reqwest::Client {
-    reqwest::Client::builder()
-        .local_address(ip)
-        .redirect(reqwest::redirect::Policy::none())
-        .timeout(Duration::from_secs(30))
-        .build()
-        .expect("client")
-}
-
-fn http() -> reqwest::Client {
-    http_from(loopback(1))
-}
-
-// ---------------------------------------------------------------------------------------------
-// A logged-in client (copied from tests/server.rs, with the cookie kept and a client address).
-
-struct Client {
-    http: reqwest::Client,
-    base: String,
-    token: String,
-    /// `vlink_session=TOKEN`, from the login's Set-Cookie.
-    cookie: String,
-}
-
-/// `POST /api/session` from `http`: status, headers and the JSON body (Null when not JSON).
-async fn try_login(
-    http: &reqwest::Client,
-    base: &str,
-    user: &str,
-    password: &str,
-) -> (u16, reqwest::header::HeaderMap, Value) {
-    let r = http
-        .post(format!("{base}/api/session"))
-        .json(&json!({"user": user, "password": password}))
-        .send()
-        .await
-        .expect("login request");
-    let status = r.status().as_u16();
-    let headers = r.headers().clone();
-    let v = r.json().await.unwrap_or(Value::Null);
-    (status, headers, v)
-}
-
-impl Client {
-    async fn login(base: &str, user: &str) -> Client {
-        Client::login_from(base, user, loopback(1)).await
-    }
-
-    async fn login_from(base: &str, user: &str, ip: IpAddr) -> Client {
-        let http = http_from(ip);
-        let (status, headers, v) = try_login(&http, base, user, PASSWORD).await;
-        assert_eq!(status, 200, "login {user} from {ip}: {v}");
-        let cookie = headers
-            .get_all("set-cookie")
-            .iter()
-            .filter_map(|c| c.to_str().ok())
-            .find_map(|c| {
-                c.split(';')
-                    .next()
-                    .filter(|kv| kv.trim().starts_with("vlink_session="))
-            })
-            .expect("the vlink_session cookie")
-            .trim()
-            .to_string();
-        Client {
-            http,
-            base: base.to_string(),
-            token: v["token"].as_str().expect("token").to_string(),
-            cookie,
-        }
-    }
-
-    async fn call_full(
-        &self,
-        method: reqwest::Method,
-        path: &str,
-        body: Option<Value>,
-    ) -> (u16, reqwest::header::HeaderMap, Value) {
-        let mut rq = self
-            .http
-            .request(method, format!("{}{path}", self.base))
-            .bearer_auth(&self.token);
-        if let Some(b) = body {
-            rq = rq.json(&b);
-        }
-        let r = rq.send().await.expect("request");
-        let status = r.status().as_u16();
-        let headers = r.headers().clone();
-        let v = r.json().await.unwrap_or(Value::Null);
-        (status, headers, v)
-    }
-
-    async fn call(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> (u16, Value) {
-        let (s, _, v) = self.call_full(method, path, body).await;
-        (s, v)
-    }
-
-    async fn post(&self, path: &str, body: Value) -> (u16, Value) {
-        self.call(reqwest::Method::POST, path, Some(body)).await
-    }
-
-    async fn get(&self, path: &str) -> (u16, Value) {
-        self.call(reqwest::Method::GET, path, None).await
-    }
-
-    async fn delete(&self, path: &str) -> (u16, Value) {
-        self.call(reqwest::Method::DELETE, path, None).await
-    }
-
-    async fn phase(&self) -> String {
-        self.get("/api/state").await.1["workflow"]["phase"]
-            .as_str()
-            .unwrap_or("")
-            .to_string()
-    }
-
-    async fn wait_phase(&self, want: &[&str], secs: u64) -> String {
-        let deadline = Instant::now() + Duration::from_secs(secs);
-        loop {
-            let p = self.phase().await;
-            if want.contains(&p.as_str()) || Instant::now() > deadline {
-                return p;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    }
-}
 
 fn assert_error(status: u16, body: &Value, want_status: u16, code: &str) {
     assert_eq!(status, want_status, "{body}");
@@ -330,7 +64,7 @@ impl Problems {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Driving the workflow (from tests/server.rs).
+// Driving the workflow (its shared steps are in tests/common/serve.rs).
 
 /// Calibrates the healthy arm (unless `calibrate` is false: the stored calibration is reused),
 /// locks `joint` at `angle` as the trainer, waits for the suspicion, confirms the joint, reuses the
@@ -340,30 +74,8 @@ async fn drive_to_accepted(tech: &Client, train: &Client, joint: i64, angle: f64
         let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
         assert_eq!(s, 200, "{v}");
     }
-    let (s, v) = train
-        .post(
-            "/api/faults",
-            json!({"joint": joint, "kind": "locked", "angle_deg": angle}),
-        )
-        .await;
-    assert_eq!(s, 200, "{v}");
-    assert_eq!(
-        tech.wait_phase(&["fault_suspected"], 10).await,
-        "fault_suspected"
-    );
-    let (s, v) = tech
-        .post("/api/fault/confirm", json!({"joint": joint}))
-        .await;
-    assert_eq!(s, 200, "{v}");
-    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
-    assert_eq!(s, 200, "{v}");
-    assert!(v["reused"].is_string(), "{v}");
-    let (s, rec) = tech.post("/api/recovery", json!({})).await;
-    assert_eq!(s, 200, "{rec}");
-    let err = ((rec["angle_deg"].as_f64().expect("angle") - angle + 540.0).rem_euclid(360.0)
-        - 180.0)
-        .abs();
-    assert!(err < 0.15, "recovered {} vs {angle}", rec["angle_deg"]);
+    lock_until_suspected(tech, train, joint, angle).await;
+    confirm_and_recover(tech, joint, angle).await;
     let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
     assert_eq!(s, 200, "{v}");
     assert_eq!(tech.phase().await, "angle_accepted");
@@ -378,21 +90,6 @@ async fn make_plan(tech: &Client, body: Value) -> Value {
     let (s, plan) = tech.post("/api/plans", body).await;
     assert_eq!(s, 201, "{plan}");
     plan
-}
-
-async fn approve_and_execute(tech: &Client, plan: &Value) {
-    let id = plan["id"].as_str().expect("id");
-    let (s, v) = tech
-        .post(
-            &format!("/api/plans/{id}/approve"),
-            json!({"hash": plan["hash"]}),
-        )
-        .await;
-    assert_eq!(s, 200, "{v}");
-    let (s, v) = tech
-        .post(&format!("/api/plans/{id}/execute"), json!({}))
-        .await;
-    assert_eq!(s, 200, "{v}");
 }
 
 fn plan_number(id: &str) -> u64 {

@@ -1,201 +1,21 @@
 //! Black-box tests of `vlink serve`: the real binary on a random port, real HTTP and WebSocket
 //! clients, a real SQLite file.
 
+mod common;
+
+use common::serve::{
+    add_user, approve, approve_and_execute, confirm_and_recover, lock_until_suspected, scratch,
+    setup, start, start_with, users, Client, BIN,
+};
 use futures_util::StreamExt;
 use serde_json::{json, Value};
-use std::io::{BufRead, BufReader, Write};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::Command;
 use std::time::{Duration, Instant};
-
-const BIN: &str = env!("CARGO_BIN_EXE_vlink");
 
 /// One server at a time: each runs a camera at 30 fps, and a 2-core machine running six of them
 /// starves the camera that verifies an execution.
 static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
-
-struct Server {
-    child: Child,
-    base: String,
-    data: PathBuf,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn add_user(data: &Path, name: &str, role: &str) {
-    let mut c = Command::new(BIN)
-        .args([
-            "user",
-            "add",
-            name,
-            "--role",
-            role,
-            "--data-dir",
-            &data.to_string_lossy(),
-        ])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("vlink user add");
-    c.stdin
-        .take()
-        .expect("stdin")
-        .write_all(b"correct horse battery\n")
-        .expect("write");
-    assert!(c.wait().expect("wait").success());
-}
-
-fn start(data: &Path) -> Server {
-    start_with(data, &["--time-scale", "5"])
-}
-
-/// The real binary serving on a random port with `extra` flags; its first stdout line names
-/// the address.
-fn start_with(data: &Path, extra: &[&str]) -> Server {
-    let mut child = Command::new(BIN)
-        .args([
-            "serve",
-            "--addr",
-            "127.0.0.1:0",
-            "--data-dir",
-            &data.to_string_lossy(),
-        ])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("vlink serve");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("stdout"))
-        .read_line(&mut line)
-        .expect("the address line");
-    let base = line
-        .trim()
-        .strip_prefix("vlink serving on ")
-        .expect("address line")
-        .to_string();
-    Server {
-        child,
-        base,
-        data: data.to_path_buf(),
-    }
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("vlink-server-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("dir");
-    d
-}
-
-fn setup(name: &str) -> Server {
-    let data = scratch(name);
-    add_user(&data, "tech", "technician");
-    add_user(&data, "view", "viewer");
-    add_user(&data, "train", "trainer");
-    start(&data)
-}
-
-struct Client {
-    http: reqwest::Client,
-    base: String,
-    token: String,
-}
-
-impl Client {
-    async fn login(base: &str, user: &str) -> Client {
-        let http = reqwest::Client::new();
-        let r = http
-            .post(format!("{base}/api/session"))
-            .json(&json!({"user": user, "password": "correct horse battery"}))
-            .send()
-            .await
-            .expect("login");
-        assert_eq!(r.status(), 200);
-        let cookie = r
-            .headers()
-            .get("set-cookie")
-            .expect("cookie")
-            .to_str()
-            .expect("ascii")
-            .to_string();
-        assert!(
-            cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
-            "{cookie}"
-        );
-        let v: Value = r.json().await.expect("json");
-        Client {
-            http,
-            base: base.to_string(),
-            token: v["token"].as_str().expect("token").to_string(),
-        }
-    }
-
-    async fn call(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> (u16, Value) {
-        let mut rq = self
-            .http
-            .request(method, format!("{}{path}", self.base))
-            .bearer_auth(&self.token);
-        if let Some(b) = body {
-            rq = rq.json(&b);
-        }
-        let r = rq.send().await.expect("request");
-        let status = r.status().as_u16();
-        let v = r.json().await.unwrap_or(Value::Null);
-        (status, v)
-    }
-
-    async fn post(&self, path: &str, body: Value) -> (u16, Value) {
-        self.call(reqwest::Method::POST, path, Some(body)).await
-    }
-
-    async fn get(&self, path: &str) -> (u16, Value) {
-        self.call(reqwest::Method::GET, path, None).await
-    }
-
-    async fn delete(&self, path: &str) -> (u16, Value) {
-        self.call(reqwest::Method::DELETE, path, None).await
-    }
-
-    async fn phase(&self) -> String {
-        self.get("/api/state").await.1["workflow"]["phase"]
-            .as_str()
-            .unwrap_or("")
-            .to_string()
-    }
-
-    async fn wait_phase(&self, want: &[&str], secs: u64) -> String {
-        let deadline = Instant::now() + Duration::from_secs(secs);
-        loop {
-            let p = self.phase().await;
-            if want.contains(&p.as_str()) || Instant::now() > deadline {
-                return p;
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-    }
-}
-
-/// Approves a previewed plan (`POST /api/plans`'s answer) with its hash, then executes it.
-async fn approve_and_execute(tech: &Client, plan: &Value) {
-    let id = plan["id"].as_str().expect("id");
-    let (s, v) = tech
-        .post(
-            &format!("/api/plans/{id}/approve"),
-            json!({"hash": plan["hash"]}),
-        )
-        .await;
-    assert_eq!(s, 200, "{v}");
-    let (s, v) = tech
-        .post(&format!("/api/plans/{id}/execute"), json!({}))
-        .await;
-    assert_eq!(s, 200, "{v}");
-}
 
 /// Waits for the execution's end and checks the camera verified it: the tag where the model
 /// puts it, the tool through the virtual link where the model does, the arm on the plan's last
@@ -237,32 +57,10 @@ async fn drive_to_preview(
 ) -> (String, String, Value) {
     let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
     assert_eq!(s, 200, "{v}");
-    let (s, v) = train
-        .post(
-            "/api/faults",
-            json!({"joint": joint, "kind": "locked", "angle_deg": angle}),
-        )
-        .await;
-    assert_eq!(s, 200, "{v}");
-    assert_eq!(
-        tech.wait_phase(&["fault_suspected"], 10).await,
-        "fault_suspected"
-    );
+    lock_until_suspected(tech, train, joint, angle).await;
     let st = tech.get("/api/state").await.1;
     assert_eq!(st["workflow"]["suspected_joint"], joint, "{st}");
-    let (s, v) = tech
-        .post("/api/fault/confirm", json!({"joint": joint}))
-        .await;
-    assert_eq!(s, 200, "{v}");
-    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
-    assert_eq!(s, 200, "{v}");
-    assert!(v["reused"].is_string(), "{v}");
-    let (s, rec) = tech.post("/api/recovery", json!({})).await;
-    assert_eq!(s, 200, "{rec}");
-    let err = ((rec["angle_deg"].as_f64().expect("angle") - angle + 540.0).rem_euclid(360.0)
-        - 180.0)
-        .abs();
-    assert!(err < 0.15, "recovered {} vs {angle}", rec["angle_deg"]);
+    let rec = confirm_and_recover(tech, joint, angle).await;
     assert_eq!(rec["ranking"][0]["joint"], joint);
     // The convergence (the paper's Fig. 4): more frames each step, ending at the estimate.
     let history = rec["history"].as_array().expect("history");
@@ -499,12 +297,7 @@ async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_
     let report = &near["plans"]["adapted"]["report"];
     assert!(report["task_position_error_mm"].as_f64().expect("mm") <= 1.0);
     // The refused plan stays refused; the new one goes through.
-    let (s, v) = tech
-        .post(
-            &format!("/api/plans/{far_id}/approve"),
-            json!({"hash": far["hash"]}),
-        )
-        .await;
+    let (s, v) = approve(&tech, &far).await;
     assert_eq!(s, 409, "{v}");
     approve_and_execute(&tech, &near).await;
     expect_verified(&tech).await;
@@ -518,12 +311,7 @@ async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_
     assert_eq!(s, 201, "{plan}");
     let (s, _) = tech.post("/api/estop", json!({})).await;
     assert_eq!(s, 200);
-    let (s, v) = tech
-        .post(
-            &format!("/api/plans/{}/approve", plan["id"].as_str().expect("id")),
-            json!({"hash": plan["hash"]}),
-        )
-        .await;
+    let (s, v) = approve(&tech, &plan).await;
     assert_error(s, &v, 409, "stale");
 }
 
@@ -833,11 +621,7 @@ async fn kill_9_mid_execution_restarts_stopped_with_history() {
     tech.post("/api/recovery/accept", json!({})).await;
     let (_, plan) = tech.post("/api/plans", json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.50, 0.03], "speed_scale": 0.1})).await;
     let id = plan["id"].as_str().expect("id").to_string();
-    tech.post(
-        &format!("/api/plans/{id}/approve"),
-        json!({"hash": plan["hash"]}),
-    )
-    .await;
+    approve(&tech, &plan).await;
     let (s, v) = tech
         .post(&format!("/api/plans/{id}/execute"), json!({}))
         .await;
@@ -880,7 +664,7 @@ async fn kill_9_mid_execution_restarts_stopped_with_history() {
 async fn a_folder_replays_as_the_camera() {
     use tokio_tungstenite::tungstenite::Message;
     let _one = ONE_AT_A_TIME.lock().await;
-    let data = scratch("folder");
+    let (_, data) = scratch("folder");
     add_user(&data, "view", "viewer");
     let photos =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/testdata/dt-apriltags");
@@ -962,10 +746,7 @@ fn px(v: &Value) -> Vec<[f64; 2]> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_console_page_and_what_it_reads() {
     let _one = ONE_AT_A_TIME.lock().await;
-    let data = scratch("console");
-    add_user(&data, "tech", "technician");
-    add_user(&data, "view", "viewer");
-    add_user(&data, "train", "trainer");
+    let (_, data) = users("console");
     let web = data.join("web");
     std::fs::create_dir_all(&web).expect("web dir");
     std::fs::write(web.join("index.html"), "<h1>the console page</h1>").expect("index");
@@ -1130,7 +911,7 @@ fn px_row(v: &Value) -> Vec<f64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_real_camera_with_its_camera_info_gets_poses() {
     let _one = ONE_AT_A_TIME.lock().await;
-    let data = scratch("camera-info");
+    let (_, data) = scratch("camera-info");
     add_user(&data, "view", "viewer");
     let photos = data.join("photos");
     std::fs::create_dir_all(&photos).expect("dir");

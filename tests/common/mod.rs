@@ -1,6 +1,8 @@
-//! Helpers shared by the command-line suites: run the real binary, parse its JSON, check that
-//! bad input is refused in one line.
+//! Helpers shared by the black-box suites: run the real binary, parse its JSON, check that bad
+//! input is refused in one line; `serve`, the server suites' server and clients.
 #![allow(dead_code)] // each suite uses its own subset
+
+pub mod serve;
 
 use serde_json::Value;
 use std::process::{Command, Output};
