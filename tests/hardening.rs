@@ -674,6 +674,62 @@ async fn plan_ids_continue_after_a_restart_and_history_is_append_only() {
     problems.assert_none("plan history");
 }
 
+/// An audit write that fails refuses the action it records: with the audit table refusing every
+/// insert (a trigger added beside the running server, as a full disk or a broken file would), a
+/// plan, a login and a release are refused with a 500 and leave nothing behind; the e-stop still
+/// stops the arm (it is never refused), and says in the log that it could not be recorded. Once
+/// the audit takes rows again, the same requests go through, and the plan gets the first id.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_action_whose_audit_cannot_be_written_is_refused() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let server = setup("audit-refused");
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    drive_to_accepted(&tech, &train, 4, 200.0, true).await;
+    let rw = rusqlite::Connection::open(server.data.join("vlink.sqlite3")).expect("open");
+    rw.busy_timeout(Duration::from_secs(5)).expect("busy");
+    rw.execute_batch(
+        "CREATE TRIGGER test_audit_broken BEFORE INSERT ON audit BEGIN SELECT RAISE(ABORT, 'the audit cannot be written'); END;",
+    )
+    .expect("trigger");
+    let plans = |c: &rusqlite::Connection| -> i64 {
+        c.query_row("SELECT count(*) FROM plans", [], |r| r.get(0))
+            .expect("count")
+    };
+    let (s, v) = tech.post("/api/plans", pick_and_place()).await;
+    assert_error(s, &v, 500, "internal");
+    assert_eq!(tech.phase().await, "angle_accepted", "nothing changed");
+    assert_eq!(plans(&rw), 0, "no plan stored without its audit row");
+    let (s, v) = tech.get("/api/plans/plan-1").await;
+    assert_error(s, &v, 404, "not_found");
+    let (s, _, v) = try_login(&http(), &server.base, "view", PASSWORD).await;
+    assert_error(s, &v, 500, "internal");
+    assert!(v.get("token").is_none(), "{v}");
+    let (s, v) = tech.post("/api/estop", json!({})).await;
+    assert_eq!((s, v["estopped"].as_bool()), (200, Some(true)), "{v}");
+    let (s, v) = tech.post("/api/estop/release", json!({})).await;
+    assert_error(s, &v, 500, "internal");
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(
+        st["joints"]["estopped"], true,
+        "a release that was not recorded did not happen"
+    );
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !server.log_text().contains("could not record the e-stop") {
+        assert!(Instant::now() < deadline, "{}", server.log_text());
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    rw.execute_batch("DROP TRIGGER test_audit_broken;")
+        .expect("drop trigger");
+    let (s, v) = tech.post("/api/estop/release", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let plan = make_plan(&tech, pick_and_place()).await;
+    assert_eq!(plan["id"], "plan-1", "{plan}");
+    assert_eq!(plans(&rw), 1);
+    let (s, _, _) = try_login(&http(), &server.base, "view", PASSWORD).await;
+    assert_eq!(s, 200);
+}
+
 // ---------------------------------------------------------------------------------------------
 // 3. E-stop first.
 
