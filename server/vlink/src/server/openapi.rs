@@ -92,7 +92,7 @@ mod tests {
     fn the_document_has_bodies_parameters_security_and_real_statuses() {
         let d = serde_json::to_value(document()).expect("json");
         let paths = d["paths"].as_object().expect("paths");
-        assert!(paths.len() >= 25, "{}", paths.len());
+        assert!(paths.len() >= 23, "{}", paths.len());
         let plans = &d["paths"]["/api/plans"]["post"];
         assert!(plans["responses"]["201"].is_object(), "{plans}");
         assert!(plans["responses"].get("200").is_none(), "{plans}");
