@@ -115,6 +115,36 @@ async fn the_workflow_from_fault_to_verified_execution() {
         .post("/api/plans/plan-999/approve", json!({"hash": hash}))
         .await;
     assert_error(s, &v, 404, "plan-999");
+    // An approval can be withdrawn (by a technician, audited): the plan is previewed again and
+    // cannot be executed until approved again.
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = view
+        .post(&format!("/api/plans/{id}/withdraw"), json!({}))
+        .await;
+    assert_error(s, &v, 403, "withdrawing");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/withdraw"), json!({}))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(tech.phase().await, "plan_previewed");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/withdraw"), json!({}))
+        .await;
+    assert_error(s, &v, 409, "not approved");
+    let (s, v) = tech
+        .post(&format!("/api/plans/{id}/execute"), json!({}))
+        .await;
+    assert_error(s, &v, 409, "not approved");
+    let (s, p) = tech.get(&format!("/api/plans/{id}")).await;
+    assert_eq!((s, p["status"].as_str()), (200, Some("previewed")), "{p}");
+    let audit = tech.get("/api/audit").await.1;
+    assert_eq!(
+        audit["entries"][0]["action"], "plan_approval_withdrawn",
+        "{audit}"
+    );
     // Approve what was seen, execute, and the camera verifies.
     let (s, v) = tech
         .post(&format!("/api/plans/{id}/approve"), json!({"hash": hash}))

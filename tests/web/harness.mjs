@@ -8,6 +8,7 @@ import { fileURLToPath } from 'node:url';
 import { chromium } from '../../web/node_modules/playwright-core/index.mjs';
 
 const root = resolve(dirname(fileURLToPath(import.meta.url)), '../..');
+// VLINK_BIN and VLINK_WEB_DIST: another build to test (an older one, to see a test fail before a fix).
 export const BIN = process.env.VLINK_BIN || join(root, 'target/release/vlink');
 export const ARTIFACTS = join(root, 'test-artifacts/web');
 export const PASSWORD = 'correct horse';
@@ -37,7 +38,7 @@ export async function startServer({ timeScale = 10 } = {}) {
   };
   const serve = async (s, addr) => {
     const child = spawn(BIN, ['serve', '--addr', addr, '--data-dir', dataDir, '--time-scale', String(timeScale),
-      '--web-dir', join(root, 'web/dist')], { stdio: ['ignore', 'pipe', 'pipe'] });
+      '--web-dir', process.env.VLINK_WEB_DIST || join(root, 'web/dist')], { stdio: ['ignore', 'pipe', 'pipe'] });
     s.child = child;
     child.stderr.on('data', (d) => (s.log += d));
     s.url = await listening(child, () => s.log);

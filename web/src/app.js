@@ -357,10 +357,16 @@ function renderAction(doc) {
       parts.push(...planDecision(wf));
       break;
     case 'approved':
+      // Approve and execute are two acts. Where the approve button was (under the finger that
+      // held it) stands only text; Execute sits below, takes its own fresh press, and the
+      // approval can be withdrawn instead.
       parts.push(el('h2', {}, `Plan ${wf.current_plan} approved`),
-        el('p', {}, 'Executing moves the arm along the adapted plan at the speed it was planned for. The e-stop stays one tap away.'));
-      parts.push(techOnly(button('Execute', { class: 'primary big', id: 'do-execute' },
-        (e) => act(e.target, () => api('POST', `/api/plans/${wf.current_plan}/execute`)))));
+        el('p', { class: 'approved-note' }, 'Executing moves the arm along the adapted plan at the speed it was planned for. The e-stop stays one tap away. Lift your finger, then press Execute when the cell is clear.'));
+      parts.push(techOnly(el('div', { class: 'buttons execute-row' },
+        button('Withdraw approval', { id: 'do-withdraw' },
+          (e) => act(e.target, () => api('POST', `/api/plans/${wf.current_plan}/withdraw`), 'Approval withdrawn: the plan is a preview again.')),
+        freshPress(button('Execute', { class: 'primary big', id: 'do-execute' }),
+          (b) => act(b, () => api('POST', `/api/plans/${wf.current_plan}/execute`))))));
       break;
     case 'executing':
       parts.push(el('h2', {}, `Executing ${wf.current_plan}`), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
@@ -509,6 +515,64 @@ function planDecision(wf) {
   return parts;
 }
 
+/**
+ * A button that acts only on a press that began on it: a pointer that went down on it (after it
+ * was drawn, and after it is armed) and comes up on it, or Enter or Space pressed and released on
+ * it. A release or a click alone does nothing: a finger that held another button where this one
+ * is drawn now cannot set it off.
+ */
+function freshPress(b, onPress, armMs = 600) {
+  let down = null;
+  let armed = false;
+  b.disabled = true;
+  setTimeout(() => { armed = true; b.disabled = false; }, armMs);
+  b.addEventListener('click', (ev) => { ev.preventDefault(); ev.stopImmediatePropagation(); }, true);
+  b.addEventListener('pointerdown', (ev) => { if (armed) down = ev.pointerId; });
+  b.addEventListener('pointerup', (ev) => {
+    const ours = armed && down === ev.pointerId;
+    down = null;
+    if (ours && !b.disabled) onPress(b);
+  });
+  for (const ev of ['pointercancel', 'pointerleave']) b.addEventListener(ev, () => { down = null; });
+  let key = null;
+  b.addEventListener('keydown', (ev) => {
+    if ((ev.key === ' ' || ev.key === 'Enter') && !ev.repeat) {
+      ev.preventDefault();
+      key = armed ? ev.key : null;
+    }
+  });
+  b.addEventListener('keyup', (ev) => {
+    if (ev.key === key && !b.disabled) onPress(b);
+    key = null;
+  });
+  return b;
+}
+
+/**
+ * After a hold completed, the same pointer's release (and the click it makes) is swallowed, and
+ * so is any click in the next half second: whatever the page drew under the finger by then
+ * receives nothing.
+ */
+const quiet = { pointer: null, until: 0 };
+for (const type of ['pointerup', 'pointercancel']) {
+  window.addEventListener(type, (ev) => {
+    if (quiet.pointer !== null && ev.pointerId === quiet.pointer) {
+      quiet.pointer = null;
+      quiet.until = performance.now() + 500;
+      ev.stopImmediatePropagation();
+      ev.preventDefault();
+    }
+  }, true);
+}
+for (const type of ['click', 'mouseup', 'touchend']) {
+  window.addEventListener(type, (ev) => {
+    if (quiet.pointer !== null || performance.now() < quiet.until) {
+      ev.stopImmediatePropagation();
+      if (ev.cancelable) ev.preventDefault();
+    }
+  }, true);
+}
+
 /** Approve is hold-to-confirm: 1.5 s of pressure, and it names what it approves. */
 function holdButton(doc) {
   const short = doc.hash.slice(0, 12);
@@ -517,6 +581,7 @@ function holdButton(doc) {
   const label = el('span', { class: 'label' }, `Hold to approve ${doc.id} (${what}, hash ${short})`);
   const b = el('button', { type: 'button', class: 'hold big', id: 'do-approve', dataset: { hash: doc.hash } }, fill, label);
   let timer = null;
+  let pointer = null;
   const cancel = () => {
     clearTimeout(timer);
     timer = null;
@@ -525,10 +590,13 @@ function holdButton(doc) {
   const start = (ev) => {
     ev.preventDefault();
     if (timer || b.disabled) return;
+    pointer = ev.pointerId ?? null;
     b.classList.add('holding');
     timer = setTimeout(async () => {
       timer = null;
       b.classList.remove('holding');
+      // The hold is done: the release that follows belongs to nothing.
+      if (pointer !== null) quiet.pointer = pointer;
       await act(b, () => api('POST', `/api/plans/${doc.id}/approve`, { hash: doc.hash }), `Approved ${doc.id}.`);
     }, HOLD_MS);
   };

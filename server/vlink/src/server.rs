@@ -65,6 +65,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/plans", post(api::create_plan))
         .route("/api/plans/{id}", get(api::get_plan))
         .route("/api/plans/{id}/approve", post(api::approve))
+        .route("/api/plans/{id}/withdraw", post(api::withdraw))
         .route("/api/plans/{id}/execute", post(api::execute));
     let misc = Router::new()
         .route("/api/health", get(api::health))

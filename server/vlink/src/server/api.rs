@@ -1154,6 +1154,48 @@ pub async fn approve(
 
 #[utoipa::path(
     post,
+    path = "/api/plans/{id}/withdraw",
+    tag = "plans",
+    summary = "Technician: withdraw the approval of the approved plan (it is previewed again; nothing moves)",
+    params(("id" = String, Path, description = "a plan id such as plan-1")),
+    responses((status = 200, description = "the approval is withdrawn", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+/// Approving and executing are two acts: between them the technician may change their mind.
+pub async fn withdraw(
+    State(state): S,
+    who: Auth,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "withdrawing an approval")?;
+    let mut w = state.workflow.lock().map_err(AppError::internal)?;
+    let p = w
+        .plans
+        .get(&id)
+        .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
+        .clone();
+    if w.phase != Phase::Approved
+        || w.current_plan.as_deref() != Some(id.as_str())
+        || p.status != PlanStatus::Approved
+    {
+        return Err(not_current(&id, "approved", w.phase));
+    }
+    let reason = format!("approval withdrawn by {}", who.user);
+    state.db.set_plan_status(
+        &id,
+        PlanStatus::Previewed.name(),
+        Some(&reason),
+        &[entry(&who, "plan_approval_withdrawn", &id, Some(&p.hash))],
+    )?;
+    w.phase = Phase::PlanPreviewed;
+    if let Some(x) = w.plans.get_mut(&id) {
+        x.status = PlanStatus::Previewed;
+    }
+    Ok(Json(json!({"phase": "plan_previewed", "id": id})))
+}
+
+#[utoipa::path(
+    post,
     path = "/api/plans/{id}/execute",
     tag = "plans",
     summary = "Technician: execute the approved plan",

@@ -35,6 +35,7 @@ pub struct ErrorBody {
         super::api::create_plan,
         super::api::get_plan,
         super::api::approve,
+        super::api::withdraw,
         super::api::execute,
         super::api::release_estop,
         super::api::estop,
@@ -92,7 +93,7 @@ mod tests {
     fn the_document_has_bodies_parameters_security_and_real_statuses() {
         let d = serde_json::to_value(document()).expect("json");
         let paths = d["paths"].as_object().expect("paths");
-        assert!(paths.len() >= 23, "{}", paths.len());
+        assert!(paths.len() >= 24, "{}", paths.len());
         let plans = &d["paths"]["/api/plans"]["post"];
         assert!(plans["responses"]["201"].is_object(), "{plans}");
         assert!(plans["responses"].get("200").is_none(), "{plans}");
