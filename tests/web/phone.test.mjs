@@ -1,0 +1,108 @@
+// The console on a phone (issue 10, finding 2): at 390x844 and 360x740, one column with no
+// horizontal scroll, the E-STOP inside the screen wherever the page is scrolled, and every
+// visible control at least 44 px and reachable (scrolled to, it is what a tap at its centre hits,
+// not the E-STOP or a neighbour), for the technician and the trainer, before and after a fault.
+import { after, before, test } from 'node:test';
+import assert from 'node:assert/strict';
+import { PASSWORD, launch, openAs, phase, shot, startServer } from './harness.mjs';
+
+let server;
+let browser;
+
+before(async () => {
+  server = await startServer({ timeScale: 10 });
+  browser = await launch();
+});
+
+after(async () => {
+  await browser?.close();
+  server?.stop();
+});
+
+/** What is wrong with the page as laid out now: a list of sentences (empty when all is well). */
+async function layoutProblems(page) {
+  return page.evaluate(() => {
+    const problems = [];
+    const W = window.innerWidth;
+    const H = window.innerHeight;
+    if (document.documentElement.scrollWidth > W + 1) {
+      problems.push(`the page is ${document.documentElement.scrollWidth} px wide on a ${W} px screen`);
+    }
+    const estopInside = () => {
+      const r = document.querySelector('#estop').getBoundingClientRect();
+      return r.left >= 0 && r.top >= 0 && r.right <= W && r.bottom <= H;
+    };
+    const visible = (e) => {
+      const r = e.getBoundingClientRect();
+      const s = getComputedStyle(e);
+      return r.width > 0 && r.height > 0 && s.visibility !== 'hidden' && e.closest('[hidden]') === null;
+    };
+    const controls = [...document.querySelectorAll('#console button, #console input, #console select, #console summary')]
+      .filter(visible);
+    for (const c of controls) {
+      const name = c.id || c.textContent.trim().slice(0, 30) || c.getAttribute('aria-label') || c.tagName;
+      c.scrollIntoView({ block: 'center', inline: 'center' });
+      const r = c.getBoundingClientRect();
+      const small = c.type === 'range' ? r.height < 44 : r.height < 44 || r.width < 44;
+      if (small) problems.push(`${name}: ${Math.round(r.width)}x${Math.round(r.height)} px, under 44`);
+      if (r.left < 0 || r.right > W + 1) problems.push(`${name}: outside the screen (x ${Math.round(r.left)}..${Math.round(r.right)})`);
+      const hit = document.elementFromPoint(r.left + r.width / 2, r.top + r.height / 2);
+      if (!hit || !(hit === c || c.contains(hit) || hit.closest('label')?.contains(c))) {
+        problems.push(`${name}: a tap at its centre hits ${hit ? hit.id || hit.className || hit.tagName : 'nothing'}`);
+      }
+      if (!estopInside()) problems.push(`the E-STOP is off the screen with ${name} in view`);
+    }
+    window.scrollTo(0, document.documentElement.scrollHeight);
+    if (!estopInside()) problems.push('the E-STOP is off the screen at the bottom of the page');
+    window.scrollTo(0, 0);
+    if (!estopInside()) problems.push('the E-STOP is off the screen at the top of the page');
+    return { problems, controls: controls.length };
+  });
+}
+
+async function check(page, what) {
+  const { problems, controls } = await layoutProblems(page);
+  assert.ok(controls >= 3, `${what}: only ${controls} controls seen: the test tests nothing`);
+  assert.deepEqual(problems, [], what);
+}
+
+test('on a phone: one column, no horizontal scroll, the E-STOP on screen, every control reachable', async () => {
+  const r = await fetch(`${server.url}/api/session`, {
+    method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ user: 'train', password: PASSWORD }),
+  });
+  const { token } = await r.json();
+  for (const viewport of [{ width: 390, height: 844 }, { width: 360, height: 740 }]) {
+    const size = `${viewport.width}x${viewport.height}`;
+    const tech = await openAs(browser, server.url, 'tech', viewport);
+    await phase(tech, 'normal');
+    await tech.waitForSelector('#do-calibrate');
+    await check(tech, `${size} technician, normal`);
+    const grid = await tech.evaluate(() => getComputedStyle(document.querySelector('.grid')).gridTemplateColumns.split(' ').length);
+    assert.equal(grid, 1, `${size}: ${grid} columns`);
+    await shot(tech, `phone-${size}-normal`);
+    for (const tab of ['joints', 'plan', 'audit']) {
+      await tech.click(`[data-tab=${tab}]`);
+      await check(tech, `${size} technician, ${tab} tab`);
+    }
+    await tech.click('[data-tab=workflow]');
+    const trainer = await openAs(browser, server.url, 'train', viewport);
+    await trainer.click('[data-tab=trainer]');
+    await trainer.waitForSelector('[data-scenario=fig6]');
+    await check(trainer, `${size} trainer, scenarios`);
+    await shot(trainer, `phone-${size}-trainer`);
+    // A fault: the technician's confirm buttons.
+    const staged = await fetch(`${server.url}/api/faults`, {
+      method: 'POST', headers: { Authorization: `Bearer ${token}`, 'Content-Type': 'application/json' },
+      body: JSON.stringify({ joint: 3, kind: 'locked', angle_deg: 50 }),
+    });
+    assert.equal(staged.status, 200);
+    await phase(tech, 'fault_suspected');
+    await tech.waitForFunction(() => document.querySelectorAll('#action button').length > 0);
+    await check(tech, `${size} technician, fault suspected`);
+    await shot(tech, `phone-${size}-fault`);
+    const cleared = await fetch(`${server.url}/api/faults`, { method: 'DELETE', headers: { Authorization: `Bearer ${token}` } });
+    assert.equal(cleared.status, 200);
+    await tech.context().close();
+    await trainer.context().close();
+  }
+});
