@@ -151,7 +151,8 @@ async function recoverAndPlan(page, joint, trueAngle, speedPct, preset = null) {
   await page.click('#do-plan');
   await phase(page, 'plan_previewed');
   await page.waitForFunction(() => window.vlink.S.plan && window.vlink.S.plan.id === window.vlink.S.state.workflow.current_plan);
-  await page.waitForFunction(() => document.querySelector('#action h2')?.textContent.includes('previewed') && !document.querySelector('#action').textContent.includes('Loading'));
+  // The plan's card is shown: "previewed", or "refused" for one that fails validation.
+  await page.waitForFunction(() => /previewed|refused/.test(document.querySelector('#action h2')?.textContent || '') && !document.querySelector('#action').textContent.includes('Loading'));
   return r;
 }
 
@@ -202,7 +203,28 @@ test('the paper scenario (joint 3 at 50 deg, A to C): recovered, planned, and re
   assert.equal(await tech.$('#plan-offer'), null, 'no place within 5 cm validates, none is offered');
   // The three paths are in the 3D view.
   assert.equal(await tech.evaluate(() => window.vlink.scene.paths.children.length), 3);
+  // A refused plan looks refused: the pill and the heading say so, the reason comes first.
+  await tech.waitForFunction(() => document.querySelector('#phase').textContent.startsWith('Plan refused'));
+  assert.equal(await tech.getAttribute('#phase', 'data-phase'), 'plan_refused');
+  assert.match(await tech.textContent('#plan-heading'), /refused/);
+  assert.equal(await tech.evaluate(() => document.querySelector('#plan-heading').nextElementSibling.id), 'refusal-reason');
+  assert.match(await tech.textContent('#refusal-reason'), /^Why: .{10,}/);
+  // In view: the new card starts at the top of its panel (not where the form was scrolled to).
+  const inView = await tech.evaluate(() => {
+    const t = document.querySelector('.tab[data-tab="workflow"]').getBoundingClientRect();
+    const r = document.querySelector('#refusal-reason').getBoundingClientRect();
+    return r.top >= t.top && r.bottom <= t.bottom;
+  });
+  assert.ok(inView, 'the refusal is out of view');
   await shot(tech, '02-paper-case-refused');
+  // And its next step: with no offer, the paper's nearer place, A to B, which validates.
+  const before = await tech.evaluate(() => window.vlink.S.state.workflow.current_plan);
+  await tech.click('#do-plan-ab');
+  await tech.waitForFunction((b) => window.vlink.S.state.workflow.current_plan !== b && window.vlink.S.plan?.id === window.vlink.S.state.workflow.current_plan, before);
+  assert.equal(await tech.evaluate(() => window.vlink.S.plan.ok), true, 'A to B validates with joint 3 at 50 deg');
+  await tech.waitForSelector('#do-approve');
+  assert.equal(await tech.textContent('#phase'), 'Plan previewed');
+  await shot(tech, '02b-paper-case-a-to-b');
 });
 
 test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, verified', async () => {

@@ -215,10 +215,13 @@ function onState(doc, force) {
   S.state = doc;
   const wf = doc.workflow || {};
   const phaseEl = $('#phase');
-  const phaseText = (PHASES.find(([p]) => p === wf.phase)?.[1] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
+  // A plan that failed validation has a state of its own on screen: refused, not "previewed".
+  const refused = wf.phase === 'plan_previewed' && S.plan && S.planId === wf.current_plan && S.plan.ok === false;
+  const shownPhase = refused ? 'plan_refused' : wf.phase || '';
+  const phaseText = (refused ? 'Plan refused' : PHASES.find(([p]) => p === wf.phase)?.[1] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
   // 25 messages a second: touch the DOM only when something changed.
-  if (phaseEl.textContent !== phaseText || phaseEl.dataset.phase !== (wf.phase || '')) {
-    phaseEl.dataset.phase = wf.phase || '';
+  if (phaseEl.textContent !== phaseText || phaseEl.dataset.phase !== shownPhase) {
+    phaseEl.dataset.phase = shownPhase;
     phaseEl.textContent = phaseText;
   }
   if (scene?.robot) {
@@ -392,6 +395,14 @@ function renderAction(doc) {
     parts.push(el('p', { class: 'muted' }, 'Trainer: stage a fault or a scenario in the Trainer tab.'));
   }
   box.replaceChildren(...parts);
+  // A new card starts at the top of its panel: its heading and its reason are what to read first.
+  const card = `${wf.phase}|${wf.current_plan}|${S.plan?.id === wf.current_plan}|${doc.joints.estopped}`;
+  if (card !== S.cardKey) {
+    S.cardKey = card;
+    const tab = box.closest('.tab');
+    if (tab) tab.scrollTop = 0;
+    if (window.matchMedia('(max-width: 600px)').matches) box.closest('.panel')?.scrollIntoView({ block: 'start' });
+  }
   renderProgress(doc);
   const rc = box.querySelector('.recovery-chart');
   if (rc && wf.recovery?.history?.length) recoveryChart(rc, wf.recovery.history);
@@ -476,13 +487,16 @@ function planWords(name, p) {
 }
 
 function planDecision(wf) {
-  const parts = [el('h2', {}, `Plan ${wf.current_plan} previewed`)];
   const doc = S.plan;
   if (!doc || S.planId !== wf.current_plan) {
-    parts.push(el('p', { class: 'muted' }, 'Loading the plan…'));
-    return parts;
+    return [el('h2', {}, `Plan ${wf.current_plan} previewed`), el('p', { class: 'muted' }, 'Loading the plan…')];
   }
   const a = doc.plans.adapted;
+  // A refused plan says so first, with its reason, then what to do next.
+  const parts = doc.ok
+    ? [el('h2', {}, `Plan ${wf.current_plan} previewed`)]
+    : [el('h2', { class: 'refused', id: 'plan-heading' }, `Plan ${wf.current_plan} refused`),
+      el('p', { class: 'warn', id: 'refusal-reason' }, `Why: ${a.report.reasons?.[0] || 'it fails validation'}.`)];
   parts.push(el('p', {}, planWords('The adapted plan', a)));
   if (a.report.reasons?.length) parts.push(el('ul', { class: 'reasons' }, ...a.report.reasons.map((x) => el('li', {}, x))));
   if (a.report.notes?.length) parts.push(el('ul', { class: 'notes' }, ...a.report.notes.map((x) => el('li', {}, x))));
@@ -493,8 +507,9 @@ function planDecision(wf) {
   if (!isTech()) {
     parts.push(el('p', { class: 'muted' }, 'A technician approves plans; you are watching.'));
   } else if (!doc.ok) {
-    parts.push(el('p', { class: 'warn' }, 'This plan failed validation: it cannot be approved. Change the task and plan again.'));
+    parts.push(el('p', { class: 'warn' }, 'This plan failed validation: it cannot be approved.'));
     const offer = doc.plans.offer;
+    if (!offer) parts.push(...suggestion(doc));
     if (offer) {
       // A nearby task that validates: planned only when the technician asks, as a new preview to
       // check and approve like any other.
@@ -571,6 +586,27 @@ for (const type of ['click', 'mouseup', 'touchend']) {
       if (ev.cancelable) ev.preventDefault();
     }
   }, true);
+}
+
+/**
+ * What to try when a refused plan has no offer: for a pick-and-place, the paper's own nearer
+ * place (A to B), as a preview of its own; otherwise where to move the task.
+ */
+function suggestion(doc) {
+  const pts = S.scenarios?.points_m;
+  // The task this page asked for (another page's refused plan is taken for a pick-and-place).
+  const speed = S.task?.speed_scale ?? 0.1;
+  const pickPlace = (S.task?.task ?? 'pick_and_place') === 'pick_and_place';
+  if (!pts?.A || !pts?.B || !pickPlace) {
+    return [el('p', { id: 'plan-suggestion' }, 'No task within 5 cm of this one validates: move the target nearer the base, or lower the speed, and plan again.')];
+  }
+  const body = { task: 'pick_and_place', pick_m: pts.A, place_m: pts.B, speed_scale: speed };
+  return [el('div', { class: 'offer', id: 'plan-suggestion' },
+    el('p', {}, `No place within 5 cm of this one validates. The arm reaches nearer its base: the paper's fallback is to place at B (${pts.B.map((v) => fmt(v, 2)).join(', ')}) m instead.`),
+    button('Preview pick at A, place at B', { class: 'primary big', id: 'do-plan-ab' }, (e) => {
+      S.task = body;
+      return act(e.target, () => api('POST', '/api/plans', body));
+    }))];
 }
 
 /** Approve is hold-to-confirm: 1.5 s of pressure, and it names what it approves. */
