@@ -193,6 +193,9 @@ async function stage(scenarioId) {
 test('the paper scenario (joint 3 at 50 deg, A to C): recovered, planned, and refused as out of reach', async () => {
   await tech.click('#do-calibrate');
   await tech.waitForFunction(() => window.vlink.S.state.workflow.calibration !== null, null, { timeout: 60000 });
+  // The card says so without a reload (it was left saying "no hand-eye calibration yet").
+  await tech.waitForFunction(() => /hand-eye calibration \w+ \(/i.test(document.querySelector('#action').textContent), null, { timeout: 3000 });
+  assert.doesNotMatch(await tech.textContent("#action"), /no hand-eye calibration yet/i);
   await stage('fig6');
   await recoverAndPlan(tech, 3, 50, 10);
   const text = await tech.textContent('#action');

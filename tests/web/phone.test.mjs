@@ -106,3 +106,24 @@ test('on a phone: one column, no horizontal scroll, the E-STOP on screen, every 
     await trainer.context().close();
   }
 });
+
+test('with no calibration, a confirmed joint gets no button that can only be refused, but who can fix it', async () => {
+  const login = async (user) => (await (await fetch(`${server.url}/api/session`, {
+    method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ user, password: PASSWORD }),
+  })).json()).token;
+  const [tt, tr] = [await login('tech'), await login('train')];
+  const call = (token, method, path, body) => fetch(`${server.url}${path}`, {
+    method, headers: { Authorization: `Bearer ${token}`, 'Content-Type': 'application/json' }, body: JSON.stringify(body ?? {}),
+  });
+  assert.equal((await call(tr, 'POST', '/api/faults', { joint: 3, kind: 'locked', angle_deg: 50 })).status, 200);
+  const tech = await openAs(browser, server.url, 'tech');
+  await phase(tech, 'fault_suspected');
+  assert.equal((await call(tt, 'POST', '/api/fault/confirm', { joint: 3 })).status, 200);
+  await phase(tech, 'joint_confirmed');
+  await tech.waitForSelector('#no-calibration');
+  assert.equal(await tech.$('#do-calibrate'), null, 'a "Use the calibration" button with no calibration to use');
+  assert.match(await tech.textContent('#action'), /trainer clears the fault/);
+  await shot(tech, 'no-calibration-next-step');
+  await tech.context().close();
+  assert.equal((await call(tr, 'DELETE', '/api/faults')).status, 200);
+});

@@ -230,7 +230,8 @@ function onState(doc, force) {
   }
   renderJoints(doc);
   renderProgress(doc);
-  const key = `${wf.phase}|${wf.epoch}|${wf.current_plan}|${S.me?.role}|${doc.joints.estopped}`;
+  // What a card shows: it is rebuilt when any of these changes (a calibration stored, say).
+  const key = `${wf.phase}|${wf.epoch}|${wf.current_plan}|${S.me?.role}|${doc.joints.estopped}|${wf.calibration?.method ?? ''}|${wf.calibration?.rms_px ?? ''}`;
   if (force || key !== S.shownKey) {
     S.shownKey = key;
     renderSteps(wf);
@@ -335,10 +336,16 @@ function renderAction(doc) {
       break;
     }
     case 'joint_confirmed':
-      parts.push(el('h2', {}, `Joint ${wf.confirmed_joint} confirmed broken`),
-        el('p', {}, cal ? `Reuse the ${calText} (made while the arm was healthy).` : 'No calibration exists: a broken arm cannot visit calibration poses.'));
-      parts.push(techOnly(button('Use the calibration', { class: 'primary big', id: 'do-calibrate' },
-        (e) => act(e.target, () => api('POST', '/api/calibration/hand-eye')))));
+      parts.push(el('h2', {}, `Joint ${wf.confirmed_joint} confirmed broken`));
+      if (cal) {
+        parts.push(el('p', {}, `Reuse the ${calText} (made while the arm was healthy).`),
+          techOnly(button('Use the calibration', { class: 'primary big', id: 'do-calibrate' },
+            (e) => act(e.target, () => api('POST', '/api/calibration/hand-eye')))));
+      } else {
+        // No button that can only be refused: say who can fix it, and how.
+        parts.push(el('p', { class: 'warn', id: 'no-calibration' }, 'No hand-eye calibration exists, and a broken arm cannot visit calibration poses.'),
+          el('p', {}, 'In the simulated cell, a trainer clears the fault (Trainer tab), a technician calibrates the healthy arm, and the trainer stages the fault again. On a real cell the calibration is made while the arm is healthy: until the joint is repaired, the camera cannot recover its angle.'));
+      }
       break;
     case 'calibrated':
       parts.push(el('h2', {}, `Recover joint ${wf.confirmed_joint}'s angle`),
