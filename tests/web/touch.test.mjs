@@ -53,8 +53,17 @@ const PLAN = { task: 'pick_and_place', pick_m: [0.16, -0.25, 0.02], place_m: [-0
 
 /** Holds a finger on `selector`'s centre for `ms`, as a person would (touch start, wait, end). */
 async function fingerHold(page, selector, ms) {
-  await page.locator(selector).scrollIntoViewIfNeeded();
-  const box = await page.locator(selector).boundingBox();
+  // The card may be drawn again as the page loads the plan: find the button once it stays put.
+  let box = null;
+  for (let i = 0; !box; i++) {
+    try {
+      await page.locator(selector).scrollIntoViewIfNeeded({ timeout: 2000 });
+      box = await page.locator(selector).boundingBox();
+    } catch (e) {
+      if (i >= 5) throw e;
+    }
+    if (!box) await page.waitForTimeout(200);
+  }
   const x = box.x + box.width / 2;
   const y = box.y + box.height / 2;
   const cdp = await page.context().newCDPSession(page);
@@ -86,6 +95,7 @@ test('a 2.5 s finger hold on approve approves and starts nothing; execute needs 
   for (const [name, viewport] of [['landscape', { width: 1180, height: 820 }], ['portrait', { width: 820, height: 1180 }], ['phone', { width: 390, height: 844 }]]) {
     const page = await openAs(browser, server.url, 'tech', viewport);
     await phase(page, 'plan_previewed');
+    await page.waitForFunction(() => window.vlink.S.plan?.id === window.vlink.S.state.workflow.current_plan);
     await page.waitForSelector('#do-approve');
     // A short touch approves nothing.
     await fingerHold(page, '#do-approve', 400);

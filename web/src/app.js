@@ -410,6 +410,7 @@ function renderAction(doc) {
     if (tab) tab.scrollTop = 0;
     if (window.matchMedia('(max-width: 600px)').matches) box.closest('.panel')?.scrollIntoView({ block: 'start' });
   }
+  keepOffTheHold(box);
   renderProgress(doc);
   const rc = box.querySelector('.recovery-chart');
   if (rc && wf.recovery?.history?.length) recoveryChart(rc, wf.recovery.history);
@@ -616,6 +617,20 @@ function suggestion(doc) {
     }))];
 }
 
+/**
+ * Execute is never drawn where the finger that held "approve" may still be: when its row would
+ * cross that rectangle (the panels scroll differently at each size), it is pushed below it.
+ */
+function keepOffTheHold(box) {
+  const exec = box.querySelector('#do-execute');
+  const held = S.heldRect;
+  if (!exec || !held) return;
+  const row = exec.closest('.execute-row') || exec;
+  const r = row.getBoundingClientRect();
+  const crosses = r.left < held.right && held.left < r.right && r.top < held.bottom + 24 && held.top < r.bottom;
+  if (crosses) row.style.setProperty('margin-top', `${Math.ceil(held.bottom + 24 - r.top) + 28}px`);
+}
+
 /** Approve is hold-to-confirm: 1.5 s of pressure, and it names what it approves. */
 function holdButton(doc) {
   const short = doc.hash.slice(0, 12);
@@ -638,8 +653,10 @@ function holdButton(doc) {
     timer = setTimeout(async () => {
       timer = null;
       b.classList.remove('holding');
-      // The hold is done: the release that follows belongs to nothing.
+      // The hold is done: the release that follows belongs to nothing, and where the finger is
+      // nothing that moves the arm may be drawn (renderAction keeps Execute off this rectangle).
       if (pointer !== null) quiet.pointer = pointer;
+      S.heldRect = b.getBoundingClientRect();
       await act(b, () => api('POST', `/api/plans/${doc.id}/approve`, { hash: doc.hash }), `Approved ${doc.id}.`);
     }, HOLD_MS);
   };
