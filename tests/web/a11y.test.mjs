@@ -1,27 +1,16 @@
 // Accessibility (issue 10, finding 10): axe-core (from npm, pinned in web/package.json) scans the
 // login page, the technician's console (each tab), the trainer's tab and the phone layout; no
 // violation of serious or critical impact may remain.
-import { after, before, test } from 'node:test';
+import { test } from 'node:test';
 import assert from 'node:assert/strict';
 import { readFileSync } from 'node:fs';
 import { dirname, join } from 'node:path';
 import { fileURLToPath } from 'node:url';
-import { launch, openAs, phase, startServer } from './harness.mjs';
+import { openAs, phase, useCell } from './harness.mjs';
 
 const AXE = readFileSync(join(dirname(fileURLToPath(import.meta.url)), '../../web/node_modules/axe-core/axe.min.js'), 'utf8');
 
-let server;
-let browser;
-
-before(async () => {
-  server = await startServer({ timeScale: 10 });
-  browser = await launch();
-});
-
-after(async () => {
-  await browser?.close();
-  server?.stop();
-});
+const cell = useCell();
 
 /** The serious and critical violations on the page as it is now, one line each. */
 async function violations(page) {
@@ -37,14 +26,14 @@ async function violations(page) {
 }
 
 test('no serious or critical accessibility violation on the login, the console, the trainer tab and a phone', async () => {
-  const context = await browser.newContext({ viewport: { width: 1024, height: 768 } });
+  const context = await cell.browser.newContext({ viewport: { width: 1024, height: 768 } });
   const login = await context.newPage();
-  await login.goto(server.url);
+  await login.goto(cell.server.url);
   await login.waitForSelector('#login:not([hidden])');
   assert.deepEqual(await violations(login), [], 'the login page');
   await context.close();
 
-  const tech = await openAs(browser, server.url, 'tech');
+  const tech = await openAs(cell.browser, cell.server.url, 'tech');
   await phase(tech, 'normal');
   await tech.waitForSelector('#do-calibrate');
   // The e-stop's accessible name contains what it says on it.
@@ -55,11 +44,11 @@ test('no serious or critical accessibility violation on the login, the console, 
     await tech.waitForTimeout(200);
     assert.deepEqual(await violations(tech), [], `the technician's ${tab} tab`);
   }
-  const trainer = await openAs(browser, server.url, 'train');
+  const trainer = await openAs(cell.browser, cell.server.url, 'train');
   await trainer.click('[data-tab=trainer]');
   await trainer.waitForSelector('[data-scenario=fig6]');
   assert.deepEqual(await violations(trainer), [], 'the trainer tab');
-  const phone = await openAs(browser, server.url, 'tech', { width: 390, height: 844 });
+  const phone = await openAs(cell.browser, cell.server.url, 'tech', { width: 390, height: 844 });
   await phase(phone, 'normal');
   assert.deepEqual(await violations(phone), [], 'the phone layout');
 });

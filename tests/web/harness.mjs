@@ -5,6 +5,7 @@ import { mkdirSync, mkdtempSync, rmSync } from 'node:fs';
 import { tmpdir } from 'node:os';
 import { dirname, join, resolve } from 'node:path';
 import { fileURLToPath } from 'node:url';
+import { after, before } from 'node:test';
 import { chromium } from '../../web/node_modules/playwright-core/index.mjs';
 
 const root = resolve(dirname(fileURLToPath(import.meta.url)), '../..');
@@ -96,4 +97,40 @@ export async function shot(page, name) {
 /** Waits until the page shows the workflow phase `phase` (the server's word, from /ws/state). */
 export async function phase(page, want, timeout = 30000) {
   await page.waitForFunction((p) => window.vlink?.S.state?.workflow?.phase === p, want, { timeout });
+}
+
+/**
+ * A test file's server and browser, started before its tests and stopped after them:
+ * `const cell = useCell()`, then `cell.server.url` and `cell.browser` inside the tests.
+ */
+export function useCell(options = { timeScale: 10 }) {
+  const cell = { server: null, browser: null };
+  before(async () => {
+    cell.server = await startServer(options);
+    cell.browser = await launch();
+  });
+  after(async () => {
+    await cell.browser?.close();
+    cell.server?.stop();
+  });
+  return cell;
+}
+
+/** The API as `user`, from node (a bearer token): `call(method, path, body)` -> {status, body}. */
+export async function apiAs(url, user) {
+  const r = await fetch(`${url}/api/session`, {
+    method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ user, password: PASSWORD }),
+  });
+  if (r.status !== 200) throw new Error(`login ${user}: ${r.status}`);
+  const { token } = await r.json();
+  const call = async (method, path, body) => {
+    const res = await fetch(`${url}${path}`, {
+      method,
+      headers: { Authorization: `Bearer ${token}`, 'Content-Type': 'application/json' },
+      body: method === 'GET' ? undefined : JSON.stringify(body ?? {}),
+    });
+    const text = await res.text();
+    return { status: res.status, body: text ? JSON.parse(text) : null };
+  };
+  return { call, phase: async () => (await call('GET', '/api/state')).body.workflow.phase };
 }

@@ -2,22 +2,11 @@
 // horizontal scroll, the E-STOP inside the screen wherever the page is scrolled, and every
 // visible control at least 44 px and reachable (scrolled to, it is what a tap at its centre hits,
 // not the E-STOP or a neighbour), for the technician and the trainer, before and after a fault.
-import { after, before, test } from 'node:test';
+import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { PASSWORD, launch, openAs, phase, shot, startServer } from './harness.mjs';
+import { PASSWORD, openAs, phase, shot, useCell } from './harness.mjs';
 
-let server;
-let browser;
-
-before(async () => {
-  server = await startServer({ timeScale: 10 });
-  browser = await launch();
-});
-
-after(async () => {
-  await browser?.close();
-  server?.stop();
-});
+const cell = useCell();
 
 /** What is wrong with the page as laid out now: a list of sentences (empty when all is well). */
 async function layoutProblems(page) {
@@ -67,13 +56,13 @@ async function check(page, what) {
 }
 
 test('on a phone: one column, no horizontal scroll, the E-STOP on screen, every control reachable', async () => {
-  const r = await fetch(`${server.url}/api/session`, {
+  const r = await fetch(`${cell.server.url}/api/session`, {
     method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ user: 'train', password: PASSWORD }),
   });
   const { token } = await r.json();
   for (const viewport of [{ width: 390, height: 844 }, { width: 360, height: 740 }]) {
     const size = `${viewport.width}x${viewport.height}`;
-    const tech = await openAs(browser, server.url, 'tech', viewport);
+    const tech = await openAs(cell.browser, cell.server.url, 'tech', viewport);
     await phase(tech, 'normal');
     await tech.waitForSelector('#do-calibrate');
     await check(tech, `${size} technician, normal`);
@@ -85,13 +74,13 @@ test('on a phone: one column, no horizontal scroll, the E-STOP on screen, every 
       await check(tech, `${size} technician, ${tab} tab`);
     }
     await tech.click('[data-tab=workflow]');
-    const trainer = await openAs(browser, server.url, 'train', viewport);
+    const trainer = await openAs(cell.browser, cell.server.url, 'train', viewport);
     await trainer.click('[data-tab=trainer]');
     await trainer.waitForSelector('[data-scenario=fig6]');
     await check(trainer, `${size} trainer, scenarios`);
     await shot(trainer, `phone-${size}-trainer`);
     // A fault: the technician's confirm buttons.
-    const staged = await fetch(`${server.url}/api/faults`, {
+    const staged = await fetch(`${cell.server.url}/api/faults`, {
       method: 'POST', headers: { Authorization: `Bearer ${token}`, 'Content-Type': 'application/json' },
       body: JSON.stringify({ joint: 3, kind: 'locked', angle_deg: 50 }),
     });
@@ -100,7 +89,7 @@ test('on a phone: one column, no horizontal scroll, the E-STOP on screen, every 
     await tech.waitForFunction(() => document.querySelectorAll('#action button').length > 0);
     await check(tech, `${size} technician, fault suspected`);
     await shot(tech, `phone-${size}-fault`);
-    const cleared = await fetch(`${server.url}/api/faults`, { method: 'DELETE', headers: { Authorization: `Bearer ${token}` } });
+    const cleared = await fetch(`${cell.server.url}/api/faults`, { method: 'DELETE', headers: { Authorization: `Bearer ${token}` } });
     assert.equal(cleared.status, 200);
     await tech.context().close();
     await trainer.context().close();
@@ -108,15 +97,15 @@ test('on a phone: one column, no horizontal scroll, the E-STOP on screen, every 
 });
 
 test('with no calibration, a confirmed joint gets no button that can only be refused, but who can fix it', async () => {
-  const login = async (user) => (await (await fetch(`${server.url}/api/session`, {
+  const login = async (user) => (await (await fetch(`${cell.server.url}/api/session`, {
     method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ user, password: PASSWORD }),
   })).json()).token;
   const [tt, tr] = [await login('tech'), await login('train')];
-  const call = (token, method, path, body) => fetch(`${server.url}${path}`, {
+  const call = (token, method, path, body) => fetch(`${cell.server.url}${path}`, {
     method, headers: { Authorization: `Bearer ${token}`, 'Content-Type': 'application/json' }, body: JSON.stringify(body ?? {}),
   });
   assert.equal((await call(tr, 'POST', '/api/faults', { joint: 3, kind: 'locked', angle_deg: 50 })).status, 200);
-  const tech = await openAs(browser, server.url, 'tech');
+  const tech = await openAs(cell.browser, cell.server.url, 'tech');
   await phase(tech, 'fault_suspected');
   assert.equal((await call(tt, 'POST', '/api/fault/confirm', { joint: 3 })).status, 200);
   await phase(tech, 'joint_confirmed');

@@ -3,41 +3,11 @@
 // phone's. A 2.5 s hold on "approve" approves the plan and starts nothing, whatever the page
 // draws under the finger when the hold completes; Execute takes its own fresh press, away from
 // where the approve button was; an approval can be withdrawn.
-import { after, before, test } from 'node:test';
+import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { PASSWORD, launch, openAs, phase, shot, startServer } from './harness.mjs';
+import { apiAs, openAs, phase, shot, useCell } from './harness.mjs';
 
-let server;
-let browser;
-
-before(async () => {
-  server = await startServer({ timeScale: 10 });
-  browser = await launch();
-});
-
-after(async () => {
-  await browser?.close();
-  server?.stop();
-});
-
-/** The API as `user`, from node (bearer token). */
-async function client(user) {
-  const r = await fetch(`${server.url}/api/session`, {
-    method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify({ user, password: PASSWORD }),
-  });
-  assert.equal(r.status, 200);
-  const { token } = await r.json();
-  const call = async (method, path, body) => {
-    const res = await fetch(`${server.url}${path}`, {
-      method,
-      headers: { Authorization: `Bearer ${token}`, 'Content-Type': 'application/json' },
-      body: method === 'GET' ? undefined : JSON.stringify(body ?? {}),
-    });
-    const text = await res.text();
-    return { status: res.status, body: text ? JSON.parse(text) : null };
-  };
-  return { call, phase: async () => (await call('GET', '/api/state')).body.workflow.phase };
-}
+const cell = useCell();
 
 async function waitPhase(c, want, ms = 20000) {
   const end = Date.now() + ms;
@@ -77,8 +47,8 @@ async function fingerHold(page, selector, ms) {
 const overlap = (a, b) => a.x < b.x + b.width && b.x < a.x + a.width && a.y < b.y + b.height && b.y < a.y + a.height;
 
 test('a 2.5 s finger hold on approve approves and starts nothing; execute needs its own press', async () => {
-  const tech = await client('tech');
-  const train = await client('train');
+  const tech = await apiAs(cell.server.url, 'tech');
+  const train = await apiAs(cell.server.url, 'train');
   // To a plan that validates: calibrate, joint 4 locked at 200 deg, recover, accept, plan.
   assert.equal((await tech.call('POST', '/api/calibration/hand-eye')).status, 200);
   assert.equal((await train.call('POST', '/api/faults', { joint: 4, kind: 'locked', angle_deg: 200 })).status, 200);
@@ -93,7 +63,7 @@ test('a 2.5 s finger hold on approve approves and starts nothing; execute needs 
   const id = planned.body.id;
 
   for (const [name, viewport] of [['landscape', { width: 1180, height: 820 }], ['portrait', { width: 820, height: 1180 }], ['phone', { width: 390, height: 844 }]]) {
-    const page = await openAs(browser, server.url, 'tech', viewport);
+    const page = await openAs(cell.browser, cell.server.url, 'tech', viewport);
     await phase(page, 'plan_previewed');
     await page.waitForFunction(() => window.vlink.S.plan?.id === window.vlink.S.state.workflow.current_plan);
     await page.waitForSelector('#do-approve');

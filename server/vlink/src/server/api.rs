@@ -1089,6 +1089,21 @@ fn not_current(id: &str, what: &str, phase: Phase) -> AppError {
     AppError::conflict(format!("{id} is not {what} (state {phase:?})"))
 }
 
+/// The plan `id` when it is the current one and approved (a copy), else why not.
+fn approved_plan(w: &super::workflow::Workflow, id: &str) -> Result<PlanRecord, AppError> {
+    let p = w
+        .plans
+        .get(id)
+        .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?;
+    if w.phase != Phase::Approved
+        || w.current_plan.as_deref() != Some(id)
+        || p.status != PlanStatus::Approved
+    {
+        return Err(not_current(id, "approved", w.phase));
+    }
+    Ok(p.clone())
+}
+
 /// Refuses a plan previewed in an older epoch than the workflow's.
 fn refuse_stale(p: &PlanRecord, epoch: u64) -> Result<(), AppError> {
     if p.epoch != epoch {
@@ -1169,17 +1184,7 @@ pub async fn withdraw(
 ) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "withdrawing an approval")?;
     let mut w = state.workflow.lock().map_err(AppError::internal)?;
-    let p = w
-        .plans
-        .get(&id)
-        .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
-        .clone();
-    if w.phase != Phase::Approved
-        || w.current_plan.as_deref() != Some(id.as_str())
-        || p.status != PlanStatus::Approved
-    {
-        return Err(not_current(&id, "approved", w.phase));
-    }
+    let p = approved_plan(&w, &id)?;
     let reason = format!("approval withdrawn by {}", who.user);
     state.db.set_plan_status(
         &id,
@@ -1212,17 +1217,7 @@ pub async fn execute(
     // One hold of the workflow's lock from the checks to the command: two requests cannot both
     // start it.
     let mut w = state.workflow.lock().map_err(AppError::internal)?;
-    let p = w
-        .plans
-        .get(&id)
-        .ok_or_else(|| AppError::not_found(format!("no plan {id}")))?
-        .clone();
-    if w.phase != Phase::Approved
-        || w.current_plan.as_deref() != Some(id.as_str())
-        || p.status != PlanStatus::Approved
-    {
-        return Err(not_current(&id, "approved", w.phase));
-    }
+    let p = approved_plan(&w, &id)?;
     refuse_stale(&p, w.epoch)?;
     let r = w
         .recovery
