@@ -1341,32 +1341,47 @@ pub async fn estop(State(state): S, who: Auth) -> Json<Value> {
     )
     .await;
     let stopped = state.cell.state.borrow().estopped;
+    let reason = format!("e-stop by {}", who.user);
+    // The workflow sees the stop before the answer when its lock is free, which it nearly always
+    // is (it is held for short sections); when another request holds it, the e-stop does not
+    // wait: the transition is made with the record, after the answer.
+    let applied = match state.workflow.try_lock() {
+        Ok(mut w) => Some(apply_estop(&mut w, &reason)),
+        Err(_) => None,
+    };
     let st = state.clone();
-    tokio::task::spawn_blocking(move || record_estop(&st, &who));
+    tokio::task::spawn_blocking(move || record_estop(&st, &who, &reason, applied));
     Json(json!({"estopped": stopped}))
 }
 
-/// The e-stop in the workflow and the record: an approved or executing plan is aborted.
-fn record_estop(state: &AppState, who: &Auth) {
-    let reason = format!("e-stop by {}", who.user);
-    let aborted = match state.workflow.lock() {
-        Ok(mut w) => {
-            let mut aborted = None;
-            if w.phase == Phase::Executing || w.phase == Phase::Approved {
-                w.phase = Phase::Aborted;
-                w.abort_reason = Some(reason.clone());
-                if let Some(id) = w.current_plan.clone() {
-                    if let Some(p) = w.plans.get_mut(&id) {
-                        p.status = PlanStatus::Aborted;
-                        aborted = Some(id);
-                    }
-                }
+/// The e-stop in the workflow: an approved or executing plan is aborted (its id returned), and
+/// every plan previewed before it is stale.
+fn apply_estop(w: &mut super::workflow::Workflow, reason: &str) -> Option<String> {
+    let mut aborted = None;
+    if w.phase == Phase::Executing || w.phase == Phase::Approved {
+        w.phase = Phase::Aborted;
+        w.abort_reason = Some(reason.to_string());
+        if let Some(id) = w.current_plan.clone() {
+            if let Some(p) = w.plans.get_mut(&id) {
+                p.status = PlanStatus::Aborted;
+                aborted = Some(id);
             }
-            w.bump();
-            aborted
         }
-        Err(_) => None,
+    }
+    w.bump();
+    aborted
+}
+
+/// The e-stop's record (and its transition, when the answer could not make it).
+fn record_estop(state: &AppState, who: &Auth, reason: &str, applied: Option<Option<String>>) {
+    let aborted = match applied {
+        Some(a) => a,
+        None => match state.workflow.lock() {
+            Ok(mut w) => apply_estop(&mut w, reason),
+            Err(_) => None,
+        },
     };
+    let reason = reason.to_string();
     let e = entry(who, "estop", aborted.as_deref().unwrap_or(""), None);
     log_failed(
         "the e-stop",
