@@ -1351,6 +1351,39 @@ async fn logout_closes_the_sessions_websockets() {
     assert_eq!(other.get("/api/state").await.0, 200);
 }
 
+/// A request refused before its body is read (here a 401 for a 60 KiB plan request without a
+/// token) leaves its keep-alive connection usable: the next request on it is answered. A
+/// connection closed under a client about to reuse it, without a word, is one way finding 12's
+/// "closed the connection without a response" can happen.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_refusal_before_the_body_is_read_leaves_the_connection_usable() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let server = setup("keepalive");
+    let mut s = connect_from(loopback(1), server.addr).await;
+    let body = format!(
+        "{{\"task\": \"point_to_point\", \"target_m\": [0.2, 0.0, 0.3], \"pad\": \"{}\"}}",
+        "x".repeat(60 * 1024)
+    );
+    let head = format!(
+        "POST /api/plans HTTP/1.1\r\nHost: {}\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        server.addr,
+        body.len()
+    );
+    s.write_all(head.as_bytes()).await.expect("head");
+    s.write_all(body.as_bytes()).await.expect("body");
+    let (first, closed) = read_response(&mut s, Duration::from_secs(5)).await;
+    assert_eq!(first.status, 401);
+    assert!(!closed, "the connection closed after the refusal");
+    s.write_all(format!("GET /api/health HTTP/1.1\r\nHost: {}\r\n\r\n", server.addr).as_bytes())
+        .await
+        .expect("second request");
+    let (second, _) = read_response(&mut s, Duration::from_secs(5)).await;
+    assert_eq!(
+        second.status, 200,
+        "the second request on the connection was not answered"
+    );
+}
+
 // ---------------------------------------------------------------------------------------------
 // 7. Every error is JSON.
 

@@ -88,9 +88,6 @@ pub fn app(state: Arc<AppState>) -> Router {
         .merge(plans)
         .merge(misc)
         .fallback_service(web(&state.config.web_dir))
-        .layer(tower_http::limit::RequestBodyLimitLayer::new(
-            BODY_LIMIT_BYTES,
-        ))
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(
             guard::panic_response,
         ))
@@ -117,7 +114,8 @@ pub fn app(state: Arc<AppState>) -> Router {
         .with_state(state)
 }
 
-/// The largest request body (bytes): a plan request is a few hundred.
+/// The largest request body (bytes): a plan request is a few hundred. Read whole by the guard
+/// (guard.rs) before any handler.
 pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
 /// The page may load only its own files and talk only to its own server (WebSockets included).

@@ -158,15 +158,18 @@ async fn login_from(
     }
     let user = state.db.user(&body.user)?;
     let (role, hash) = match &user {
-        Some((r, h)) => (r.clone(), h.clone()),
-        None => (String::new(), dummy_hash().to_string()),
+        Some((r, h)) => (r.clone(), Some(h.clone())),
+        None => (String::new(), None),
     };
-    // Off the async runtime, one at a time.
+    // Off the async runtime, one at a time (the dummy hash too: the first one is made there).
     let permit = state.hashing.acquire().await.map_err(AppError::internal)?;
     let password = body.password.clone();
-    let ok = tokio::task::spawn_blocking(move || verify_password(&password, &hash))
-        .await
-        .map_err(AppError::internal)?;
+    let ok = tokio::task::spawn_blocking(move || match &hash {
+        Some(h) => verify_password(&password, h),
+        None => verify_password(&password, dummy_hash()),
+    })
+    .await
+    .map_err(AppError::internal)?;
     drop(permit);
     if !ok || user.is_none() {
         state

@@ -165,6 +165,8 @@ pub fn start(
             let mut rng = SplitMix64::new(17);
             let period = Duration::from_millis(10);
             let mut next_tick = std::time::Instant::now();
+            let mut last_camera_t = f64::NAN;
+            let mut camera_moved_at = std::time::Instant::now();
             let dt = 0.01 * time_scale;
             let mut t = 0.0f64;
             let mut q_cmd = robot.home;
@@ -217,7 +219,15 @@ pub fn start(
                 // A simulated camera sees only as fast as it is rendered: while a plan runs, the
                 // simulated world waits for it rather than move where it has not looked (a
                 // starved camera slows the simulation down; a real camera sees in real time).
-                if simulated_camera && executing.is_some() && !estopped {
+                // A camera that has delivered nothing for a second (stopped, not slow) is not
+                // waited for: the arm goes on, and the verification judges what was seen.
+                let camera_t = f64::from_bits(arm_camera_t.load(Ordering::Acquire));
+                if camera_t != last_camera_t {
+                    last_camera_t = camera_t;
+                    camera_moved_at = std::time::Instant::now();
+                }
+                let camera_alive = camera_moved_at.elapsed() < Duration::from_secs(1);
+                if simulated_camera && camera_alive && executing.is_some() && !estopped {
                     let give_up = std::time::Instant::now() + Duration::from_secs(1);
                     while t - f64::from_bits(arm_camera_t.load(Ordering::Acquire))
                         > MAX_UNSEEN_SIM_SECS

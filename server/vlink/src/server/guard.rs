@@ -9,7 +9,7 @@
 //!   never cached.
 
 use super::error::{code_for, AppError};
-use super::AppState;
+use super::{AppState, BODY_LIMIT_BYTES};
 use axum::extract::{Request, State};
 use axum::http::{header, HeaderValue, Method, StatusCode};
 use axum::middleware::Next;
@@ -113,7 +113,6 @@ async fn as_json(r: Response) -> Response {
         (StatusCode::METHOD_NOT_ALLOWED, _) => {
             "this path does not take that method (its Allow header says which it takes)".to_string()
         }
-        (StatusCode::PAYLOAD_TOO_LARGE, _) => "the request body is over 64 KiB".to_string(),
         (_, "") => status.canonical_reason().unwrap_or("refused").to_string(),
         (_, t) => t.to_string(),
     };
@@ -132,7 +131,10 @@ pub async fn guard(State(state): State<Arc<AppState>>, req: Request, next: Next)
     let api = req.uri().path().starts_with("/api/");
     let mut r = match check(&state, &req) {
         Err(e) => e.into_response(),
-        Ok(()) => as_json(next.run(req).await).await,
+        Ok(()) => match read_body(req).await {
+            Ok(req) => as_json(next.run(req).await).await,
+            Err(too_large) => too_large,
+        },
     };
     if let Some(loc) = r
         .headers()
@@ -149,13 +151,31 @@ pub async fn guard(State(state): State<Arc<AppState>>, req: Request, next: Next)
         r.headers_mut()
             .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
     }
-    if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        // The body is left unread: the connection cannot carry another request, and the client
-        // must know before it tries.
-        r.headers_mut()
-            .insert(header::CONNECTION, HeaderValue::from_static("close"));
-    }
     r
+}
+
+/// Reads the whole request body (at most [`BODY_LIMIT_BYTES`]) before the handler runs. Every
+/// answer then leaves the connection clean for the next request, whether or not its handler
+/// read the body: one refused before its body was read (a 401, a 403) would otherwise have the
+/// connection closed under a client about to reuse it, with no word of it.
+async fn read_body(req: Request) -> Result<Request, Response> {
+    let (parts, body) = req.into_parts();
+    match axum::body::to_bytes(body, BODY_LIMIT_BYTES).await {
+        Ok(bytes) => Ok(Request::from_parts(parts, axum::body::Body::from(bytes))),
+        Err(_) => {
+            // Over the limit (or cut off): the rest is left unread, so the connection cannot
+            // carry another request, and the client must know before it tries.
+            let mut r = AppError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "too_large",
+                format!("the request body is over {} KiB", BODY_LIMIT_BYTES / 1024),
+            )
+            .into_response();
+            r.headers_mut()
+                .insert(header::CONNECTION, HeaderValue::from_static("close"));
+            Err(r)
+        }
+    }
 }
 
 /// A handler's panic: a logged 500 with the JSON body, never a dropped connection.

@@ -201,6 +201,15 @@ fn bounded<K: std::hash::Hash + Eq + Clone>(m: &mut HashMap<K, Failures>, now: f
     }
 }
 
+/// The user part of a throttle key: a name as it was typed, cut to [`KEY_NAME_CHARS`] (no user
+/// has a longer name; an attacker's 64 KiB names must not each be kept whole).
+fn key_name(user: &str) -> String {
+    user.chars().take(KEY_NAME_CHARS).collect()
+}
+
+/// Longer than any user name (`vlink user add` allows 64).
+const KEY_NAME_CHARS: usize = 65;
+
 impl LoginThrottle {
     /// `Err(seconds)` while `user` from `address` is locked out.
     pub fn check(&self, user: &str, address: IpAddr, now: f64) -> Result<(), u64> {
@@ -213,7 +222,7 @@ impl LoginThrottle {
             return Err(s);
         }
         if let Some(s) = self.by_user.lock().ok().and_then(|m| {
-            m.get(&(user.to_string(), address))
+            m.get(&(key_name(user), address))
                 .and_then(|f| f.retry_after(now))
         }) {
             return Err(s);
@@ -224,7 +233,7 @@ impl LoginThrottle {
     pub fn failed(&self, user: &str, address: IpAddr, now: f64) {
         if let Ok(mut m) = self.by_user.lock() {
             bounded(&mut m, now);
-            m.entry((user.to_string(), address))
+            m.entry((key_name(user), address))
                 .or_default()
                 .fail(now, USER_ADDRESS_LIMIT);
         }
@@ -236,7 +245,7 @@ impl LoginThrottle {
 
     pub fn succeeded(&self, user: &str, address: IpAddr) {
         if let Ok(mut m) = self.by_user.lock() {
-            m.remove(&(user.to_string(), address));
+            m.remove(&(key_name(user), address));
         }
     }
 }
@@ -290,6 +299,21 @@ mod tests {
         }
         assert!(t.check("somebody", attacker, 2.0).is_err());
         assert!(t.check("somebody", user, 2.0).is_ok());
+    }
+
+    #[test]
+    fn a_long_name_is_kept_short_and_still_counts() {
+        let t = LoginThrottle::default();
+        let long = "x".repeat(64 * 1024);
+        for k in 0..USER_ADDRESS_LIMIT {
+            t.failed(&long, [127, 0, 0, 9].into(), k as f64);
+        }
+        assert!(t.check(&long, [127, 0, 0, 9].into(), 5.0).is_err());
+        let m = t.by_user.lock().expect("lock");
+        assert!(
+            m.keys().all(|(name, _)| name.len() <= KEY_NAME_CHARS),
+            "a whole name kept"
+        );
     }
 
     #[test]
