@@ -359,7 +359,9 @@ test('the audit log shows who did what', async () => {
   await tech.click('[data-tab=audit]');
   await tech.waitForFunction(() => document.querySelectorAll('#audit-rows tr').length > 5);
   const text = await tech.textContent('#audit-rows');
-  for (const action of ['joint_confirmed', 'angle_recovered', 'approved', 'estop']) assert.ok(text.includes(action), `no ${action} in the audit`);
+  // In words, not the API's snake_case.
+  for (const action of ['confirmed the broken joint', 'recovered the angle', 'approved a plan', 'pressed E-STOP']) assert.ok(text.includes(action), `no "${action}" in the audit`);
+  assert.doesNotMatch(text, /\b[a-z]+_[a-z_]+\b/, 'snake_case in the audit');
   assert.match(text, /tech \(technician\)/);
   await shot(tech, '09-audit');
 });

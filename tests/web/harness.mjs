@@ -78,8 +78,16 @@ export async function openAs(browser, url, user, viewport = { width: 1024, heigh
   const context = await browser.newContext({ viewport, hasTouch: true });
   const page = await context.newPage();
   page.errors = [];
+  page.refusals = [];
   page.on('console', (m) => {
-    if (m.type() === 'error') page.errors.push(m.text());
+    if (m.type() !== 'error') return;
+    // Chromium's own line for a 4xx answer (the network's, not the page's: a page cannot turn it
+    // off) is a refusal the page showed in words, not a fault of the page.
+    if (/^Failed to load resource: the server responded with a status of 4\d\d/.test(m.text()) && m.location()?.url?.includes('/api/')) {
+      page.refusals.push(`${m.location().url}: ${m.text()}`);
+      return;
+    }
+    page.errors.push(m.text());
   });
   page.on('pageerror', (e) => page.errors.push(e.message));
   await page.goto(url);

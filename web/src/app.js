@@ -56,6 +56,11 @@ const isTech = () => S.me?.role === 'technician';
 const isTrainer = () => S.me?.role === 'trainer';
 
 let toastTimer = null;
+/**
+ * A short message over the header's left part (the name, the phase, the link): never over a
+ * button, never over the panel. Refusals of a button's call are said beside that button instead
+ * (`refuse`), where the technician is looking.
+ */
 function toast(message, kind = 'error') {
   let t = $('#toast');
   if (!t) {
@@ -65,8 +70,48 @@ function toast(message, kind = 'error') {
   t.className = `toast ${kind}`;
   t.textContent = message;
   t.hidden = false;
+  placeToast(t);
   clearTimeout(toastTimer);
   toastTimer = setTimeout(() => (t.hidden = true), kind === 'error' ? 8000 : 3500);
+}
+
+/** Lays the toast over the header, from its left edge to the first button in its way. */
+function placeToast(t) {
+  const bar = $('#console:not([hidden]) .bar');
+  const r = bar?.getBoundingClientRect();
+  const estop = $('#estop').getBoundingClientRect();
+  const set = (left, top, width, height) => {
+    t.style.setProperty('left', `${left}px`);
+    t.style.setProperty('top', `${top}px`);
+    t.style.setProperty('width', `${Math.max(120, width)}px`);
+    t.style.setProperty('height', `${Math.max(44, height)}px`);
+  };
+  if (!r || r.height === 0) return set(8, 8, estop.left - 20, 56);
+  const buttons = [...bar.querySelectorAll('button')].map((b) => b.getBoundingClientRect()).filter((b) => b.width > 0);
+  const left = r.left + 4;
+  const top = Math.max(0, r.top) + 4;
+  // As wide as the first row allows, then as tall as the header without reaching a button
+  // (on a phone the header wraps and "Log out" may sit on its second row).
+  let right = estop.left - 8;
+  for (const b of buttons) if (b.top < top + 44 && b.right > left) right = Math.min(right, b.left - 8);
+  let bottom = r.bottom - 4;
+  for (const b of buttons) if (b.top >= top + 44 && b.left < right && b.right > left) bottom = Math.min(bottom, b.top - 4);
+  return set(left, top, right - left, bottom - top);
+}
+
+/** Says a refusal beside the button whose call it was (replacing an earlier one there). */
+function refuse(button, message) {
+  if (!button?.isConnected) return toast(message);
+  const host = button.closest('.buttons, .plan-form, .offer, form, .scenario');
+  const next = button.nextElementSibling;
+  let p = host ? host.querySelector(':scope > .refusal') : next?.classList.contains('refusal') ? next : null;
+  if (!p) {
+    p = el('p', { class: 'refusal', role: 'alert' });
+    if (host) host.append(p);
+    else button.after(p);
+  }
+  p.textContent = message;
+  return undefined;
 }
 
 /** Runs an API call from a button: disables it meanwhile, says the server's refusal in words. */
@@ -78,11 +123,33 @@ async function act(button, f, success) {
     return r;
   } catch (e) {
     if (e instanceof ApiError && e.status === 401) return showLogin('Your session ended: log in again.');
-    toast(e instanceof ApiError ? `${e.message}` : String(e));
+    const message = e instanceof ApiError ? `${e.message}` : String(e);
+    // A refusal is a next step, not a fault of the page: logged as information.
+    console.info(`vlink: refused: ${message}`);
+    refuse(button, `Refused: ${message}${nextStepFor(message)}`);
     return undefined;
   } finally {
     if (button) button.disabled = false;
   }
+}
+
+/** What to do after a refusal the page knows how to answer. */
+function nextStepFor(message) {
+  if (/in 0 frames|tag in \d+ frames|does not see the tag|tag detected/i.test(message)) return ` ${tagWayBack()}`;
+  return '';
+}
+
+/** How to bring the tag back into the camera's view (the real cell's look motion is issue 12). */
+function tagWayBack() {
+  return 'The camera must see the tag before the angle can be measured: in the simulated cell, ask a trainer to uncover the camera, or to reset the arm to home and stage the fault again (Trainer tab); on a real cell, bring the tool back into the camera\'s view with the arm\'s own pendant, then recover the angle again.';
+}
+
+/** A number from a field, or an Error naming the field when it is empty or not a number. */
+function numberFrom(input, name) {
+  const text = String(input.value).trim();
+  const v = Number(text);
+  if (text === '' || !Number.isFinite(v)) throw new Error(`${name} is ${text === '' ? 'empty' : `not a number ("${text}")`}: enter a number`);
+  return v;
 }
 
 // ---------- login ----------
@@ -125,6 +192,9 @@ async function startConsole(me) {
     if (!scene.robot) scene.load(urdf);
     S.scenarios = scen;
     scene.setPoints(scen.points_m);
+    // A plan that arrived before the view had loaded is drawn now (a reload, a second tablet).
+    if (S.plan) showPlan(S.plan);
+    scene.frame();
     renderScenarios();
     if (S.state) onState(S.state, true);
   } catch (e) {
@@ -152,6 +222,11 @@ $('#logout').addEventListener('click', async () => {
 
 // ---------- e-stop: every role, every state, one tap ----------
 $('#estop').addEventListener('click', async () => {
+  if (!S.me) {
+    // The server takes stops from logged-in users only (nobody on the network can stop a line).
+    $('#login-error').textContent = 'E-STOP NOT SENT: log in first to stop the arm from here. To stop it now, use the cell\'s hardware stop.';
+    return;
+  }
   try {
     await api('POST', '/api/estop');
     toast('E-stop: the arm is stopped and holds.', 'ok');
@@ -211,12 +286,47 @@ function believedJoints(doc) {
   return q;
 }
 
+/**
+ * A server that restarted keeps its calibrations, plans and audit but not the fault, the angle or
+ * the current plan: say so, with what this page was showing, rather than quietly show "Normal".
+ */
+function noticeRestart(prev, doc) {
+  const was = prev?.workflow;
+  const lost = [];
+  if (was?.confirmed_joint || was?.suspected_joint) lost.push(`the fault on joint ${was.confirmed_joint || was.suspected_joint}`);
+  if (was?.recovery) lost.push(`the recovered angle (${fmt(was.recovery.angle_deg, 2)}°)`);
+  if (was?.current_plan) lost.push(was.current_plan);
+  const at = new Date(doc.server.started_unix * 1000).toLocaleTimeString();
+  const b = $('#restart-notice');
+  b.replaceChildren(
+    el('span', {}, `The server restarted at ${at}. ${lost.length ? `What this page showed before is gone: ${lost.join(', ')}. ` : ''}`
+      + 'The cell shows what the server knows now; the audit keeps what was done. A fault still present is detected again.'),
+    button('Understood', { id: 'restart-ok' }, () => (b.hidden = true)));
+  b.hidden = false;
+}
+
+let auditRecords = null;
 function onState(doc, force) {
+  const prev = S.state;
   S.state = doc;
   const wf = doc.workflow || {};
+  const started = doc.server?.started_unix;
+  if (started !== undefined) {
+    if (S.serverStarted !== undefined && S.serverStarted !== started) {
+      noticeRestart(prev, doc);
+      S.plan = null;
+      S.planId = undefined;
+    }
+    S.serverStarted = started;
+  }
+  // The audit is reloaded when the database moved (pushed on this socket, never polled).
+  if (doc.server && doc.server.records !== auditRecords) {
+    auditRecords = doc.server.records;
+    if (!$('.tab[data-tab="audit"]').hidden) loadAudit();
+  }
   const phaseEl = $('#phase');
   // A plan that failed validation has a state of its own on screen: refused, not "previewed".
-  const refused = wf.phase === 'plan_previewed' && S.plan && S.planId === wf.current_plan && S.plan.ok === false;
+  const refused = planRefused(wf);
   const shownPhase = refused ? 'plan_refused' : wf.phase || '';
   const phaseText = (refused ? 'Plan refused' : PHASES.find(([p]) => p === wf.phase)?.[1] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
   // 25 messages a second: touch the DOM only when something changed.
@@ -230,6 +340,13 @@ function onState(doc, force) {
   }
   renderJoints(doc);
   renderProgress(doc);
+  renderTagWatch(doc);
+  const lens = $('#sim-lens');
+  const covered = String(!!doc.camera?.lens_covered);
+  if (lens.getAttribute('aria-pressed') !== covered) {
+    lens.setAttribute('aria-pressed', covered);
+    lens.textContent = covered === 'true' ? 'Uncover the camera' : 'Cover the camera';
+  }
   // What a card shows: it is rebuilt when any of these changes (a calibration stored, say).
   const key = `${wf.phase}|${wf.epoch}|${wf.current_plan}|${S.me?.role}|${doc.joints.estopped}|${wf.calibration?.method ?? ''}|${wf.calibration?.rms_px ?? ''}`;
   if (force || key !== S.shownKey) {
@@ -237,16 +354,41 @@ function onState(doc, force) {
     renderSteps(wf);
     renderAction(doc);
     if (wf.current_plan !== S.planId) loadPlan(wf.current_plan);
-    if (!$('.tab[data-tab="audit"]').hidden) loadAudit();
+    showPreview(wf);
   }
+}
+
+/** Frames without the tag before the page warns (the camera runs at about 30 per second). */
+const TAG_LOST_FRAMES = 15;
+
+/**
+ * While a plan runs, and on the cards that need the camera, a warning as soon as the camera has
+ * lost the tag: the verification needs it, and the angle cannot be measured without it.
+ */
+function renderTagWatch(doc) {
+  const w = $('#tag-watch');
+  if (!w) return;
+  const lost = doc.camera?.frames_without_tag ?? 0;
+  const phase = doc.workflow?.phase;
+  const show = lost >= TAG_LOST_FRAMES;
+  const text = !show ? '' : phase === 'executing'
+    ? `The camera has lost the tag (${lost} frames): the run can only be verified if the camera sees it again. If the tool is leaving the camera's view, E-STOP.`
+    : `The camera does not see the tag (${lost} frames). ${tagWayBack()}`;
+  if (w.textContent !== text) w.textContent = text;
+  w.hidden = !show;
+}
+
+function planRefused(wf) {
+  return wf.phase === 'plan_previewed' && S.plan && S.planId === wf.current_plan && S.plan.ok === false;
 }
 
 function renderSteps(wf) {
   const idx = PHASES.findIndex(([p]) => p === wf.phase);
+  const refused = planRefused(wf);
   $('#steps').replaceChildren(
-    ...PHASES.map(([p, name], i) =>
-      el('li', { class: i < idx ? 'done' : i === idx ? 'now' : '' }, name),
-    ),
+    ...PHASES.map(([p, name], i) => (refused && p === 'plan_previewed'
+      ? el('li', { class: 'now refused' }, 'Plan refused')
+      : el('li', { class: i < idx ? 'done' : i === idx ? 'now' : '' }, name))),
     ...(wf.phase === 'aborted' ? [el('li', { class: 'now aborted' }, 'Aborted')] : []),
   );
 }
@@ -278,7 +420,13 @@ function renderJoints(doc) {
     tr.className = confirmed ? 'confirmed' : suspected ? 'suspected' : '';
     // The suspected joint can be confirmed from here too (technicians, while a fault is suspected).
     const canConfirm = wf.phase === 'fault_suspected' && isTech();
-    const label = confirmed ? 'confirmed broken' : suspected && !canConfirm ? 'suspected' : '';
+    // A broken joint's encoder reading is not its angle: beside it, the angle the camera
+    // recovered, and whether the technician accepted it (what plans are made with).
+    const r = wf.recovery;
+    const angle = confirmed && r && r.joint === i + 1
+      ? ` · camera: ${fmt(r.angle_deg, 2)}° ${r.accepted ? '(accepted, used for plans)' : '(recovered, not accepted)'}`
+      : confirmed ? ' · angle not recovered yet' : '';
+    const label = confirmed ? `confirmed broken (encoder dead)${angle}` : suspected && !canConfirm ? 'suspected' : '';
     const want = canConfirm ? `confirm-${i + 1}` : label;
     if (c[4].dataset.shown !== want) {
       c[4].dataset.shown = want;
@@ -348,7 +496,7 @@ function renderAction(doc) {
       }
       break;
     case 'calibrated':
-      parts.push(el('h2', {}, `Recover joint ${wf.confirmed_joint}'s angle`),
+      parts.push(el('h2', {}, `Recover joint ${wf.confirmed_joint}'s angle`), tagWatch(),
         el('p', {}, `The camera's next 30 frames, through the ${calText}, fit the locked angle.`));
       parts.push(techOnly(button('Recover the angle', { class: 'primary big', id: 'do-recover' },
         (e) => act(e.target, () => api('POST', '/api/recovery')))));
@@ -379,12 +527,12 @@ function renderAction(doc) {
           (b) => act(b, () => api('POST', `/api/plans/${wf.current_plan}/execute`))))));
       break;
     case 'executing':
-      parts.push(el('h2', {}, `Executing ${wf.current_plan}`), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
+      parts.push(el('h2', {}, `Executing ${wf.current_plan}`), tagWatch(), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
         el('p', { id: 'progress-text', class: 'mono' }), el('p', {}, 'Tap E-STOP to stop the arm at once.'));
       break;
     case 'verified': {
       const v = wf.verification || {};
-      parts.push(el('h2', { class: 'good' }, 'Verified: the camera agrees the arm ran the plan to its end'),
+      parts.push(el('h2', { class: 'good' }, 'Verified: the camera agrees the arm ran the plan to its end'), tagWatch(),
         el('p', {}, `The camera saw the tag in ${v.frames} frames of the execution; it was ${fmt(v.median_px, 1)} px (median, worst ${fmt(v.max_px, 1)} px) from where the calibration and the recovered angle put it, and the tool ${fmt(v.tool_vs_model_mm, 1)} mm (median) from where the model does (tolerance ${fmt(v.tolerance_mm, 0)} mm).`),
         el('p', { id: 'verified-end' }, `The arm ended on the plan's last waypoint (${fmt(v.end_joint_error_deg, 3)}°), the tool ${fmt(v.end_error_mm, 1)} mm from that waypoint's target by the model`
           + (Number.isFinite(v.end_camera_error_mm) ? `; the camera puts it ${fmt(v.end_camera_error_mm, 1)} mm from it.` : '; the camera does not see the tag there.')));
@@ -392,7 +540,9 @@ function renderAction(doc) {
       break;
     }
     case 'aborted':
-      parts.push(el('h2', { class: 'warn' }, 'Aborted'), el('p', {}, wf.abort_reason || 'The plan was stopped.'));
+      parts.push(el('h2', { class: 'warn' }, 'Aborted'), el('p', {}, wf.abort_reason || 'The plan was stopped.'), tagWatch());
+      // The camera lost the tag for the whole run: measuring again needs it back first.
+      if (/tag in 0 frames/.test(wf.abort_reason || '')) parts.push(el('p', { id: 'tag-way-back' }, tagWayBack()));
       parts.push(...nextMove());
       break;
     default:
@@ -412,8 +562,14 @@ function renderAction(doc) {
   }
   keepOffTheHold(box);
   renderProgress(doc);
+  renderTagWatch(doc);
   const rc = box.querySelector('.recovery-chart');
   if (rc && wf.recovery?.history?.length) recoveryChart(rc, wf.recovery.history);
+}
+
+/** The place of the camera's warning on a card (filled by renderTagWatch at each state). */
+function tagWatch() {
+  return el('p', { id: 'tag-watch', class: 'warn', role: 'status', hidden: true });
 }
 
 function recoveryView(wf) {
@@ -436,7 +592,10 @@ function xyzInputs(name, value) {
     ...['x', 'y', 'z'].map((a, i) => el('label', {}, a, el('input', { type: 'number', step: '0.001', inputmode: 'decimal', value: String(value?.[i] ?? 0), dataset: { axis: String(i) } }))));
 }
 
+/** The task the form starts from: the current plan's (as the server keeps it), this page's last, or A to C. */
 function defaultTask() {
+  const planned = S.plan && S.plan.id === S.state?.workflow?.current_plan ? S.plan.plans.request : null;
+  if (planned) return planned;
   if (S.task) return S.task;
   const p = S.scenarios?.points_m;
   return { task: 'pick_and_place', pick_m: p?.A || [0.16, -0.25, 0.02], place_m: p?.C || [-0.16, -0.5, 0.03] };
@@ -449,7 +608,7 @@ function planForm() {
   const pick = xyzInputs('pick', t.pick_m || defaultTask().pick_m);
   const place = xyzInputs('place', t.place_m || [-0.16, -0.5, 0.03]);
   const target = xyzInputs('target', t.target_m || [0.2, -0.45, 0.02]);
-  const speed = el('input', { id: 'plan-speed', type: 'number', min: '1', max: '100', step: '1', value: '10', inputmode: 'numeric' });
+  const speed = el('input', { id: 'plan-speed', type: 'number', min: '1', max: '100', step: '1', value: String(Math.round((t.speed_scale ?? 0.1) * 100)), inputmode: 'numeric' });
   const sync = () => {
     const p2p = kind.value === 'point_to_point';
     pick.hidden = p2p;
@@ -470,12 +629,17 @@ function planForm() {
     setXyz(target, sc.task.target_m);
     sync();
   });
-  const read = (fs) => [...fs.querySelectorAll('input')].map((i) => Number(i.value));
+  const read = (fs) => [...fs.querySelectorAll('input')].map((i, k) => numberFrom(i, `${fs.dataset.name} ${'xyz'[k]}`));
   const submit = button('Preview plan', { class: 'primary big', id: 'do-plan' }, (e) => {
-    const body = kind.value === 'point_to_point'
-      ? { task: 'point_to_point', target_m: read(target) }
-      : { task: 'pick_and_place', pick_m: read(pick), place_m: read(place) };
-    body.speed_scale = Number(speed.value) / 100;
+    let body;
+    try {
+      body = kind.value === 'point_to_point'
+        ? { task: 'point_to_point', target_m: read(target) }
+        : { task: 'pick_and_place', pick_m: read(pick), place_m: read(place) };
+      body.speed_scale = numberFrom(speed, 'The speed') / 100;
+    } catch (err) {
+      return refuse(e.target, err.message);
+    }
     S.task = body;
     return act(e.target, () => api('POST', '/api/plans', body));
   });
@@ -602,9 +766,10 @@ for (const type of ['click', 'mouseup', 'touchend']) {
  */
 function suggestion(doc) {
   const pts = S.scenarios?.points_m;
-  // The task this page asked for (another page's refused plan is taken for a pick-and-place).
-  const speed = S.task?.speed_scale ?? 0.1;
-  const pickPlace = (S.task?.task ?? 'pick_and_place') === 'pick_and_place';
+  // The task as the server keeps it with the plan (whichever tablet asked for it).
+  const asked = doc.plans.request || S.task;
+  const speed = asked?.speed_scale ?? 0.1;
+  const pickPlace = (asked?.task ?? 'pick_and_place') === 'pick_and_place';
   if (!pts?.A || !pts?.B || !pickPlace) {
     return [el('p', { id: 'plan-suggestion' }, 'No task within 5 cm of this one validates: move the target nearer the base, or lower the speed, and plan again.')];
   }
@@ -634,13 +799,23 @@ function keepOffTheHold(box) {
 /** Approve is hold-to-confirm: 1.5 s of pressure, and it names what it approves. */
 function holdButton(doc) {
   const short = doc.hash.slice(0, 12);
-  const what = S.task?.task === 'point_to_point' ? 'point to point' : 'pick and place';
+  const what = (doc.plans.request || S.task)?.task === 'point_to_point' ? 'point to point' : 'pick and place';
   const fill = el('span', { class: 'fill' });
   const label = el('span', { class: 'label' }, `Hold to approve ${doc.id} (${what}, hash ${short})`);
   const b = el('button', { type: 'button', class: 'hold big', id: 'do-approve', dataset: { hash: doc.hash } }, fill, label);
   let timer = null;
   let pointer = null;
+  let since = 0;
   const cancel = () => {
+    if (timer && performance.now() - since < HOLD_MS) {
+      // Let go early: nothing approved, and the button says how it works.
+      let hint = b.parentElement?.querySelector('.hold-hint');
+      if (!hint && b.parentElement) {
+        hint = el('p', { class: 'hold-hint warn', role: 'status' });
+        b.after(hint);
+      }
+      if (hint) hint.textContent = `Not approved: keep holding for ${HOLD_MS / 1000} s, until the bar is full.`;
+    }
     clearTimeout(timer);
     timer = null;
     b.classList.remove('holding');
@@ -649,6 +824,7 @@ function holdButton(doc) {
     ev.preventDefault();
     if (timer || b.disabled) return;
     pointer = ev.pointerId ?? null;
+    since = performance.now();
     b.classList.add('holding');
     timer = setTimeout(async () => {
       timer = null;
@@ -692,7 +868,7 @@ async function loadPlan(id) {
     if (S.planId !== id) return;
     S.plan = doc;
     showPlan(doc);
-    if (S.state) renderAction(S.state);
+    if (S.state) onState(S.state, true);
   } catch (e) {
     toast(`Plan ${id}: ${e.message}`);
   }
@@ -709,9 +885,22 @@ function showPlan(doc) {
   );
   const visible = !$('.tab[data-tab="plan"]').hidden;
   if (visible) drawPlanCharts();
-  const wps = adapted.waypoints;
-  $('#scrub').hidden = wps.length < 2;
   setScrub(0);
+  if (S.state) showPreview(S.state.workflow || {});
+}
+
+/**
+ * The preview (the ghost arm and its Play bar) is for deciding: shown while a plan is previewed
+ * or approved, gone while it runs and after, when the live arm is what to watch.
+ */
+function showPreview(wf) {
+  const deciding = ['plan_previewed', 'approved'].includes(wf.phase) && S.plan && S.planId === wf.current_plan
+    && S.plan.plans.adapted.waypoints.length >= 2;
+  if ($('#scrub').hidden !== !deciding) $('#scrub').hidden = !deciding;
+  if (!deciding) {
+    if (playing) stopPlaying();
+    if (scene?.ghost?.visible) scene.setGhost(null);
+  } else if (scene?.ghost && !scene.ghost.visible) setScrub(Number($('#scrub-t').value) / 1000);
 }
 
 function drawPlanCharts() {
@@ -749,10 +938,14 @@ function setScrub(fraction) {
 }
 
 $('#scrub-t').addEventListener('input', (e) => {
-  playing = false;
+  stopPlaying();
   setScrub(Number(e.target.value) / 1000);
 });
 let playing = false;
+function stopPlaying() {
+  playing = false;
+  $('#play').textContent = 'Play';
+}
 $('#play').addEventListener('click', () => {
   const wps = S.plan?.plans.adapted.waypoints;
   if (!wps?.length) return;
@@ -798,11 +991,21 @@ $('#fault-form').addEventListener('submit', (ev) => {
   ev.preventDefault();
   const joint = Number($('#fault-joint').value);
   const kind = $('#fault-kind').value;
-  const v = Number($('#fault-angle').value);
+  let v;
+  try {
+    v = numberFrom($('#fault-angle'), kind === 'locked' ? 'The angle' : 'The offset');
+  } catch (err) {
+    return refuse(ev.submitter, err.message);
+  }
   const body = kind === 'locked' ? { joint, kind, angle_deg: v } : { joint, kind, offset_deg: v };
   act(ev.submitter, () => api('POST', '/api/faults', body), `Fault staged on joint ${joint}.`);
 });
 $('#fault-clear').addEventListener('click', (e) => act(e.target, () => api('DELETE', '/api/faults'), 'Fault cleared.'));
+// A trainer's exercise: the simulated camera loses the tag (as under a hand) until uncovered.
+$('#sim-lens').addEventListener('click', (e) => {
+  const covered = !S.state?.camera?.lens_covered;
+  act(e.target, () => api('POST', '/api/sim/camera', { covered }), covered ? 'The simulated camera is covered: it sees no tag.' : 'The simulated camera is uncovered.');
+});
 $('#sim-reset').addEventListener('click', (e) => act(e.target, () => api('POST', '/api/sim/reset'), 'The simulated arm is back at home, with no fault.'));
 
 function renderScenarios() {
@@ -827,7 +1030,7 @@ $('#sweep-run').addEventListener('click', async (e) => {
     if (!byJoint.has(c.joint)) byJoint.set(c.joint, new Map());
     byJoint.get(c.joint).set(Math.round(c.angle_deg), c);
   }
-  const detail = el('p', { class: 'sweep-detail muted' }, `Tap a cell for its reason. ${r.cells.filter((c) => c.success).length} of ${r.cells.length} succeed; computed in ${fmt(r.secs, 2)} s.`);
+  const detail = el('p', { class: 'sweep-detail', role: 'status' }, `Tap a cell for its reason. ${r.cells.filter((c) => c.success).length} of ${r.cells.length} succeed; computed in ${fmt(r.secs, 2)} s.`);
   const table = el('table', { class: 'heat' },
     el('thead', {}, el('tr', {}, el('th', {}, 'joint \\ angle'), ...angles.map((a) => el('th', {}, `${a}°`)))),
     el('tbody', {}, ...[...byJoint.entries()].map(([j, row]) => el('tr', {}, el('th', {}, `${j}`),
@@ -836,25 +1039,71 @@ $('#sweep-run').addEventListener('click', async (e) => {
         if (!c) return el('td');
         const paper = c.paper_success === null || c.paper_success === undefined ? '' : c.paper_success ? 'paper ✓' : 'paper ✗';
         return el('td', { class: c.success ? 'ok' : 'fail', title: c.reason, dataset: { joint: String(j), angle: String(a) },
-          on: { click: () => (detail.textContent = `Joint ${j} at ${a}°: ${c.success ? 'succeeds' : c.reason}${paper ? ` (${paper})` : ''}`) } },
+          on: { click: () => {
+            detail.textContent = `Joint ${j} at ${a}°: ${c.success ? 'succeeds' : c.reason}${paper ? ` (${paper})` : ''}`;
+            detail.scrollIntoView({ block: 'nearest' });
+          } } },
         el('span', {}, c.success ? '✓' : '✗'), paper ? el('small', {}, paper) : null);
       })))));
-  $('#sweep').replaceChildren(table, detail);
+  // The reason is above the table: a tap on any cell shows it where the eye already is.
+  $('#sweep').replaceChildren(detail, table);
 });
 
 // ---------- audit ----------
+const AUDIT_WORDS = {
+  login: 'logged in',
+  logout: 'logged out',
+  user_added: 'added a user',
+  fault_staged: 'staged a fault',
+  fault_cleared: 'cleared the fault',
+  sim_reset: 'reset the simulated arm',
+  fault_suspected: 'suspected a fault',
+  joint_confirmed: 'confirmed the broken joint',
+  calibrated: 'calibrated hand-eye',
+  calibration_reused: 'reused the calibration',
+  angle_recovered: 'recovered the angle',
+  angle_accepted: 'accepted the angle',
+  plan_previewed: 'previewed a plan',
+  plan_approved: 'approved a plan',
+  plan_approval_withdrawn: 'withdrew an approval',
+  plan_executing: 'started a plan',
+  plan_aborted: 'aborted a plan',
+  verified: 'verified the run',
+  verification_failed: 'found the run not verified',
+  estop: 'pressed E-STOP',
+  estop_released: 'released the e-stop',
+};
+const words = (key) => AUDIT_WORDS[key] || String(key).replace(/_/g, ' ');
+
+/** An audit entry's detail in words: JSON becomes "name value" pairs, flags become words. */
+function detailWords(detail) {
+  const text = String(detail ?? '');
+  if (/^[[{]/.test(text)) {
+    try {
+      const v = JSON.parse(text);
+      if (v && typeof v === 'object' && !Array.isArray(v)) {
+        return Object.entries(v).filter(([, x]) => x !== null && typeof x !== 'object')
+          .map(([k, x]) => `${k.replace(/_/g, ' ')}: ${typeof x === 'number' ? fmt(x, Number.isInteger(x) ? 0 : 2) : x === true ? 'yes' : x === false ? 'no' : x}`)
+          .join('; ');
+      }
+    } catch {
+      // Not JSON after all: shown as it is.
+    }
+  }
+  return text.replace(/\bok=true\b/, 'passes validation').replace(/\bok=false\b/, 'refused by validation').replace(/\+-/g, '±');
+}
+
 async function loadAudit() {
   try {
     const r = await api('GET', '/api/audit');
-    $('#audit-rows').replaceChildren(...r.entries.slice(0, 200).map((e) => el('tr', {},
+    $('#audit-rows').replaceChildren(...r.entries.slice(0, 200).map((e) => el('tr', { dataset: { action: e.action } },
       el('td', { class: 'mono' }, new Date(e.t_unix * 1000).toLocaleTimeString()),
-      el('td', {}, `${e.user} (${e.role})`), el('td', {}, e.action),
-      el('td', {}, e.detail + (e.plan_hash ? ` · ${e.plan_hash.slice(0, 12)}` : '')))));
+      el('td', {}, `${e.user} (${e.role})`), el('td', {}, words(e.action)),
+      el('td', {}, detailWords(e.detail) + (e.plan_hash ? ` · plan hash ${e.plan_hash.slice(0, 12)}` : '')))));
   } catch (e) {
     if (e instanceof ApiError && e.status === 401) showLogin('Your session ended: log in again.');
   }
 }
-$('#audit-refresh').addEventListener('click', loadAudit);
 
 // ---------- start ----------
 window.addEventListener('error', (e) => window.vlink.stats.errors.push(String(e.message)));

@@ -14,7 +14,7 @@ export class FrameDrawer {
     this.overlay = null;
     this.pending = null; // [overlay, blob] waiting to be decoded
     this.decoding = false;
-    this.stats = { frames: 0, drawn: 0, lastSeq: -1, firstFrameAbs: null, ageMs: null };
+    this.stats = { frames: 0, drawn: 0, lastSeq: -1, firstFrameAbs: null, lastDrawnAbs: null, ageMs: null };
     this.ages = []; // frame ages at draw, ms, not yet reported
     this.window = []; // draw times of the last second
   }
@@ -61,6 +61,7 @@ export class FrameDrawer {
     const now = absNow();
     this.stats.drawn += 1;
     if (this.stats.firstFrameAbs === null) this.stats.firstFrameAbs = now;
+    this.stats.lastDrawnAbs = now;
     if (overlay) {
       this.stats.lastSeq = overlay.seq;
       if (overlay.t_unix) {

@@ -93,7 +93,7 @@ export class CameraView {
 
   take(r) {
     const s = this.stats;
-    Object.assign(s, { frames: r.frames, drawn: r.drawn, lastSeq: r.lastSeq, ageMs: r.ageMs, fps: r.fps });
+    Object.assign(s, { frames: r.frames, drawn: r.drawn, lastSeq: r.lastSeq, ageMs: r.ageMs, fps: r.fps, lastDrawnAbs: r.lastDrawnAbs });
     if (r.firstFrameAbs !== null && s.firstFrameMs === null) {
       s.firstFrameMs = r.firstFrameAbs - this.openedAbs; // since the view was made
       s.firstFrameSinceLoadMs = r.firstFrameAbs - performance.timeOrigin; // since the page began to load
@@ -115,6 +115,15 @@ export class CameraView {
   updateLabel() {
     if (this.stats.drawn === 0) {
       this.label.textContent = 'no frames yet';
+      return;
+    }
+    // The picture's age keeps counting when nothing arrives (the server down, the camera dead):
+    // a frozen picture says how old it is, in red.
+    const sinceMs = this.stats.lastDrawnAbs === null ? 0 : performance.timeOrigin + performance.now() - this.stats.lastDrawnAbs;
+    const stale = sinceMs > 1500;
+    this.label.dataset.stale = String(stale);
+    if (stale) {
+      this.label.textContent = `no new frame for ${(sinceMs / 1000).toFixed(0)} s · the picture is old (frame ${this.stats.lastSeq})`;
       return;
     }
     const age = this.stats.ageMs === null ? '' : ` · ${Math.max(0, this.stats.ageMs).toFixed(0)} ms old`;

@@ -53,6 +53,25 @@ export function jointsChart(el, plan) {
   });
 }
 
+/**
+ * An angle series (deg) without its jumps at +-180: each sample is taken on the turn nearest the
+ * one before, so a roll about 180 deg draws as the smooth curve it is, not a square wave.
+ * Nulls are kept (and do not reset the turn).
+ */
+export function unwrapDeg(series) {
+  let last = null;
+  return series.map((v) => {
+    if (v === null || v === undefined || !Number.isFinite(v)) return null;
+    if (last === null) {
+      last = v;
+      return v;
+    }
+    const u = v + 360 * Math.round((last - v) / 360);
+    last = u;
+    return u;
+  });
+}
+
 /** The tool's roll, pitch, yaw along the adapted (solid) and unadapted (dashed) plans. */
 export function rpyChart(el, adapted, unadapted) {
   const wa = adapted.waypoints;
@@ -72,12 +91,17 @@ export function rpyChart(el, adapted, unadapted) {
   const data = [wa.map((w) => w.t_secs)];
   names.forEach((n, k) => {
     series.push({ label: `${n} adapted`, stroke: colours[k] });
-    data.push(wa.map((w) => w.tool_rpy_deg[k]));
+    data.push(unwrapDeg(wa.map((w) => w.tool_rpy_deg[k])));
   });
   if (wu.length) {
     names.forEach((n, k) => {
       series.push({ label: `${n} unadapted`, stroke: colours[k], dash: [6, 4] });
-      data.push(wa.map((w) => at(wu, w.t_secs, k)));
+      // Unwrapped onto the adapted curve's turn at the start, so the two are comparable.
+      const u = unwrapDeg(wa.map((w) => at(wu, w.t_secs, k)));
+      const a0 = data[1 + k][0];
+      const u0 = u.find((x) => x !== null);
+      const shift = a0 === null || a0 === undefined || u0 === undefined ? 0 : 360 * Math.round((a0 - u0) / 360);
+      data.push(u.map((x) => (x === null ? null : x + shift)));
     });
   }
   return lineChart(el, { xLabel: 't (s)', yLabel: 'deg', series, data });

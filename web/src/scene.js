@@ -10,6 +10,30 @@ import * as THREE from 'three';
 import { OrbitControls } from 'three/examples/jsm/controls/OrbitControls.js';
 import URDFLoader from 'urdf-loader';
 
+/** A letter on a round white tag, always facing the viewer, about 7 cm tall. */
+function textSprite(text) {
+  const c = document.createElement('canvas');
+  c.width = 64;
+  c.height = 64;
+  const g = c.getContext('2d');
+  g.fillStyle = 'rgba(255,255,255,0.92)';
+  g.beginPath();
+  g.arc(32, 32, 30, 0, 2 * Math.PI);
+  g.fill();
+  g.strokeStyle = '#334155';
+  g.lineWidth = 4;
+  g.stroke();
+  g.fillStyle = '#0f172a';
+  g.font = 'bold 40px sans-serif';
+  g.textAlign = 'center';
+  g.textBaseline = 'middle';
+  g.fillText(text, 32, 34);
+  const sprite = new THREE.Sprite(new THREE.SpriteMaterial({ map: new THREE.CanvasTexture(c), depthTest: false }));
+  sprite.scale.set(0.07, 0.07, 0.07);
+  sprite.renderOrder = 2;
+  return sprite;
+}
+
 export const PATH_COLOURS = { healthy: 0xe03131, unadapted: 0xf2c200, adapted: 0x1c7ed6 };
 
 export class ArmScene {
@@ -26,6 +50,8 @@ export class ArmScene {
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.target.set(0, 0.2, 0.2);
     this.controls.addEventListener('change', () => this.requestRender());
+    // An operator who orbits or zooms keeps the view they chose.
+    this.controls.addEventListener('start', () => (this.userMoved = true));
     this.controls.update();
 
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x8090a0, 2.2));
@@ -99,7 +125,66 @@ export class ArmScene {
     this.renderer.setSize(w, h, false);
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
+    if (!this.userMoved) this.frame();
     this.requestRender();
+  }
+
+  /**
+   * Frames the cell: the arm stretched up (its reach, as a sphere around the shoulder), the
+   * table's points and any paths fit the view with a margin, whatever the canvas's shape. Kept
+   * until the operator orbits or zooms.
+   */
+  frame() {
+    const box = new THREE.Box3();
+    if (this.robot) {
+      this.robot.updateMatrixWorld(true);
+      box.expandByObject(this.robot);
+      // The arm moves: as high as it can reach must fit (the ghost of a plan included), not
+      // only today's pose. Its reach is bounded by the sum of its links' lengths.
+      box.expandByPoint(new THREE.Vector3(0, 0.9 * this.reachM, 0));
+      if (this.ghost?.visible) box.expandByObject(this.ghost);
+    } else box.setFromCenterAndSize(new THREE.Vector3(0, 0.4, 0), new THREE.Vector3(1.2, 0.8, 1.2));
+    this.points.updateMatrixWorld(true);
+    this.paths.updateMatrixWorld(true);
+    if (this.points.children.length) box.expandByObject(this.points);
+    if (this.paths.children.length) box.expandByObject(this.paths);
+    const sphere = box.getBoundingSphere(new THREE.Sphere());
+    const vFov = (this.camera.fov * Math.PI) / 180;
+    const hFov = 2 * Math.atan(Math.tan(vFov / 2) * this.camera.aspect);
+    const fit = Math.min(vFov, hFov) / 2;
+    const distance = sphere.radius / Math.sin(fit);
+    const dir = new THREE.Vector3(0.75, 0.38, 0.62).normalize();
+    this.framing = true;
+    this.controls.target.copy(sphere.center);
+    this.camera.position.copy(sphere.center).addScaledVector(dir, distance);
+    this.camera.near = Math.max(0.01, distance - sphere.radius * 2);
+    this.camera.far = distance + sphere.radius * 4;
+    this.camera.updateProjectionMatrix();
+    this.controls.update();
+    this.framing = false;
+    this.requestRender();
+  }
+
+  /** Where a point of the base frame (m) falls on the canvas, in CSS pixels ({x, y, inside}). */
+  project(p) {
+    const v = new THREE.Vector3(p[0], p[1], p[2]).applyMatrix4(this.base.matrixWorld).project(this.camera);
+    const w = this.canvas.clientWidth;
+    const h = this.canvas.clientHeight;
+    return { x: ((v.x + 1) / 2) * w, y: ((1 - v.y) / 2) * h, inside: Math.abs(v.x) <= 1 && Math.abs(v.y) <= 1 && v.z < 1 };
+  }
+
+  /** The corners of the arm's box as drawn now (base frame, m): for tests of the framing. */
+  armCorners(robot = this.robot) {
+    if (!robot) return [];
+    robot.updateMatrixWorld(true);
+    const box = new THREE.Box3().setFromObject(robot);
+    const inv = this.base.matrixWorld.clone().invert();
+    const out = [];
+    for (const x of [box.min.x, box.max.x]) for (const y of [box.min.y, box.max.y]) for (const z of [box.min.z, box.max.z]) {
+      const v = new THREE.Vector3(x, y, z).applyMatrix4(inv);
+      out.push([v.x, v.y, v.z]);
+    }
+    return out;
   }
 
   /** Loads the arm from URDF text (twice: the live arm and the ghost). */
@@ -109,6 +194,7 @@ export class ArmScene {
     // Show what the arm reports, even outside its limits, rather than a clamped pose.
     for (const j of Object.values(this.robot.joints)) j.ignoreLimits = true;
     this.base.add(this.robot);
+    this.reachM = Object.values(this.robot.joints).reduce((sum, j) => sum + j.position.length(), 0);
     this.ghost = loader.parse(urdfText);
     const glass = new THREE.MeshBasicMaterial({
       color: 0x60a5fa,
@@ -121,6 +207,7 @@ export class ArmScene {
     });
     this.ghost.visible = false;
     this.base.add(this.ghost);
+    this.frame();
     this.requestRender();
   }
 
@@ -172,15 +259,26 @@ export class ArmScene {
     this.requestRender();
   }
 
-  /** The paper's points (A, B, C) on the table. */
+  /** The paper's points (A, B, C) on the table, each with its letter. */
   setPoints(points) {
     this.points.clear();
-    for (const p of Object.values(points)) {
+    this.pointsM = points;
+    for (const [name, p] of Object.entries(points)) {
       const m = new THREE.Mesh(new THREE.SphereGeometry(0.012, 12, 8), new THREE.MeshBasicMaterial({ color: 0x334155 }));
       m.position.set(p[0], p[1], p[2]);
       this.points.add(m);
+      const label = textSprite(name);
+      label.name = `label-${name}`;
+      label.position.set(p[0], p[1], p[2] + 0.06);
+      this.points.add(label);
     }
+    if (!this.userMoved) this.frame();
     this.requestRender();
+  }
+
+  /** The letters drawn at the points, with where they fall on the canvas (CSS pixels). */
+  labels() {
+    return Object.entries(this.pointsM || {}).map(([name, p]) => ({ name, drawn: !!this.points.getObjectByName(`label-${name}`), ...this.project([p[0], p[1], p[2] + 0.06]) }));
   }
 
   /** The three tool paths of a plan comparison: {healthy, unadapted, adapted}, or null. */

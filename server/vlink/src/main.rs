@@ -566,7 +566,7 @@ fn run(command: Command) -> Result<(), Failure> {
             let opts = plan_options(&p)?;
             let (c, offer) = plan::compare_with_offer(&robot, &start, &task, &locks, &opts)
                 .map_err(|e| e.to_string())?;
-            let out = wire::Comparison::new(&robot, &c, offer.as_ref(), opts.speed_scale);
+            let out = wire::Comparison::new(&robot, &task, &c, offer.as_ref(), opts.speed_scale);
             if json {
                 return print_json(&out);
             }

@@ -39,6 +39,9 @@ pub struct AppState {
     /// Password hashing is CPU work: off the async runtime, one at a time, so a flood of logins
     /// keeps a core free for the cell, the streams and the e-stop.
     pub hashing: tokio::sync::Semaphore,
+    /// When this server process started (Unix s): a page that sees it change knows the server
+    /// restarted, and that the fault, the angle and the plan it showed are gone.
+    pub started_unix: f64,
 }
 
 /// The router: one group per resource, merged.
@@ -53,7 +56,8 @@ pub fn app(state: Arc<AppState>) -> Router {
             post(api::stage_fault).delete(api::clear_fault),
         )
         .route("/api/fault/confirm", post(api::confirm_joint))
-        .route("/api/sim/reset", post(api::reset_sim));
+        .route("/api/sim/reset", post(api::reset_sim))
+        .route("/api/sim/camera", post(api::sim_camera));
     let calibration = Router::new().route("/api/calibration/hand-eye", post(api::hand_eye));
     let recovery = Router::new()
         .route(
@@ -229,6 +233,7 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         sessions,
         throttle: sessions::LoginThrottle::default(),
         hashing: tokio::sync::Semaphore::new(1),
+        started_unix: db::now_unix(),
     });
     tokio::spawn(api::watch_cell(state.clone()));
     tokio::spawn(sync_prediction(state.clone()));

@@ -247,17 +247,59 @@ pub struct Comparison {
     /// if the technician judges it fit.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub offer: Option<Offer>,
+    /// The task as it was asked, in the shape `POST /api/plans` takes: every viewer reads what
+    /// was planned from the plan itself.
+    pub request: Request,
+}
+
+/// A plan request, as `POST /api/plans` takes it.
+#[derive(Debug, Serialize)]
+pub struct Request {
+    /// "pick_and_place" or "point_to_point".
+    pub task: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pick_m: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub place_m: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_m: Option<[f64; 3]>,
+    /// The fraction of the joint limits' speeds, (0, 1].
+    pub speed_scale: f64,
+}
+
+impl Request {
+    pub fn new(task: &Task, speed_scale: f64) -> Self {
+        match *task {
+            Task::PickAndPlace { pick_m, place_m } => Self {
+                task: "pick_and_place",
+                pick_m: Some(pick_m.into()),
+                place_m: Some(place_m.into()),
+                target_m: None,
+                speed_scale,
+            },
+            Task::PointToPoint { target_m } => Self {
+                task: "point_to_point",
+                pick_m: None,
+                place_m: None,
+                target_m: Some(target_m.into()),
+                speed_scale,
+            },
+        }
+    }
 }
 
 impl Comparison {
-    /// From the engine's comparison and, when the adapted plan failed, the nearby task found.
+    /// From the engine's comparison of `task` and, when the adapted plan failed, the nearby
+    /// task found.
     pub fn new(
         robot: &Robot,
+        task: &Task,
         c: &PlanComparison,
         offer: Option<&NearbyTask>,
         speed_scale: f64,
     ) -> Self {
         Self {
+            request: Request::new(task, speed_scale),
             healthy: PlanOut::new(robot, &c.healthy),
             unadapted: PlanOut::new(robot, &c.unadapted),
             adapted: PlanOut::new(robot, &c.adapted),

@@ -82,7 +82,23 @@ pub fn state_json(state: &AppState) -> Value {
             "abort_reason": w.abort_reason,
         })
     });
-    json!({"workflow": wf.unwrap_or(Value::Null), "joints": js})
+    // The camera's latest frames: how many in a row have not shown the tag (a run that loses it
+    // is warned of before its verification fails).
+    let frames_without_tag = state
+        .cell
+        .observations
+        .lock()
+        .map(|o| o.iter().rev().take_while(|f| f.detection.is_none()).count())
+        .unwrap_or(0);
+    json!({
+        "workflow": wf.unwrap_or(Value::Null),
+        "joints": js,
+        "camera": {
+            "frames_without_tag": frames_without_tag,
+            "lens_covered": state.cell.lens_covered.load(std::sync::atomic::Ordering::Acquire),
+        },
+        "server": {"started_unix": state.started_unix, "records": state.db.writes()},
+    })
 }
 
 #[utoipa::path(
@@ -372,7 +388,56 @@ pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppErr
     let _ = state.cell.commands.send(Command::SetFault(None));
     let _ = state.cell.commands.send(Command::ResetHome);
     let _ = state.cell.commands.send(Command::ClearStop);
+    state
+        .cell
+        .lens_covered
+        .store(false, std::sync::atomic::Ordering::Release);
     Ok(Json(json!({"phase": "normal"})))
+}
+
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LensBody {
+    /// true covers the simulated camera's lens (its frames go dark: no tag), false uncovers it.
+    covered: bool,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/sim/camera",
+    tag = "faults",
+    summary = "Trainer, simulation: cover or uncover the simulated camera's lens (the tag is lost while covered)",
+    request_body = LensBody,
+    responses((status = 200, description = "done", body = Object), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = super::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+/// Trainer, simulation only: covers or uncovers the simulated camera, in any state (a camera that
+/// loses the tag mid-run is what the exercise is for). A real camera is not touched.
+pub async fn sim_camera(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<LensBody>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "covering the simulated camera")?;
+    if state.config.camera != "sim" {
+        return Err(AppError::conflict(
+            "the camera is a real one: only the simulated camera can be covered from here",
+        ));
+    }
+    {
+        let _w = state.workflow.lock().map_err(AppError::internal)?;
+        let (action, detail) = if b.covered {
+            ("camera_covered", "the simulated camera's lens covered")
+        } else {
+            ("camera_uncovered", "the simulated camera's lens uncovered")
+        };
+        audit(&state, &who, action, detail, None)?;
+        state
+            .cell
+            .lens_covered
+            .store(b.covered, std::sync::atomic::Ordering::Release);
+    }
+    Ok(Json(json!({"covered": b.covered})))
 }
 
 #[utoipa::path(
@@ -981,7 +1046,7 @@ pub async fn create_plan(
     .await
     .map_err(AppError::internal)?
     .map_err(|e| AppError::bad_request("invalid_task", e.to_string()))?;
-    let wire = crate::wire::Comparison::new(&state.robot, &c, offer.as_ref(), speed_scale);
+    let wire = crate::wire::Comparison::new(&state.robot, &task, &c, offer.as_ref(), speed_scale);
     let json = serde_json::to_value(&wire).map_err(AppError::internal)?;
     let hash = format!(
         "{:x}",

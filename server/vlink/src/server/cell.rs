@@ -105,6 +105,9 @@ pub struct CellHandle {
     pub sim: Arc<SimCell>,
     /// Set by the server from the workflow; read by the camera for each frame's overlay.
     pub prediction: watch::Sender<Option<Prediction>>,
+    /// Simulation only (a trainer's exercise): the simulated camera's lens is covered, so its
+    /// frames are dark and show no tag, as when a hand or a part hides it in a real cell.
+    pub lens_covered: Arc<std::sync::atomic::AtomicBool>,
 }
 
 fn deg(q: &Joints) -> [f64; 6] {
@@ -145,6 +148,8 @@ pub fn start(
     // The simulated time of the camera's last frame (f64 bits), for the arm to keep within
     // [`MAX_UNSEEN_SIM_SECS`] of it.
     let camera_sim_t = Arc::new(AtomicU64::new(0f64.to_bits()));
+    let lens_covered = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let cam_covered = lens_covered.clone();
     let arm_camera_t = camera_sim_t.clone();
     let simulated_camera = camera == "sim";
     let (events_tx, _) = broadcast::channel(64);
@@ -369,7 +374,9 @@ pub fn start(
                 let t_sim = state_for_cam.borrow().t_secs;
                 let q_true = *truth_rx.borrow();
                 let reading = state_for_cam.borrow().q_measured_deg.map(f64::to_radians);
-                let image = if camera == "sim" {
+                let image = if camera == "sim" && cam_covered.load(Ordering::Acquire) {
+                    vlink_vision::image::GrayImage::new(cam_sim.nominal.intrinsics.width as usize, cam_sim.nominal.intrinsics.height as usize, 14)
+                } else if camera == "sim" {
                     cam_sim.render(&q_true, &mut rng)
                 } else {
                     match source.as_mut().map(|s| s.next_frame()) {
@@ -464,6 +471,7 @@ pub fn start(
         recent,
         sim,
         prediction: prediction_tx,
+        lens_covered,
     })
 }
 

@@ -14,6 +14,9 @@ use std::sync::Mutex;
 
 pub struct Db {
     conn: Mutex<Connection>,
+    /// Bumped after every call that changed a row (an audit row comes with every action): the
+    /// state stream carries it so that pages reload the audit when it moves, without polling.
+    writes: std::sync::atomic::AtomicU64,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -143,6 +146,7 @@ impl Db {
             .map_err(|e| format!("{}: {e}", path.display()))?;
         Ok(Self {
             conn: Mutex::new(conn),
+            writes: std::sync::atomic::AtomicU64::new(0),
         })
     }
 
@@ -151,7 +155,18 @@ impl Db {
             .conn
             .lock()
             .map_err(|_| DbError("database lock poisoned".to_string()))?;
-        f(&conn).map_err(DbError::from)
+        let before = conn.total_changes();
+        let r = f(&conn).map_err(DbError::from);
+        if conn.total_changes() != before {
+            self.writes
+                .fetch_add(1, std::sync::atomic::Ordering::Release);
+        }
+        r
+    }
+
+    /// How many calls have changed the database since the server started (see `writes`).
+    pub fn writes(&self) -> u64 {
+        self.writes.load(std::sync::atomic::Ordering::Acquire)
     }
 
     pub fn add_user(&self, name: &str, role: &str, hash: &str) -> Result<(), DbError> {

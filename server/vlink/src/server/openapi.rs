@@ -25,6 +25,7 @@ pub struct ErrorBody {
         super::api::logout,
         super::api::stage_fault,
         super::api::reset_sim,
+        super::api::sim_camera,
         super::api::clear_fault,
         super::api::confirm_joint,
         super::api::hand_eye,
