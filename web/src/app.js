@@ -20,6 +20,9 @@ const PHASES = [
   ['verified', 'Verified'],
 ];
 const HOLD_MS = 1500;
+const PHASE_WORDS = Object.fromEntries([...PHASES, ['aborted', 'Aborted']]);
+/** A server's reason as a sentence: a capital first, a full stop last. */
+const sentence = (t) => (t ? `${t[0].toUpperCase()}${t.slice(1).replace(/[.\s]*$/, '.')}` : '');
 
 // What the page knows; the server's word is `state` (the /ws/state document).
 const S = {
@@ -75,7 +78,7 @@ function toast(message, kind = 'error') {
   toastTimer = setTimeout(() => (t.hidden = true), kind === 'error' ? 8000 : 3500);
 }
 
-/** Lays the toast over the header, from its left edge to the first button in its way. */
+/** Lays the toast over the header, from its left edge, short of every button in it. */
 function placeToast(t) {
   const bar = $('#console:not([hidden]) .bar');
   const r = bar?.getBoundingClientRect();
@@ -84,19 +87,19 @@ function placeToast(t) {
     t.style.setProperty('left', `${left}px`);
     t.style.setProperty('top', `${top}px`);
     t.style.setProperty('width', `${Math.max(120, width)}px`);
-    t.style.setProperty('height', `${Math.max(44, height)}px`);
+    t.style.setProperty('height', `${Math.max(32, height)}px`);
   };
-  if (!r || r.height === 0) return set(8, 8, estop.left - 20, 56);
-  const buttons = [...bar.querySelectorAll('button')].map((b) => b.getBoundingClientRect()).filter((b) => b.width > 0);
-  const left = r.left + 4;
-  const top = Math.max(0, r.top) + 4;
-  // As wide as the first row allows, then as tall as the header without reaching a button
-  // (on a phone the header wraps and "Log out" may sit on its second row).
-  let right = estop.left - 8;
-  for (const b of buttons) if (b.top < top + 44 && b.right > left) right = Math.min(right, b.left - 8);
-  let bottom = r.bottom - 4;
-  for (const b of buttons) if (b.top >= top + 44 && b.left < right && b.right > left) bottom = Math.min(bottom, b.top - 4);
-  return set(left, top, right - left, bottom - top);
+  if (!r || r.height === 0 || r.bottom < 40) return set(8, 8, estop.left - 20, 56);
+  const box = { left: r.left + 4, top: Math.max(0, r.top) + 4, right: estop.left - 8, bottom: r.bottom - 4 };
+  // Each button in the way cuts the box: from the right when there is room on its left, else
+  // from below (on a phone the header wraps and "Log out" sits on a row of its own).
+  for (const b of [...bar.querySelectorAll('button')].map((x) => x.getBoundingClientRect()).filter((x) => x.width > 0)) {
+    const hits = b.left < box.right && box.left < b.right && b.top < box.bottom && box.top < b.bottom;
+    if (!hits) continue;
+    if (b.left - 8 - box.left >= 160) box.right = b.left - 8;
+    else box.bottom = Math.min(box.bottom, b.top - 4);
+  }
+  return set(box.left, box.top, box.right - box.left, box.bottom - box.top);
 }
 
 /** Says a refusal beside the button whose call it was (replacing an earlier one there). */
@@ -126,7 +129,7 @@ async function act(button, f, success) {
     const message = e instanceof ApiError ? `${e.message}` : String(e);
     // A refusal is a next step, not a fault of the page: logged as information.
     console.info(`vlink: refused: ${message}`);
-    refuse(button, `Refused: ${message}${nextStepFor(message)}`);
+    refuse(button, `Refused: ${message.replace(/[.\s]*$/, '.')}${nextStepFor(message)}`);
     return undefined;
   } finally {
     if (button) button.disabled = false;
@@ -135,8 +138,10 @@ async function act(button, f, success) {
 
 /** What to do after a refusal the page knows how to answer. */
 function nextStepFor(message) {
-  if (/in 0 frames|tag in \d+ frames|does not see the tag|tag detected/i.test(message)) return ` ${tagWayBack()}`;
-  return '';
+  if (!/tag (was detected )?in \d+ frames|does not see the tag/i.test(message)) return '';
+  // Said once on a card: where the card already gives the way back, the refusal points to it.
+  if (document.querySelector('#tag-way-back')) return ' Bring the tag back into the camera\'s view first (above).';
+  return ` ${tagWayBack()}`;
 }
 
 /** How to bring the tag back into the camera's view (the real cell's look motion is issue 12). */
@@ -157,6 +162,7 @@ function showLogin(message = '') {
   for (const s of S.sockets) s.close();
   S.sockets = [];
   S.me = null;
+  S.lastStateAt = null;
   $('#console').hidden = true;
   $('#login').hidden = false;
   $('#login-error').textContent = message;
@@ -238,19 +244,36 @@ $('#estop').addEventListener('click', async () => {
 // ---------- the link ----------
 function link(which, up) {
   S.links[which] = up;
+  showLink();
+  if (!(S.links.state && S.links.camera) && S.me) checkSession();
+}
+
+/** State messages come 25 times a second: this long without one, the server is silent. */
+const SILENT_MS = 2000;
+
+function showLink() {
   const all = S.links.state && S.links.camera;
+  // A server that hangs keeps its sockets open and sends nothing: silence is a lost link too.
+  const silentMs = S.lastStateAt ? performance.now() - S.lastStateAt : 0;
+  const silent = all && S.me && silentMs > SILENT_MS;
   const l = $('#link');
-  l.dataset.up = String(all);
-  l.textContent = all ? 'live' : 'reconnecting';
+  const up = String(all && !silent);
+  if (l.dataset.up !== up) l.dataset.up = up;
+  const words = !all ? 'reconnecting' : silent ? 'no word' : 'live';
+  if (l.textContent !== words) l.textContent = words;
   const b = $('#banner');
+  let text = '';
   if (!all && S.me) {
-    b.hidden = false;
-    b.textContent = `Link to the server lost (${[!S.links.state && 'state', !S.links.camera && 'camera']
+    text = `Link to the server lost (${[!S.links.state && 'state', !S.links.camera && 'camera']
       .filter(Boolean)
       .join(', ')}): reconnecting by itself. What you see may be old.`;
-    checkSession();
-  } else b.hidden = true;
+  } else if (silent) {
+    text = `No word from the server for ${(silentMs / 1000).toFixed(0)} s: what you see may be old. If the arm must stop, use E-STOP or the cell's hardware stop.`;
+  }
+  if (b.textContent !== text) b.textContent = text;
+  if (b.hidden !== !text) b.hidden = !text;
 }
+setInterval(showLink, 500);
 
 let checking = false;
 async function checkSession() {
@@ -275,6 +298,9 @@ function onStateMessage(data) {
     return;
   }
   window.vlink.stats.stateMessages += 1;
+  const wasSilent = S.lastStateAt && performance.now() - S.lastStateAt > SILENT_MS;
+  S.lastStateAt = performance.now();
+  if (wasSilent) showLink();
   onState(doc, false);
 }
 
@@ -328,7 +354,7 @@ function onState(doc, force) {
   // A plan that failed validation has a state of its own on screen: refused, not "previewed".
   const refused = planRefused(wf);
   const shownPhase = refused ? 'plan_refused' : wf.phase || '';
-  const phaseText = (refused ? 'Plan refused' : PHASES.find(([p]) => p === wf.phase)?.[1] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
+  const phaseText = (refused ? 'Plan refused' : PHASE_WORDS[wf.phase] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
   // 25 messages a second: touch the DOM only when something changed.
   if (phaseEl.textContent !== phaseText || phaseEl.dataset.phase !== shownPhase) {
     phaseEl.dataset.phase = shownPhase;
@@ -373,7 +399,7 @@ function renderTagWatch(doc) {
   const show = lost >= TAG_LOST_FRAMES;
   const text = !show ? '' : phase === 'executing'
     ? `The camera has lost the tag (${lost} frames): the run can only be verified if the camera sees it again. If the tool is leaving the camera's view, E-STOP.`
-    : `The camera does not see the tag (${lost} frames). ${tagWayBack()}`;
+    : `The camera does not see the tag now (${lost} frames).${document.querySelector('#tag-way-back') ? '' : ` ${tagWayBack()}`}`;
   if (w.textContent !== text) w.textContent = text;
   w.hidden = !show;
 }
@@ -518,7 +544,7 @@ function renderAction(doc) {
       // Approve and execute are two acts. Where the approve button was (under the finger that
       // held it) stands only text; Execute sits below, takes its own fresh press, and the
       // approval can be withdrawn instead.
-      parts.push(el('h2', {}, `Plan ${wf.current_plan} approved`),
+      parts.push(el('h2', {}, `${wf.current_plan} approved`),
         el('p', { class: 'approved-note' }, 'Executing moves the arm along the adapted plan at the speed it was planned for. The e-stop stays one tap away. Lift your finger, then press Execute when the cell is clear.'));
       parts.push(techOnly(el('div', { class: 'buttons execute-row' },
         button('Withdraw approval', { id: 'do-withdraw' },
@@ -540,9 +566,9 @@ function renderAction(doc) {
       break;
     }
     case 'aborted':
-      parts.push(el('h2', { class: 'warn' }, 'Aborted'), el('p', {}, wf.abort_reason || 'The plan was stopped.'), tagWatch());
-      // The camera lost the tag for the whole run: measuring again needs it back first.
-      if (/tag in 0 frames/.test(wf.abort_reason || '')) parts.push(el('p', { id: 'tag-way-back' }, tagWayBack()));
+      parts.push(el('h2', { class: 'warn' }, 'Aborted'), el('p', {}, sentence(wf.abort_reason) || 'The plan was stopped.'), tagWatch());
+      // The camera lost the tag during the run: measuring again needs it back first.
+      if (/saw the tag in \d+ frames/.test(wf.abort_reason || '')) parts.push(el('p', { id: 'tag-way-back' }, tagWayBack()));
       parts.push(...nextMove());
       break;
     default:
@@ -661,13 +687,13 @@ function planWords(name, p) {
 function planDecision(wf) {
   const doc = S.plan;
   if (!doc || S.planId !== wf.current_plan) {
-    return [el('h2', {}, `Plan ${wf.current_plan} previewed`), el('p', { class: 'muted' }, 'Loading the plan…')];
+    return [el('h2', {}, `${wf.current_plan} previewed`), el('p', { class: 'muted' }, 'Loading the plan…')];
   }
   const a = doc.plans.adapted;
   // A refused plan says so first, with its reason, then what to do next.
   const parts = doc.ok
-    ? [el('h2', {}, `Plan ${wf.current_plan} previewed`)]
-    : [el('h2', { class: 'refused', id: 'plan-heading' }, `Plan ${wf.current_plan} refused`),
+    ? [el('h2', {}, `${wf.current_plan} previewed`)]
+    : [el('h2', { class: 'refused', id: 'plan-heading' }, `${wf.current_plan} refused`),
       el('p', { class: 'warn', id: 'refusal-reason' }, `Why: ${a.report.reasons?.[0] || 'it fails validation'}.`)];
   parts.push(el('p', {}, planWords('The adapted plan', a)));
   if (a.report.reasons?.length) parts.push(el('ul', { class: 'reasons' }, ...a.report.reasons.map((x) => el('li', {}, x))));
@@ -870,7 +896,7 @@ async function loadPlan(id) {
     showPlan(doc);
     if (S.state) onState(S.state, true);
   } catch (e) {
-    toast(`Plan ${id}: ${e.message}`);
+    toast(`${id}: ${e.message}`);
   }
 }
 
