@@ -77,6 +77,13 @@ test('a refused plan, at every size: refused in the steps, messages over no butt
     assert.equal(await page.textContent('#phase'), 'Plan refused');
     assert.equal(await page.$$eval('.steps li', (li) => li.filter((l) => l.textContent === 'Plan previewed').length), 0, 'the steps still say "Plan previewed"');
     assert.match(await page.textContent('#plan-heading'), /refused/);
+    // The 3D view holds the arm and the plan's ghost at this size too.
+    const out = await page.evaluate(() => {
+      const sc = window.vlink.scene;
+      return [sc.robot, sc.ghost].flatMap((r) => sc.armCorners(r).map((c) => sc.project(c))).filter((p) => !p.inside);
+    });
+    assert.deepEqual(out, [], `${name}: the arm or the ghost leaves the 3D view`);
+    assert.equal(await page.evaluate(() => window.vlink.scene.ghost.visible), true, `${name}: no ghost for a previewed plan`);
     await shot(page, `vp-${name}-plan-refused`);
     // The e-stop's message and the release's: over the header's words, never over a button.
     await page.tap('#estop');
