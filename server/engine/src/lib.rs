@@ -22,6 +22,7 @@ pub mod handeye;
 pub mod ik;
 pub mod paper_ik;
 pub mod plan;
+mod plan_types;
 pub mod pose;
 pub mod recover;
 pub mod rng;

@@ -2,7 +2,7 @@
 //! tool follows its path and holds its approach axis, the roll/pitch/yaw drift (the paper's
 //! Fig. 9), the duration, and pass/fail with reasons an operator can read.
 
-use crate::plan::{PlanOptions, Segment, Waypoint};
+use crate::plan_types::{PlanOptions, Segment, Waypoint};
 use crate::pose::{approach_axis, axis_angle_between, rpy_deviation};
 use crate::robot::{Robot, N_JOINTS};
 use crate::trajectory::joint_kinematics;
