@@ -5,7 +5,7 @@ use vlink_engine::robot::{Joints, N_JOINTS};
 use vlink_engine::{arms, urdf, Locks, Robot};
 
 /// Parses `a,b,c` into exactly `n` finite numbers (`n` = 0: any count >= 1).
-pub fn numbers(flag: &str, text: &str, counts: &[usize]) -> Result<Vec<f64>, String> {
+pub(crate) fn numbers(flag: &str, text: &str, counts: &[usize]) -> Result<Vec<f64>, String> {
     let mut out = Vec::new();
     for (i, part) in text.split(',').enumerate() {
         let part = part.trim();
@@ -31,8 +31,13 @@ pub fn numbers(flag: &str, text: &str, counts: &[usize]) -> Result<Vec<f64>, Str
     Ok(out)
 }
 
+/// One finite number.
+pub(crate) fn number(flag: &str, text: &str) -> Result<f64, String> {
+    Ok(numbers(flag, text, &[1])?[0])
+}
+
 /// Six actuator angles in degrees -> radians, checked against the robot's limits.
-pub fn joints_deg(flag: &str, text: &str, robot: &Robot) -> Result<Joints, String> {
+pub(crate) fn joints_deg(flag: &str, text: &str, robot: &Robot) -> Result<Joints, String> {
     let v = numbers(flag, text, &[N_JOINTS])?;
     let q: Joints = std::array::from_fn(|i| v[i].to_radians());
     robot.check_joints(&q).map_err(|e| format!("{flag}: {e}"))?;
@@ -40,13 +45,13 @@ pub fn joints_deg(flag: &str, text: &str, robot: &Robot) -> Result<Joints, Strin
 }
 
 /// A point `x,y,z` in metres.
-pub fn point_m(flag: &str, text: &str) -> Result<nalgebra::Vector3<f64>, String> {
+pub(crate) fn point_m(flag: &str, text: &str) -> Result<nalgebra::Vector3<f64>, String> {
     let v = numbers(flag, text, &[3])?;
     Ok(nalgebra::Vector3::new(v[0], v[1], v[2]))
 }
 
 /// `--lock J=DEG` flags into locks, checked against the robot.
-pub fn locks(flags: &[String], robot: &Robot) -> Result<Locks, String> {
+pub(crate) fn locks(flags: &[String], robot: &Robot) -> Result<Locks, String> {
     let mut locks = Locks::none();
     for f in flags {
         let (j, a) = f
@@ -73,7 +78,7 @@ pub fn locks(flags: &[String], robot: &Robot) -> Result<Locks, String> {
 }
 
 /// A list of joint numbers such as `1,3,5`.
-pub fn joint_list(flag: &str, text: &str) -> Result<Vec<usize>, String> {
+pub(crate) fn joint_list(flag: &str, text: &str) -> Result<Vec<usize>, String> {
     let mut out = Vec::new();
     for part in text.split(',') {
         let j: i64 = part
@@ -91,7 +96,7 @@ pub fn joint_list(flag: &str, text: &str) -> Result<Vec<usize>, String> {
 }
 
 /// The robot: a built-in arm by name, or a URDF file.
-pub fn robot(arm: &str, urdf_path: Option<&std::path::Path>) -> Result<Robot, String> {
+pub(crate) fn robot(arm: &str, urdf_path: Option<&std::path::Path>) -> Result<Robot, String> {
     if let Some(path) = urdf_path {
         let text = std::fs::read_to_string(path)
             .map_err(|e| format!("--urdf: cannot read {}: {e}", path.display()))?;
