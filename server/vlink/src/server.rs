@@ -148,14 +148,13 @@ async fn sync_prediction(state: Arc<AppState>) {
     loop {
         tick.tick().await;
         let p = match state.workflow.lock() {
-            Ok(w) => w.calibration.as_ref().map(|c| cell::Prediction {
+            Ok(w) => w.calibration().map(|c| cell::Prediction {
                 hand_eye: c.hand_eye,
                 intrinsics: c.intrinsics,
                 lock: w
-                    .recovery
-                    .as_ref()
-                    .filter(|r| Some(r.joint) == w.confirmed_joint)
-                    .map(|r| (r.joint - 1, r.angle_deg.to_radians())),
+                    .recovery()
+                    .filter(|r| Some(r.joint) == w.confirmed_joint())
+                    .map(|r| (r.joint - 1, r.angle_rad())),
             }),
             Err(_) => return,
         };
@@ -204,22 +203,25 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
             tag_size_m: config.tag_size_m,
         },
     )?;
-    let mut workflow = workflow::Workflow::new();
-    // Plan ids go on from the last stored one: an id is never given to two plans.
-    workflow.next_plan = db.last_plan_number().map_err(|e| e.to_string())? + 1;
-    if let Some(text) = db.latest_calibration().map_err(|e| e.to_string())? {
-        if let Ok(f) = serde_json::from_str::<vlink_vision::bundle::HandEyeFile>(&text) {
-            if let Ok(he) = f.hand_eye() {
-                workflow.calibration = Some(workflow::Calibration {
-                    hand_eye: he,
-                    intrinsics: f.intrinsics(&cell.sim.nominal.intrinsics),
-                    method: f.method.clone().unwrap_or_default(),
-                    rms_px: f64::NAN,
-                    uncertainty: f.uncertainty(),
-                });
-            }
-        }
-    }
+    // Plan ids go on from the last stored one (an id is never given to two plans); the latest
+    // calibration is reused.
+    let calibration = db
+        .latest_calibration()
+        .map_err(|e| e.to_string())?
+        .and_then(|text| serde_json::from_str::<vlink_vision::bundle::HandEyeFile>(&text).ok())
+        .and_then(|f| {
+            Some(workflow::Calibration {
+                hand_eye: f.hand_eye().ok()?,
+                intrinsics: f.intrinsics(&cell.sim.nominal.intrinsics),
+                method: f.method.clone().unwrap_or_default(),
+                rms_px: f64::NAN,
+                uncertainty: f.uncertainty(),
+            })
+        });
+    let workflow = workflow::Workflow::restore(
+        db.last_plan_number().map_err(|e| e.to_string())?,
+        calibration,
+    );
     let listener = tokio::net::TcpListener::bind(config.addr)
         .await
         .map_err(|e| format!("cannot listen on {}: {e}", config.addr))?;

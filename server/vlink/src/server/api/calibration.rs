@@ -1,0 +1,85 @@
+//! The hand-eye calibration: made on the healthy arm, reused once a joint is confirmed.
+
+use super::{audit, entry, S};
+use crate::server::auth::{Auth, Role};
+use crate::server::error::AppError;
+use crate::server::workflow::{Calibration, CalibrationStep};
+use axum::extract::State;
+use axum::Json;
+use serde_json::{json, Value};
+
+#[utoipa::path(
+    post,
+    path = "/api/calibration/hand-eye",
+    tag = "calibration",
+    summary = "Technician: calibrate the healthy arm, or reuse its calibration once a joint is confirmed",
+    responses((status = 200, description = "calibrated or reused", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "hand-eye calibration")?;
+    let (phase, step) = {
+        let w = state.workflow.lock().map_err(AppError::internal)?;
+        (w.phase(), w.calibration_step()?)
+    };
+    match step {
+        CalibrationStep::Run => {
+            // Run: the healthy arm's calibration poses, simulated off-line.
+            let sim = state.cell.sim.clone();
+            let result = tokio::task::spawn_blocking(move || {
+                let det = vlink_vision::detect::TagDetector::spawn(
+                    &vlink_vision::detect::DetectorConfig::default(),
+                )
+                .map_err(|e| e.to_string())?;
+                vlink_vision::evaluate::calibrate_cell(&sim, &det, 25, 7, true)
+                    .map_err(|e| e.to_string())
+            })
+            .await
+            .map_err(AppError::internal)?
+            .map_err(|e| AppError::conflict(format!("calibration failed: {e}")))?;
+            let (cal, _) = result;
+            let rec = Calibration {
+                hand_eye: cal.hand_eye,
+                intrinsics: cal.intrinsics,
+                method: cal.chosen.clone(),
+                rms_px: cal.residuals.rms_px,
+                uncertainty: cal.uncertainty.clone(),
+            };
+            let file = vlink_vision::bundle::HandEyeFile::new(
+                &cal.hand_eye,
+                Some(cal.chosen.clone()),
+                Some(&cal.intrinsics),
+                cal.uncertainty.as_ref(),
+            );
+            let text = serde_json::to_string(&file).map_err(AppError::internal)?;
+            let mut w = state.workflow.lock().map_err(AppError::internal)?;
+            w.calibrated(rec, || {
+                state
+                    .db
+                    .save_calibration(
+                        &text,
+                        &entry(
+                            &who,
+                            "calibrated",
+                            &format!("{} rms {:.3} px", cal.chosen, cal.residuals.rms_px),
+                            None,
+                        ),
+                    )
+                    .map_err(AppError::from)
+            })?;
+            Ok(Json(
+                json!({"ran": true, "method": cal.chosen, "rms_px": cal.residuals.rms_px, "phase": phase}),
+            ))
+        }
+        CalibrationStep::Reuse(_) => {
+            // Reuse the healthy arm's calibration: a broken joint cannot visit calibration poses.
+            let mut w = state.workflow.lock().map_err(AppError::internal)?;
+            let c = w.reuse_calibration(|c| {
+                audit(&state, &who, "calibration_reused", &c.method, None)
+            })?;
+            Ok(Json(
+                json!({"ran": false, "reused": c.method, "rms_px": c.rms_px, "phase": "calibrated"}),
+            ))
+        }
+    }
+}

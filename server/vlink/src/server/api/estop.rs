@@ -1,0 +1,104 @@
+//! The e-stop (every role, never refused, answered before anything is written) and its release.
+
+use super::{audit, entry, log_failed, S};
+use crate::server::auth::{Auth, Role};
+use crate::server::cell::Command;
+use crate::server::error::AppError;
+use crate::server::workflow::PlanStatus;
+use crate::server::AppState;
+use axum::extract::State;
+use axum::Json;
+use serde_json::{json, Value};
+
+#[utoipa::path(
+    post,
+    path = "/api/estop/release",
+    tag = "estop",
+    summary = "Technician: release the e-stop (nothing moves)",
+    responses((status = 200, description = "released", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+/// A technician releases the e-stop: the cell accepts commands again. Nothing moves: a plan
+/// still has to be previewed, approved and executed. Refused while nothing is stopped.
+pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "releasing the e-stop")?;
+    if !state.cell.state.borrow().estopped {
+        return Err(AppError::conflict("the arm is not e-stopped"));
+    }
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.release(|| audit(&state, &who, "estop_released", "", None))?;
+    }
+    let _ = state.cell.commands.send(Command::ClearStop);
+    let mut watch = state.cell.state.clone();
+    let _ = tokio::time::timeout(
+        std::time::Duration::from_millis(500),
+        watch.wait_for(|s| !s.estopped),
+    )
+    .await;
+    Ok(Json(
+        json!({"estopped": state.cell.state.borrow().estopped}),
+    ))
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/estop",
+    tag = "estop",
+    summary = "Every role: stop the arm now; never refused",
+    responses((status = 200, description = "stopped", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+/// Every logged-in role, never refused: the arm is told first and the answer comes once it has
+/// stopped. Its path reads only the sessions in memory and the cell's state: the workflow's
+/// lock and the database (which a login or a plan may be holding) are for the record, written
+/// after the answer.
+pub async fn estop(State(state): S, who: Auth) -> Json<Value> {
+    let _ = state.cell.commands.send(Command::EStop);
+    let mut watch = state.cell.state.clone();
+    let _ = tokio::time::timeout(
+        std::time::Duration::from_millis(500),
+        watch.wait_for(|s| s.estopped),
+    )
+    .await;
+    let stopped = state.cell.state.borrow().estopped;
+    let reason = format!("e-stop by {}", who.user);
+    // The workflow sees the stop before the answer when its lock is free, which it nearly always
+    // is (it is held for short sections); when another request holds it, the e-stop does not
+    // wait: the transition is made with the record, after the answer.
+    let applied = match state.workflow.try_lock() {
+        Ok(mut w) => Some(w.estop(&reason)),
+        Err(_) => None,
+    };
+    let st = state.clone();
+    tokio::task::spawn_blocking(move || record_estop(&st, &who, &reason, applied));
+    Json(json!({"estopped": stopped}))
+}
+
+/// The e-stop's record (and its transition, when the answer could not make it).
+fn record_estop(state: &AppState, who: &Auth, reason: &str, applied: Option<Option<String>>) {
+    let aborted = match applied {
+        Some(a) => a,
+        None => match state.workflow.lock() {
+            Ok(mut w) => w.estop(reason),
+            Err(_) => None,
+        },
+    };
+    let reason = reason.to_string();
+    let e = entry(who, "estop", aborted.as_deref().unwrap_or(""), None);
+    log_failed(
+        "the e-stop",
+        match &aborted {
+            Some(id) => state.db.set_plan_status(
+                id,
+                PlanStatus::Aborted.name(),
+                Some(&reason),
+                &[
+                    e.clone(),
+                    entry(who, "plan_aborted", &format!("{id}: {reason}"), None),
+                ],
+            ),
+            None => state.db.audit(&e.user, &e.role, &e.action, &e.detail, None),
+        },
+    );
+}

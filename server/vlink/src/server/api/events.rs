@@ -1,0 +1,62 @@
+//! The cell's events: a suspected fault, a plan stopped, a plan run to its end (verified in
+//! verify.rs).
+
+use super::log_failed;
+use super::verify::finish_execution;
+use crate::server::cell::CellEvent;
+use crate::server::db::AuditEntry;
+use crate::server::workflow::PlanStatus;
+use crate::server::AppState;
+use std::sync::Arc;
+
+/// Reacts to the cell: suspicions, the end of an execution and its verification.
+pub async fn watch_cell(state: Arc<AppState>) {
+    let mut rx = state.cell.events.subscribe();
+    loop {
+        let ev = match rx.recv().await {
+            Ok(e) => e,
+            Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(_) => return,
+        };
+        match ev {
+            CellEvent::FaultSuspected(j) => {
+                if let Ok(mut w) = state.workflow.lock() {
+                    w.suspect(j);
+                }
+                log_failed(
+                    "a suspected fault",
+                    state.db.audit(
+                        "cell",
+                        "system",
+                        "fault_suspected",
+                        &format!("joint {j}"),
+                        None,
+                    ),
+                );
+            }
+            CellEvent::ExecutionStopped(id) => {
+                let reason = "the cell stopped the plan";
+                // Unless the e-stop's record already aborted it.
+                let mine = match state.workflow.lock() {
+                    Ok(mut w) => w.execution_stopped(&id, reason),
+                    Err(_) => false,
+                };
+                if mine {
+                    log_failed(
+                        "an aborted plan",
+                        state.db.set_plan_status(
+                            &id,
+                            PlanStatus::Aborted.name(),
+                            Some(reason),
+                            &[AuditEntry::system("cell", "plan_aborted", &id)],
+                        ),
+                    );
+                }
+            }
+            CellEvent::ExecutionDone(id) => {
+                // The hold at rest can take seconds: the other events go on meanwhile.
+                tokio::spawn(finish_execution(state.clone(), id));
+            }
+        }
+    }
+}

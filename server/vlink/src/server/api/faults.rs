@@ -1,0 +1,222 @@
+//! The fault: a trainer stages, clears or resets it (simulation), covers the simulated camera;
+//! a technician confirms the broken joint.
+
+use super::{audit, check_joint, S};
+use crate::server::auth::{Auth, Role};
+use crate::server::cell::{Command, Fault};
+use crate::server::error::{finite, ApiJson, AppError};
+use axum::extract::State;
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+use vlink_engine::Locks;
+
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FaultBody {
+    /// The joint, 1 to 6.
+    #[schema(minimum = 1, maximum = 6)]
+    joint: i64,
+    /// `locked` (at `angle_deg`, its encoder dead) or `encoder_offset` (by `offset_deg`).
+    #[schema(pattern = "^(locked|encoder_offset)$")]
+    kind: String,
+    /// Where a locked joint is stuck, actuator degrees within its limits.
+    angle_deg: Option<f64>,
+    /// How far an encoder reads off, degrees within +-90.
+    #[schema(minimum = -90.0, maximum = 90.0)]
+    offset_deg: Option<f64>,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/faults",
+    tag = "faults",
+    summary = "Trainer, simulation: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}",
+    request_body = FaultBody,
+    responses((status = 200, description = "staged", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn stage_fault(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<FaultBody>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "staging a fault")?;
+    let j = check_joint(b.joint)?;
+    let robot = &state.robot;
+    let fault = match b.kind.as_str() {
+        "locked" => {
+            let a = b.angle_deg.ok_or_else(|| {
+                AppError::bad_request("missing_field", "a locked fault needs angle_deg")
+            })?;
+            finite("angle_deg", &[a])?;
+            Locks::one(robot, j, a.to_radians())
+                .map_err(|e| AppError::bad_request("outside_limits", e.to_string()))?;
+            Fault {
+                joint: j - 1,
+                locked_at: Some(a.to_radians()),
+                offset: None,
+            }
+        }
+        "encoder_offset" => {
+            let o = b.offset_deg.ok_or_else(|| {
+                AppError::bad_request("missing_field", "an encoder_offset fault needs offset_deg")
+            })?;
+            finite("offset_deg", &[o])?;
+            if o.abs() > 90.0 {
+                return Err(AppError::bad_request(
+                    "out_of_range",
+                    "offset_deg must be within +-90",
+                ));
+            }
+            Fault {
+                joint: j - 1,
+                locked_at: None,
+                offset: Some(o.to_radians()),
+            }
+        }
+        other => {
+            return Err(AppError::bad_request(
+                "unknown_kind",
+                format!("kind '{other}' is not locked or encoder_offset"),
+            ))
+        }
+    };
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.stage_fault(fault, || {
+            audit(
+                &state,
+                &who,
+                "fault_staged",
+                &format!("joint {j} {}", b.kind),
+                None,
+            )
+        })?;
+    }
+    let _ = state.cell.commands.send(Command::SetFault(Some(fault)));
+    Ok(Json(json!({"staged": {"joint": j, "kind": b.kind}})))
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/sim/reset",
+    tag = "faults",
+    summary = "Trainer, simulation: clear the fault and put the arm at home",
+    responses((status = 200, description = "reset", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+/// Trainer, simulation only: clears any fault and puts the simulated arm back at home, so that
+/// a scenario starts where the paper's do. Refused while a plan is approved or executing.
+pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "resetting the simulation")?;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.reset_sim(|| audit(&state, &who, "sim_reset", "arm at home, no fault", None))?;
+    }
+    let _ = state.cell.commands.send(Command::SetFault(None));
+    let _ = state.cell.commands.send(Command::ResetHome);
+    let _ = state.cell.commands.send(Command::ClearStop);
+    state
+        .cell
+        .lens_covered
+        .store(false, std::sync::atomic::Ordering::Release);
+    Ok(Json(json!({"phase": "normal"})))
+}
+
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LensBody {
+    /// true covers the simulated camera's lens (its frames go dark: no tag), false uncovers it.
+    covered: bool,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/sim/camera",
+    tag = "faults",
+    summary = "Trainer, simulation: cover or uncover the simulated camera's lens (the tag is lost while covered)",
+    request_body = LensBody,
+    responses((status = 200, description = "done", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+/// Trainer, simulation only: covers or uncovers the simulated camera, in any state (a camera that
+/// loses the tag mid-run is what the exercise is for). A real camera is not touched.
+pub async fn sim_camera(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<LensBody>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "covering the simulated camera")?;
+    if state.config.camera != "sim" {
+        return Err(AppError::conflict(
+            "the camera is a real one: only the simulated camera can be covered from here",
+        ));
+    }
+    {
+        let _w = state.workflow.lock().map_err(AppError::internal)?;
+        let (action, detail) = if b.covered {
+            ("camera_covered", "the simulated camera's lens covered")
+        } else {
+            ("camera_uncovered", "the simulated camera's lens uncovered")
+        };
+        audit(&state, &who, action, detail, None)?;
+        state
+            .cell
+            .lens_covered
+            .store(b.covered, std::sync::atomic::Ordering::Release);
+    }
+    Ok(Json(json!({"covered": b.covered})))
+}
+
+#[utoipa::path(
+    delete,
+    path = "/api/faults",
+    tag = "faults",
+    summary = "Trainer: clear the fault",
+    responses((status = 200, description = "cleared", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Trainer], "clearing a fault")?;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.clear_fault(|| audit(&state, &who, "fault_cleared", "", None))?;
+    }
+    let _ = state.cell.commands.send(Command::SetFault(None));
+    let _ = state.cell.commands.send(Command::ClearStop);
+    Ok(Json(json!({"phase": "normal"})))
+}
+
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JointBody {
+    /// The joint, 1 to 6.
+    #[schema(minimum = 1, maximum = 6)]
+    joint: i64,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/fault/confirm",
+    tag = "faults",
+    summary = "Technician: confirm the broken joint",
+    request_body = JointBody,
+    responses((status = 200, description = "confirmed", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn confirm_joint(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<JointBody>,
+) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "confirming the broken joint")?;
+    let j = check_joint(b.joint)?;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.confirm_joint(j, || {
+            audit(&state, &who, "joint_confirmed", &format!("joint {j}"), None)
+        })?;
+    }
+    Ok(Json(json!({"phase": "joint_confirmed", "joint": j})))
+}

@@ -1,0 +1,204 @@
+//! The recovery of the locked joint's angle from the camera, and its acceptance.
+
+use super::recordings::write_recording;
+use super::{audit, entry, S};
+use crate::server::auth::{new_token, Auth, Role};
+use crate::server::error::AppError;
+use crate::server::workflow::{Calibration, Recovery, RecoveryInputs};
+use axum::extract::State;
+use axum::Json;
+use serde_json::{json, Value};
+use vlink_engine::recover::{self, Cell, Frame, Unknown};
+use vlink_engine::robot::nearest_turn;
+
+pub(super) fn pipeline_cell(c: &Calibration, sim: &vlink_vision::sim::SimCell) -> Cell {
+    Cell {
+        hand_eye: c.hand_eye,
+        intrinsics: c.intrinsics,
+        tag_size_m: sim.config.tag_size_m,
+        uncertainty: c.uncertainty.clone(),
+        layout: Vec::new(),
+    }
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/recovery",
+    tag = "recovery",
+    summary = "Technician: recover the locked joint's angle from 30 camera frames",
+    responses((status = 200, description = "the recovered angle, its interval and the joint ranking", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "recovering the angle")?;
+    let RecoveryInputs {
+        joint,
+        calibration: cal,
+    } = state
+        .workflow
+        .lock()
+        .map_err(AppError::internal)?
+        .recovery_inputs()?;
+    // 30 fresh frames from the camera.
+    if let Ok(mut o) = state.cell.observations.lock() {
+        o.clear();
+    }
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    loop {
+        let n = state.cell.observations.lock().map(|o| o.len()).unwrap_or(0);
+        if n >= 30 || std::time::Instant::now() > deadline {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    let observed = state
+        .cell
+        .observations
+        .lock()
+        .map(|o| o.clone())
+        .map_err(AppError::internal)?;
+    let cell = pipeline_cell(&cal, &state.cell.sim);
+    let robot = state.robot.clone();
+    let fit = tokio::task::spawn_blocking(move || {
+        let frames: Vec<Frame> = observed
+            .iter()
+            .map(|o| {
+                Frame::single(
+                    o.q_reading,
+                    o.detection.as_ref().map(|d| d.corners_opencv()),
+                )
+            })
+            .collect();
+        let ranking = recover::rank_joints(&robot, &cell, &frames);
+        let unknown = Unknown::Locked(joint - 1);
+        // How the estimate converges as frames come in (the paper's Fig. 4): the same fit on the
+        // first 3, 6, 9, ... frames.
+        let history: Vec<(usize, f64, f64)> = (3..frames.len())
+            .step_by(3)
+            .filter_map(|n| recover::fit(&robot, &cell, &frames[..n], unknown).ok())
+            .map(|f| (f.frames_used, f.params[0], f.ci95[0]))
+            .collect();
+        recover::fit(&robot, &cell, &frames, unknown).map(|f| (f, ranking, history))
+    })
+    .await
+    .map_err(AppError::internal)?
+    .map_err(|e| AppError::conflict(format!("no estimate: {e}")))?;
+    let (f, ranking, history) = fit;
+    // A continuous joint's angle on the turn the controller last commanded.
+    let commanded = state.cell.state.borrow().q_cmd_deg[joint - 1].to_radians();
+    let on_turn = |a: f64| {
+        if state.robot.joints[joint - 1].is_continuous() {
+            nearest_turn(a, commanded)
+        } else {
+            a
+        }
+    };
+    let angle = on_turn(f.params[0]);
+    let history = history
+        .iter()
+        .map(|&(n, a, ci)| json!({"frames": n, "angle_deg": on_turn(a).to_degrees(), "ci95_deg": ci.to_degrees()}))
+        .chain(std::iter::once(json!({"frames": f.frames_used, "angle_deg": angle.to_degrees(), "ci95_deg": f.ci95[0].to_degrees()})))
+        .collect();
+    let rec = Recovery {
+        joint,
+        angle_deg: angle.to_degrees(),
+        ci95_deg: f.ci95[0].to_degrees(),
+        frames_used: f.frames_used,
+        ranking: ranking.iter().map(|h| json!({"joint": h.joint + 1, "score": h.rms_px, "angle_deg": h.angle.to_degrees()})).collect(),
+        history,
+        accepted: false,
+    };
+    // The recording first, under a name of its own; it gets the recovery's id once that is
+    // stored, so a failure leaves neither a recovery without its recording nor one half-written.
+    let frames: Vec<_> = state
+        .cell
+        .recent
+        .lock()
+        .map(|r| r.iter().rev().take(30).rev().cloned().collect())
+        .map_err(AppError::internal)?;
+    let recordings = state.config.data_dir.join("recordings");
+    let partial = recordings.join(format!(
+        ".partial-{}",
+        new_token().map_err(AppError::internal)?
+    ));
+    let sim = state.cell.sim.clone();
+    let file = vlink_vision::bundle::HandEyeFile::new(
+        &cal.hand_eye,
+        Some(cal.method.clone()),
+        Some(&cal.intrinsics),
+        cal.uncertainty.as_ref(),
+    );
+    let dir = partial.clone();
+    tokio::task::spawn_blocking(move || write_recording(&dir, &sim, &frames, &file))
+        .await
+        .map_err(AppError::internal)?
+        .map_err(AppError::internal)?;
+    let stored = (|| -> Result<String, AppError> {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.recovered(rec.clone(), |rec| {
+            let rec_id = state.db.next_recovery_id()?;
+            let recording = format!("rec-{rec_id}");
+            state.db.save_recovery(
+                rec_id,
+                &serde_json::to_string(&rec).map_err(AppError::internal)?,
+                &entry(
+                    &who,
+                    "angle_recovered",
+                    &format!(
+                        "joint {joint}: {:.4} +- {:.4} deg ({recording})",
+                        rec.angle_deg, rec.ci95_deg
+                    ),
+                    None,
+                ),
+            )?;
+            std::fs::rename(&partial, recordings.join(&recording)).map_err(AppError::internal)?;
+            Ok(recording)
+        })
+    })();
+    let recording = match stored {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&partial);
+            return Err(e);
+        }
+    };
+    let mut v = serde_json::to_value(&rec).map_err(AppError::internal)?;
+    v["recording"] = json!(recording);
+    Ok(Json(v))
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/recovery",
+    tag = "recovery",
+    summary = "The latest recovery",
+    responses((status = 200, description = "the recovery", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
+    let w = state.workflow.lock().map_err(AppError::internal)?;
+    match w.recovery() {
+        Some(r) => Ok(Json(serde_json::to_value(r).map_err(AppError::internal)?)),
+        None => Err(AppError::not_found("no recovery yet")),
+    }
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/recovery/accept",
+    tag = "recovery",
+    summary = "Technician: accept the recovered angle",
+    responses((status = 200, description = "accepted", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+    who.require(&[Role::Technician], "accepting the recovered angle")?;
+    {
+        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        w.accept(|r| {
+            let detail = format!("joint {} at {:.4} deg", r.joint, r.angle_deg);
+            audit(&state, &who, "angle_accepted", &detail, None)
+        })?;
+    }
+    Ok(Json(json!({"phase": "angle_accepted"})))
+}

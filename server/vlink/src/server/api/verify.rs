@@ -1,0 +1,553 @@
+//! The camera's verdict on an execution: the arm holds at the end until the camera has frames
+//! at rest, then the tag is compared with where the calibration and the accepted angle put it.
+
+use super::log_failed;
+use super::recovery::pipeline_cell;
+use crate::server::db::AuditEntry;
+use crate::server::workflow::Verdict;
+use crate::server::AppState;
+use serde_json::{json, Value};
+use std::sync::Arc;
+use vlink_engine::recover::Cell;
+use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
+
+/// Frames at rest the verification waits for after the last waypoint.
+const SETTLED_FRAMES: usize = 10;
+/// How long it waits for them before it aborts, s.
+const SETTLE_TIMEOUT_SECS: f64 = 15.0;
+
+/// After the last waypoint: the arm holds until the camera has [`SETTLED_FRAMES`] frames at
+/// rest on it (and, while it sees the tag there, until it has the tag in enough frames to
+/// judge), or [`SETTLE_TIMEOUT_SECS`] pass; then the camera's verdict.
+pub(super) async fn finish_execution(state: Arc<AppState>, id: String) {
+    let started = std::time::Instant::now();
+    let target = state.workflow.lock().ok().and_then(|w| {
+        let p = w.plan(&id)?;
+        let r = w.recovery()?;
+        Some((*p.qs.last()?, r.joint))
+    });
+    let mut starved = None;
+    if let Some((last_q, joint)) = target {
+        loop {
+            let c = state
+                .cell
+                .observations
+                .lock()
+                .map(|o| settled_counts(&o, &last_q, joint))
+                .unwrap_or_default();
+            let enough_tag = c.with_tag >= MIN_TAG_FRAMES || c.settled_with_tag == 0;
+            if c.settled >= SETTLED_FRAMES && enough_tag {
+                tracing::info!(plan = %id, ?c, held_secs = started.elapsed().as_secs_f64(), "at rest: judging");
+                break;
+            }
+            if started.elapsed().as_secs_f64() > SETTLE_TIMEOUT_SECS {
+                if c.settled < SETTLED_FRAMES {
+                    starved = Some(format!(
+                        "the camera delivered {} frames at rest on the last waypoint in {SETTLE_TIMEOUT_SECS} s ({SETTLED_FRAMES} are needed): it is starved or stopped",
+                        c.settled
+                    ));
+                }
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        }
+    }
+    let verdict = match starved {
+        Some(reason) => Verdict::failed(reason),
+        None => {
+            let st = state.clone();
+            let id2 = id.clone();
+            tokio::task::spawn_blocking(move || verify(&st, &id2))
+                .await
+                .map(Verdict::from_figures)
+                .unwrap_or_else(|e| Verdict::failed(format!("the verification failed: {e}")))
+        }
+    };
+    let status = match state.workflow.lock() {
+        Ok(mut w) => w.finish(&id, &verdict),
+        Err(_) => None,
+    };
+    if let Some(status) = status {
+        log_failed(
+            "a verification",
+            state.db.set_plan_status(
+                &id,
+                status.name(),
+                verdict.reason.as_deref(),
+                &[AuditEntry::system(
+                    "cell",
+                    if verdict.verified {
+                        "verified"
+                    } else {
+                        "verification_failed"
+                    },
+                    &verdict.figures.to_string(),
+                )],
+            ),
+        );
+    }
+}
+
+/// The fewest frames with the tag that the verification judges on.
+const MIN_TAG_FRAMES: usize = 5;
+
+/// What the camera saw since the execution began, counted for the hold at rest.
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+struct SettledCounts {
+    /// Frames whose encoder readings are on the last waypoint (every healthy joint within
+    /// 0.002 rad).
+    settled: usize,
+    /// Of those, the ones with the tag.
+    settled_with_tag: usize,
+    /// Frames with the tag, moving or at rest.
+    with_tag: usize,
+}
+
+fn settled_counts(
+    obs: &[vlink_vision::pipeline::Observed],
+    last_q: &Joints,
+    joint: usize,
+) -> SettledCounts {
+    let mut c = SettledCounts::default();
+    for o in obs {
+        let seen = o.detection.is_some();
+        c.with_tag += usize::from(seen);
+        if healthy_deviation(&o.q_reading, last_q, joint) < 2e-3 {
+            c.settled += 1;
+            c.settled_with_tag += usize::from(seen);
+        }
+    }
+    c
+}
+
+/// The largest distance of a healthy joint (not the 1-based `joint`) of `reading` from
+/// `last_q`, rad, continuous joints on the nearest turn. A reading that is not a number gives
+/// not a number.
+fn healthy_deviation(reading: &Joints, last_q: &Joints, joint: usize) -> f64 {
+    (0..N_JOINTS)
+        .filter(|&i| i + 1 != joint)
+        .map(|i| (nearest_turn(reading[i], last_q[i]) - last_q[i]).abs())
+        .fold(0.0, |a: f64, b: f64| {
+            if a.is_nan() || b.is_nan() {
+                f64::NAN
+            } else {
+                a.max(b)
+            }
+        })
+}
+
+/// The camera's word on the execution. For every frame in which it saw the tag while the plan
+/// ran: the tag against where the calibration and the recovered angle put it for the joints the
+/// encoders read then (px), and the tool where the virtual link puts it (base_from_camera, the
+/// tag's PnP pose, tag_from_tool) against where the model does (mm). At the end: the healthy
+/// joints on the plan's last waypoint, the tool there by the model against the plan's target,
+/// and, when the camera sees the tag at rest there, the tool by the camera against the target.
+fn verify(state: &AppState, id: &str) -> Value {
+    let (cal, rec, plan) = match state.workflow.lock() {
+        Ok(w) => (
+            w.calibration().cloned(),
+            w.recovery().cloned(),
+            w.plan(id).cloned(),
+        ),
+        Err(_) => return json!({"verified": false, "reason": "internal"}),
+    };
+    let (Some(cal), Some(rec), Some(plan)) = (cal, rec, plan) else {
+        return json!({"verified": false, "reason": "missing calibration, recovery or plan"});
+    };
+    let Some(last_q) = plan.qs.last().copied() else {
+        return json!({"verified": false, "reason": "the plan has no waypoints"});
+    };
+    let obs = state
+        .cell
+        .observations
+        .lock()
+        .map(|o| o.clone())
+        .unwrap_or_default();
+    let cell = pipeline_cell(&cal, &state.cell.sim);
+    let target = nalgebra::Vector3::from(plan.target_m);
+    // The encoders now, the arm at rest: where it ended (the camera's frames may lag behind).
+    let end_reading = state
+        .cell
+        .state
+        .borrow()
+        .q_measured_deg
+        .map(f64::to_radians);
+    judge(
+        &state.robot,
+        &cell,
+        rec.joint,
+        rec.angle_deg.to_radians(),
+        (&last_q, &target),
+        &end_reading,
+        &obs,
+    )
+}
+
+/// The verdict of [`verify`] on what the camera and the encoders saw (`obs`, oldest first) for a
+/// plan ending on `last_q` at `target` (m), the arm's `joint` believed stuck at `angle` (rad),
+/// the encoders reading `end_reading` (rad) at the end.
+fn judge(
+    robot: &vlink_engine::Robot,
+    cell: &Cell,
+    joint: usize,
+    angle: f64,
+    (last_q, target): (&Joints, &nalgebra::Vector3<f64>),
+    end_reading: &Joints,
+    obs: &[vlink_vision::pipeline::Observed],
+) -> Value {
+    // The joints as the pipeline believes them: the readings, the broken joint at its angle.
+    let believed = |reading: &Joints| {
+        let mut q = *reading;
+        q[joint - 1] = angle;
+        q
+    };
+    // The tool where the virtual link puts it, for a frame in which the camera saw the tag.
+    let camera_tool = |o: &vlink_vision::pipeline::Observed| {
+        let d = o.detection.as_ref()?;
+        let pose =
+            vlink_vision::pose::solve(&cell.intrinsics, &d.corners_opencv(), cell.tag_size_m)
+                .ok()?;
+        let base_from_tool = cell.hand_eye.base_from_camera
+            * pose.camera_from_tag
+            * cell.hand_eye.tool_from_tag.inverse();
+        Some(base_from_tool.translation.vector)
+    };
+    let mut px = Vec::new();
+    let mut tool_mm = Vec::new();
+    // The frames with the tool by the camera, for the end's check below (one PnP a frame).
+    let mut seen: Vec<(&Joints, nalgebra::Vector3<f64>)> = Vec::new();
+    for o in obs {
+        let Some(d) = o.detection.as_ref() else {
+            continue;
+        };
+        let q = believed(&o.q_reading);
+        if let Some(predicted) = vlink_engine::camera::project_tag(
+            &cell.intrinsics,
+            &cell.camera_from_tag(robot, &q, 0),
+            cell.tag_size_m,
+        ) {
+            px.push(
+                (d.corners_opencv()
+                    .iter()
+                    .zip(&predicted)
+                    .map(|(a, b)| (a - b).norm_squared())
+                    .sum::<f64>()
+                    / 4.0)
+                    .sqrt(),
+            );
+        }
+        if let Some(p) = camera_tool(o) {
+            tool_mm.push((p - robot.fk(&q).translation.vector).norm() * 1e3);
+            seen.push((&o.q_reading, p));
+        }
+    }
+    if px.len() < MIN_TAG_FRAMES || tool_mm.len() < MIN_TAG_FRAMES {
+        return json!({"verified": false, "frames": px.len(), "pose_frames": tool_mm.len(), "frames_total": obs.len(),
+                      "reason": format!("the camera saw the tag in {} frames of the execution and had its pose in {}: at least 5 of each are needed", px.len(), tool_mm.len())});
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (median_px, max_px) = (median(&mut px), px[px.len() - 1]);
+    let (median_tool_mm, max_tool_mm) = (median(&mut tool_mm), tool_mm[tool_mm.len() - 1]);
+    // The end: the frames at rest on the last waypoint (every healthy joint within 0.002 rad).
+    // A reading that is not a number makes the deviation not a number, which fails.
+    let healthy_dev = |reading: &Joints| healthy_deviation(reading, last_q, joint);
+    let end_dev_rad = healthy_dev(end_reading);
+    let end_model_mm = (robot.fk(&believed(end_reading)).translation.vector - target).norm() * 1e3;
+    let mut end_camera_mm: Vec<f64> = seen
+        .iter()
+        .filter(|(reading, _)| healthy_dev(reading) < 2e-3)
+        .map(|(_, p)| (p - target).norm() * 1e3)
+        .collect();
+    let end_camera = (!end_camera_mm.is_empty()).then(|| median(&mut end_camera_mm));
+    let figures = Figures {
+        median_px,
+        median_tool_mm,
+        end_dev_rad,
+        end_model_mm,
+        end_camera_mm: end_camera,
+    };
+    let reason = refusal(&figures);
+    json!({"verified": reason.is_none(), "frames": px.len(), "pose_frames": tool_mm.len(), "frames_total": obs.len(),
+           "median_px": median_px, "max_px": max_px, "reprojection_px": median_px,
+           "tool_vs_model_mm": median_tool_mm, "tool_vs_model_max_mm": max_tool_mm,
+           "end_joint_error_deg": end_dev_rad.to_degrees(), "end_error_mm": end_model_mm,
+           "end_camera_error_mm": end_camera, "end_camera_frames": end_camera_mm.len(),
+           "tolerance_mm": TOOL_TOLERANCE_MM, "target_m": [target.x, target.y, target.z], "reason": reason})
+}
+
+/// What [`judge`] measured.
+struct Figures {
+    /// The tag against the model, px (median over the frames).
+    median_px: f64,
+    /// The tool by the camera against the tool by the model, mm (median).
+    median_tool_mm: f64,
+    /// The largest healthy joint's distance from the plan's last waypoint at the end, rad.
+    end_dev_rad: f64,
+    /// The tool by the model at the end against the plan's last target, mm.
+    end_model_mm: f64,
+    /// The tool by the camera at rest at the end against that target, mm (None: not seen).
+    end_camera_mm: Option<f64>,
+}
+
+/// `x < limit`, false when `x` is not a number.
+fn under(x: f64, limit: f64) -> bool {
+    x < limit
+}
+
+/// `x <= limit`, false when `x` is not a number.
+fn at_most(x: f64, limit: f64) -> bool {
+    x <= limit
+}
+
+/// Why the figures do not verify the execution, or None. Every test is written so that a
+/// figure that is not a number fails it.
+fn refusal(f: &Figures) -> Option<String> {
+    // 3 px at 0.6 m is about 3 mm of the tag's position.
+    if !under(f.median_px, 3.0) {
+        return Some(format!(
+            "the tag was {:.1} px (median) from where the model puts it",
+            f.median_px
+        ));
+    }
+    if !at_most(f.median_tool_mm, TOOL_TOLERANCE_MM) {
+        return Some(format!("the camera put the tool {:.1} mm (median) from where the model does (tolerance {TOOL_TOLERANCE_MM} mm)", f.median_tool_mm));
+    }
+    if !under(f.end_dev_rad, 2e-3) {
+        return Some(format!(
+            "the arm ended {:.2} deg from the plan's last waypoint",
+            f.end_dev_rad.to_degrees()
+        ));
+    }
+    if !at_most(f.end_model_mm, 1.0) {
+        return Some(format!(
+            "the tool ended {:.1} mm from the plan's last waypoint",
+            f.end_model_mm
+        ));
+    }
+    match f.end_camera_mm {
+        Some(e) if !at_most(e, TOOL_TOLERANCE_MM) => Some(format!("at the end the camera puts the tool {e:.1} mm from the plan's last waypoint (tolerance {TOOL_TOLERANCE_MM} mm)")),
+        _ => None,
+    }
+}
+
+/// How far the camera may put the tool from where the model does (and, when it sees the end,
+/// from the target), mm: the virtual link's own error (a 3 cm tag's PnP pose at about 0.6 m,
+/// 10 cm from the tool, and the hand-eye calibration) is a few millimetres (docs/API.md).
+const TOOL_TOLERANCE_MM: f64 = 10.0;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vlink_vision::detect::Detection;
+    use vlink_vision::pipeline::Observed;
+    use vlink_vision::sim::{SimCell, SimConfig};
+
+    /// A cell and an execution seen by it: the arm moves joint 1 and 2 by a few degrees from home
+    /// with joint 4 truly stuck at `true_deg` (its encoder dead, reading 0), the camera sees the
+    /// tag where `cell` puts it. The last `rest` frames are at the end.
+    fn seen(true_deg: f64, rest: usize) -> (vlink_engine::Robot, Cell, Joints, Vec<Observed>) {
+        let robot = vlink_engine::arms::jaco2();
+        let sim = SimCell::new(robot.clone(), SimConfig::default()).expect("sim");
+        let cell = Cell {
+            hand_eye: sim.nominal.hand_eye,
+            intrinsics: sim.nominal.intrinsics,
+            tag_size_m: sim.config.tag_size_m,
+            uncertainty: None,
+            layout: Vec::new(),
+        };
+        let mut start = robot.home;
+        start[3] = true_deg.to_radians();
+        let mut end = start;
+        end[0] += 4f64.to_radians();
+        end[1] -= 3f64.to_radians();
+        let n = 40;
+        let obs = (0..n + rest)
+            .map(|k| {
+                let s = (k.min(n) as f64) / n as f64;
+                let q: Joints = std::array::from_fn(|i| start[i] + s * (end[i] - start[i]));
+                let corners = vlink_engine::camera::project_tag(
+                    &cell.intrinsics,
+                    &cell.camera_from_tag(&robot, &q, 0),
+                    cell.tag_size_m,
+                )
+                .expect("the tag in front of the camera");
+                let mut reading = q;
+                reading[3] = 0.0;
+                Observed {
+                    q_reading: reading,
+                    t_secs: k as f64 / 30.0,
+                    detection: Some(Detection {
+                        id: 0,
+                        family: "tag36h11".into(),
+                        corners_px: std::array::from_fn(|i| {
+                            [corners[i].x + 0.5, corners[i].y + 0.5]
+                        }),
+                        hamming: 0,
+                        decision_margin: 50.0,
+                    }),
+                    others: Vec::new(),
+                    pose: None,
+                    windowed: false,
+                }
+            })
+            .collect();
+        (robot, cell, end, obs)
+    }
+
+    /// [`judge`] with the pipeline believing joint 4 at `believed_deg`: the plan ends on `end`
+    /// with joint 4 at that angle, at the tool point there; the encoders read `end_reading`.
+    fn judged(
+        (robot, cell): (&vlink_engine::Robot, &Cell),
+        end: &Joints,
+        believed_deg: f64,
+        end_reading: &Joints,
+        obs: &[Observed],
+    ) -> Value {
+        let mut plan_end = *end;
+        plan_end[3] = believed_deg.to_radians();
+        let target = robot.fk(&plan_end).translation.vector;
+        judge(
+            robot,
+            cell,
+            4,
+            believed_deg.to_radians(),
+            (&plan_end, &target),
+            end_reading,
+            obs,
+        )
+    }
+
+    fn last_reading(obs: &[Observed]) -> Joints {
+        obs.last().expect("frames").q_reading
+    }
+
+    #[test]
+    fn the_camera_verifies_an_execution_the_model_explains() {
+        let (robot, cell, end, obs) = seen(200.0, 10);
+        let v = judged((&robot, &cell), &end, 200.0, &last_reading(&obs), &obs);
+        assert_eq!(v["verified"], true, "{v}");
+        assert!(v["median_px"].as_f64().expect("px") < 1e-6, "{v}");
+        assert!(v["tool_vs_model_mm"].as_f64().expect("mm") < 0.01, "{v}");
+        assert!(v["end_error_mm"].as_f64().expect("mm") < 1e-6, "{v}");
+        assert!(v["end_camera_frames"].as_u64().expect("n") >= 10, "{v}");
+        assert!(v["end_camera_error_mm"].as_f64().expect("mm") < 0.01, "{v}");
+    }
+
+    #[test]
+    fn each_figure_can_refuse_and_not_a_number_always_does() {
+        let good = Figures {
+            median_px: 0.3,
+            median_tool_mm: 2.5,
+            end_dev_rad: 1e-4,
+            end_model_mm: 0.2,
+            end_camera_mm: Some(3.0),
+        };
+        assert_eq!(refusal(&good), None);
+        assert_eq!(
+            refusal(&Figures {
+                end_camera_mm: None,
+                ..good
+            }),
+            None,
+            "the camera need not see the end"
+        );
+        let cases: [(Figures, &str); 5] = [
+            (
+                Figures {
+                    median_px: 3.0,
+                    ..good
+                },
+                "px",
+            ),
+            (
+                Figures {
+                    median_tool_mm: 10.5,
+                    ..good
+                },
+                "from where the model does",
+            ),
+            (
+                Figures {
+                    end_dev_rad: 2e-3,
+                    ..good
+                },
+                "deg from the plan's last waypoint",
+            ),
+            (
+                Figures {
+                    end_model_mm: 1.2,
+                    ..good
+                },
+                "mm from the plan's last waypoint",
+            ),
+            (
+                Figures {
+                    end_camera_mm: Some(10.5),
+                    ..good
+                },
+                "the camera puts the tool",
+            ),
+        ];
+        for (f, needle) in cases {
+            let why = refusal(&f).expect("refused");
+            assert!(why.contains(needle), "{why}");
+        }
+        for nan in [
+            Figures {
+                median_px: f64::NAN,
+                ..good
+            },
+            Figures {
+                median_tool_mm: f64::NAN,
+                ..good
+            },
+            Figures {
+                end_dev_rad: f64::NAN,
+                ..good
+            },
+            Figures {
+                end_model_mm: f64::NAN,
+                ..good
+            },
+            Figures {
+                end_camera_mm: Some(f64::NAN),
+                ..good
+            },
+        ] {
+            assert!(refusal(&nan).is_some());
+        }
+    }
+
+    #[test]
+    fn the_camera_refuses_an_execution_on_a_wrong_angle_or_short_of_its_end() {
+        // The pipeline believes joint 4 at 203 deg; the arm is at 200: the tag is elsewhere.
+        let (robot, cell, end, obs) = seen(200.0, 10);
+        let v = judged((&robot, &cell), &end, 203.0, &last_reading(&obs), &obs);
+        assert_eq!(v["verified"], false, "{v}");
+        assert!(v["median_px"].as_f64().expect("px") >= 3.0, "{v}");
+        assert!(v["reason"].as_str().unwrap_or("").contains("px"), "{v}");
+        // The arm stopped short: the last frames are not on the plan's last waypoint.
+        let (robot, cell, end, mut obs) = seen(200.0, 0);
+        obs.truncate(obs.len() - 3);
+        let v = judged((&robot, &cell), &end, 200.0, &last_reading(&obs), &obs);
+        assert_eq!(v["verified"], false, "{v}");
+        assert!(
+            v["reason"]
+                .as_str()
+                .unwrap_or("")
+                .contains("from the plan's last waypoint"),
+            "{v}"
+        );
+        // Too few frames with the tag.
+        let (robot, cell, end, obs) = seen(200.0, 0);
+        let v = judged((&robot, &cell), &end, 200.0, &end, &obs[..4]);
+        assert_eq!(v["verified"], false, "{v}");
+        assert!(
+            v["reason"].as_str().unwrap_or("").contains("at least 5"),
+            "{v}"
+        );
+    }
+}
