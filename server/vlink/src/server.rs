@@ -11,6 +11,8 @@ mod error;
 mod guard;
 mod net;
 mod openapi;
+#[cfg(test)]
+mod routes_tests;
 mod sessions;
 mod workflow;
 mod ws;
@@ -115,7 +117,45 @@ pub fn app(state: Arc<AppState>) -> Router {
             header::X_FRAME_OPTIONS,
             HeaderValue::from_static("DENY"),
         ))
+        // Every request gets an id (x-request-id, answered back) and a span with it, its method
+        // and path: what a log line of a handler is about (RUST_LOG=tower_http=debug shows each
+        // request and its status and time).
+        .layer(tower_http::request_id::PropagateRequestIdLayer::x_request_id())
+        .layer(
+            tower_http::trace::TraceLayer::new_for_http().make_span_with(
+                |req: &axum::http::Request<axum::body::Body>| {
+                    let id = req
+                        .headers()
+                        .get("x-request-id")
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("-");
+                    tracing::info_span!("request", id, method = %req.method(), path = %req.uri().path())
+                },
+            ),
+        )
+        .layer(tower_http::request_id::SetRequestIdLayer::x_request_id(
+            RequestIds::default(),
+        ))
         .with_state(state)
+}
+
+/// Request ids: this server's start and a counter (`1f3a9c-17`), unique within a run and
+/// telling runs apart.
+#[derive(Clone, Default)]
+struct RequestIds(Arc<std::sync::atomic::AtomicU64>);
+
+impl tower_http::request_id::MakeRequestId for RequestIds {
+    fn make_request_id<B>(
+        &mut self,
+        _: &axum::http::Request<B>,
+    ) -> Option<tower_http::request_id::RequestId> {
+        static RUN: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
+        let run = RUN.get_or_init(|| (db::now_unix() * 1e3) as u64 as u32 & 0x00ff_ffff);
+        let n = self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        HeaderValue::from_str(&format!("{run:06x}-{n}"))
+            .ok()
+            .map(tower_http::request_id::RequestId::new)
+    }
 }
 
 /// The largest request body (bytes): a plan request is a few hundred. Read whole by the guard
@@ -164,6 +204,30 @@ async fn sync_prediction(state: Arc<AppState>) {
 
 /// Runs the server until interrupted.
 pub async fn run(config: ServeConfig) -> Result<(), String> {
+    let listener = tokio::net::TcpListener::bind(config.addr)
+        .await
+        .map_err(|e| format!("cannot listen on {}: {e}", config.addr))?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    let state = start(config)?;
+    let limits = net::Limits {
+        header_timeout: std::time::Duration::from_secs_f64(state.config.header_timeout_secs),
+        idle_timeout: std::time::Duration::from_secs_f64(state.config.idle_timeout_secs),
+        max_per_client: state.config.max_connections_per_client,
+    };
+    // The address on stdout, for whoever started us (tests bind port 0).
+    println!("vlink serving on http://{addr}");
+    tracing::info!(%addr, "serving");
+    net::serve(listener, app(state), limits, async {
+        let _ = tokio::signal::ctrl_c().await;
+    })
+    .await;
+    Ok(())
+}
+
+/// The server's state with its cell running and its background tasks started (the cell's
+/// watcher, the overlay's prediction, the sessions' pruning): what [`app`] serves. Needs a tokio
+/// runtime.
+pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
     let robot = match &config.urdf {
         Some(p) => {
             let text =
@@ -222,10 +286,6 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         db.last_plan_number().map_err(|e| e.to_string())?,
         calibration,
     );
-    let listener = tokio::net::TcpListener::bind(config.addr)
-        .await
-        .map_err(|e| format!("cannot listen on {}: {e}", config.addr))?;
-    let addr = listener.local_addr().map_err(|e| e.to_string())?;
     let state = Arc::new(AppState {
         config,
         robot,
@@ -240,19 +300,7 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
     tokio::spawn(api::watch_cell(state.clone()));
     tokio::spawn(sync_prediction(state.clone()));
     tokio::spawn(prune_sessions(state.clone()));
-    let limits = net::Limits {
-        header_timeout: std::time::Duration::from_secs_f64(state.config.header_timeout_secs),
-        idle_timeout: std::time::Duration::from_secs_f64(state.config.idle_timeout_secs),
-        max_per_client: state.config.max_connections_per_client,
-    };
-    // The address on stdout, for whoever started us (tests bind port 0).
-    println!("vlink serving on http://{addr}");
-    tracing::info!(%addr, "serving");
-    net::serve(listener, app(state), limits, async {
-        let _ = tokio::signal::ctrl_c().await;
-    })
-    .await;
-    Ok(())
+    Ok(state)
 }
 
 /// Forgets expired sessions, in memory and in the database, once a minute.
