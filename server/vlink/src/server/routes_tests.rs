@@ -99,12 +99,22 @@ async fn server() -> Server {
     }
 }
 
+/// Who asks (a user, or nobody), how, where, with what body; the status and error code wanted.
+type Case = (
+    Option<&'static str>,
+    Method,
+    &'static str,
+    Option<Value>,
+    u16,
+    Option<&'static str>,
+);
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_refusal_by_role_and_state_has_its_status_and_code() {
     let s = server().await;
     let plan = json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.5, 0.03]});
     // (who, method, path, body, status, error code)
-    let cases: Vec<(Option<&str>, Method, &str, Option<Value>, u16, Option<&str>)> = vec![
+    let cases: Vec<Case> = vec![
         (None, Method::GET, "/api/state", None, 401, None),
         (Some("view"), Method::GET, "/api/state", None, 200, None),
         (Some("view"), Method::GET, "/api/audit", None, 200, None),
