@@ -791,17 +791,25 @@ async fn failed_logins_are_throttled_but_not_the_estop_or_the_real_user() {
     }
     let (s, _, v) = try_login(&from2, &b, "view", PASSWORD).await;
     assert_eq!(s, 200, "view from 127.0.0.2: {v}");
-    // A flood: 8 loops of wrong passwords from 127.0.0.10..17 for at most 5 s (200 tries each),
-    // while the viewer e-stops every 250 ms and the technician logs in from 127.0.0.2.
+    // A flood: 8 loops of wrong passwords from 127.0.0.10..17, while the viewer e-stops every
+    // 250 ms (for 5 s) and the technician logs in from 127.0.0.2. Each loop goes on until the
+    // e-stops and the login are done and it has been throttled (by count, not by time: a loaded
+    // machine hashes fewer passwords a second), at most 400 tries or 120 s.
     let stop_at = Instant::now() + Duration::from_secs(5);
+    let give_up = Instant::now() + Duration::from_secs(120);
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut attackers = Vec::new();
     for k in 0..8u8 {
         let b = b.clone();
+        let done = done.clone();
         attackers.push(tokio::spawn(async move {
             let c = http_from(loopback(10 + k));
-            let mut seen = Vec::new();
-            for n in 0..200 {
-                if Instant::now() > stop_at {
+            let mut seen: Vec<(u16, Option<u64>, Value)> = Vec::new();
+            for n in 0..400 {
+                let throttled = seen.iter().any(|(s, _, _)| *s == 429);
+                if (done.load(std::sync::atomic::Ordering::Acquire) && throttled)
+                    || Instant::now() > give_up
+                {
                     break;
                 }
                 let user = ["tech", "view", "train", "a1"][n % 4];
@@ -839,6 +847,7 @@ async fn failed_logins_are_throttled_but_not_the_estop_or_the_real_user() {
         try_login(&from2, &b, "tech", PASSWORD).await
     };
     let (estops, (real_status, _, real_body)) = tokio::join!(estops, real);
+    done.store(true, std::sync::atomic::Ordering::Release);
     let mut seen = Vec::new();
     for a in attackers {
         seen.extend(a.await.expect("attacker"));

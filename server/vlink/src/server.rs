@@ -11,6 +11,7 @@ mod error;
 mod guard;
 mod net;
 mod openapi;
+mod rig;
 #[cfg(test)]
 mod routes_tests;
 mod sessions;

@@ -5,7 +5,7 @@
 //! and camera frames.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::{broadcast, mpsc, watch};
 use vlink_engine::rng::SplitMix64;
@@ -15,6 +15,8 @@ use vlink_vision::detect::{DetectorConfig, TagDetector};
 use vlink_vision::pipeline::{Observed, Tracker};
 use vlink_vision::sim::{SimCell, SimConfig};
 use vlink_vision::source::{CaptureSource, FolderSource, FrameSource};
+
+use super::rig::{Arm, ArmCapabilities, Camera, Observations, RigError};
 
 /// While a plan runs, the simulated world runs at most this far (s of simulated time) ahead of
 /// the simulated camera's last frame.
@@ -92,22 +94,102 @@ pub struct CameraFrame {
 /// A camera frame kept for recordings: the image, the encoder readings (deg), the time (s).
 pub type RecentFrame = (vlink_vision::image::GrayImage, [f64; 6], f64);
 
+/// The cell as the server holds it: its arm and its camera behind their interfaces (rig.rs).
 pub struct CellHandle {
-    pub commands: mpsc::UnboundedSender<Command>,
-    pub state: watch::Receiver<JointState>,
-    pub events: broadcast::Sender<CellEvent>,
-    pub camera: broadcast::Sender<CameraFrame>,
-    /// The latest observations of the camera (for recovery and verification), newest last.
-    pub observations: Arc<Mutex<Vec<Observed>>>,
-    /// The latest frames themselves with the encoder readings (deg) and time, newest last, for
-    /// recordings.
-    pub recent: Arc<Mutex<std::collections::VecDeque<RecentFrame>>>,
+    pub arm: Arc<dyn Arm>,
+    pub camera: Arc<dyn Camera>,
+    /// The simulator's model of the cell: the nominal intrinsics and tag the pipeline is told,
+    /// and the calibration poses it renders (`POST /api/calibration/hand-eye` runs them
+    /// off-line). Never the true world, which stays inside the simulator.
     pub sim: Arc<SimCell>,
     /// Set by the server from the workflow; read by the camera for each frame's overlay.
     pub prediction: watch::Sender<Option<Prediction>>,
+}
+
+/// The simulated arm (a thread at 100 Hz, below), as an [`Arm`].
+struct SimArm {
+    name: String,
+    commands: mpsc::UnboundedSender<Command>,
+    state: watch::Receiver<JointState>,
+    events: broadcast::Sender<CellEvent>,
+}
+
+impl SimArm {
+    fn send(&self, c: Command) -> Result<(), RigError> {
+        self.commands.send(c).map_err(|_| RigError::Gone("arm"))
+    }
+}
+
+impl Arm for SimArm {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn capabilities(&self) -> ArmCapabilities {
+        ArmCapabilities {
+            stage_faults: true,
+            reset_home: true,
+        }
+    }
+    fn state(&self) -> watch::Receiver<JointState> {
+        self.state.clone()
+    }
+    fn events(&self) -> broadcast::Receiver<CellEvent> {
+        self.events.subscribe()
+    }
+    fn execute(&self, plan_id: &str, times: Vec<f64>, qs: Vec<Joints>) -> Result<(), RigError> {
+        self.send(Command::Execute {
+            plan_id: plan_id.to_string(),
+            times,
+            qs,
+        })
+    }
+    fn stop(&self) {
+        let _ = self.send(Command::EStop);
+    }
+    fn release(&self) -> Result<(), RigError> {
+        self.send(Command::ClearStop)
+    }
+    fn stage_fault(&self, fault: Option<Fault>) -> Result<(), RigError> {
+        self.send(Command::SetFault(fault))
+    }
+    fn reset_home(&self) -> Result<(), RigError> {
+        self.send(Command::ResetHome)
+    }
+}
+
+/// The camera thread (below) as a [`Camera`]: the simulated one, or a real source it reads.
+struct ThreadCamera {
+    name: String,
+    frames: broadcast::Sender<CameraFrame>,
+    observations: Observations,
     /// Simulation only (a trainer's exercise): the simulated camera's lens is covered, so its
     /// frames are dark and show no tag, as when a hand or a part hides it in a real cell.
-    pub lens_covered: Arc<std::sync::atomic::AtomicBool>,
+    lens_covered: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Camera for ThreadCamera {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn frames(&self) -> broadcast::Receiver<CameraFrame> {
+        self.frames.subscribe()
+    }
+    fn observations(&self) -> &Observations {
+        &self.observations
+    }
+    fn cover(&self, covered: bool) -> Result<(), RigError> {
+        if self.name != "sim" {
+            return Err(RigError::Unsupported(
+                "the camera is a real one: only the simulated camera can be covered from here"
+                    .into(),
+            ));
+        }
+        self.lens_covered.store(covered, Ordering::Release);
+        Ok(())
+    }
+    fn covered(&self) -> bool {
+        self.lens_covered.load(Ordering::Acquire)
+    }
 }
 
 fn deg(q: &Joints) -> [f64; 6] {
@@ -131,6 +213,7 @@ pub fn start(
     real: RealCamera,
 ) -> Result<CellHandle, String> {
     let camera = camera.to_string();
+    let camera_name = camera.clone();
     let sim =
         Arc::new(SimCell::new(robot.clone(), SimConfig::default()).map_err(|e| e.to_string())?);
     let (cmd_tx, mut cmd_rx) = mpsc::unbounded_channel::<Command>();
@@ -156,9 +239,7 @@ pub fn start(
     let (camera_tx, _) = broadcast::channel::<CameraFrame>(4);
     let (prediction_tx, prediction_rx) = watch::channel::<Option<Prediction>>(None);
     let cam_robot = robot.clone();
-    let observations = Arc::new(Mutex::new(Vec::<Observed>::new()));
-    let recent = Arc::new(Mutex::new(std::collections::VecDeque::new()));
-    let cam_recent = recent.clone();
+    let observations = Observations::default();
     let events = events_tx.clone();
     let arm_robot = robot.clone();
     // The arm: a thread of its own, so that nothing the server's runtime is doing (logins, plans,
@@ -438,19 +519,7 @@ pub fn start(
                     "axes_px": axes_px,
                     "predicted_corners_px": predicted_px,
                 });
-                if let Ok(mut o) = cam_obs.lock() {
-                    o.push(obs);
-                    let n = o.len();
-                    if n > 3000 {
-                        o.drain(0..n - 3000);
-                    }
-                }
-                if let Ok(mut r) = cam_recent.lock() {
-                    r.push_back((image.clone(), reading.map(f64::to_degrees), seq as f64 / 30.0));
-                    while r.len() > 45 {
-                        r.pop_front();
-                    }
-                }
+                cam_obs.push(obs, (image.clone(), reading.map(f64::to_degrees), seq as f64 / 30.0));
                 if let Ok(jpeg) = image.encode_jpeg(80) {
                     let _ = cam_tx.send(CameraFrame { jpeg: Arc::new(jpeg), overlay });
                 }
@@ -463,15 +532,20 @@ pub fn start(
         })
         .map_err(|e| e.to_string())?;
     Ok(CellHandle {
-        commands: cmd_tx,
-        state: state_rx,
-        events: events_tx,
-        camera: camera_tx,
-        observations,
-        recent,
+        arm: Arc::new(SimArm {
+            name: format!("simulated {}", robot.name),
+            commands: cmd_tx,
+            state: state_rx,
+            events: events_tx,
+        }),
+        camera: Arc::new(ThreadCamera {
+            name: camera_name,
+            frames: camera_tx,
+            observations,
+            lens_covered,
+        }),
         sim,
         prediction: prediction_tx,
-        lens_covered,
     })
 }
 

@@ -206,7 +206,7 @@ pub async fn camera_ws(
 
 /// Each frame's overlay, then its JPEG; a lagging reader skips ahead to the newest frame.
 async fn stream_camera(socket: WebSocket, state: Arc<AppState>, digest: String) {
-    let frames = state.cell.camera.subscribe();
+    let frames = state.cell.camera.frames();
     let source = futures_util::stream::unfold(frames, |mut frames| async move {
         loop {
             match frames.recv().await {

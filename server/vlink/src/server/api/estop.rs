@@ -2,7 +2,6 @@
 
 use super::{audit, entry, log_failed, S};
 use crate::server::auth::{Auth, Role};
-use crate::server::cell::Command;
 use crate::server::error::AppError;
 use crate::server::workflow::PlanStatus;
 use crate::server::AppState;
@@ -22,22 +21,22 @@ use serde_json::{json, Value};
 /// still has to be previewed, approved and executed. Refused while nothing is stopped.
 pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "releasing the e-stop")?;
-    if !state.cell.state.borrow().estopped {
+    if !state.cell.arm.state().borrow().estopped {
         return Err(AppError::conflict("the arm is not e-stopped"));
     }
     {
         let mut w = state.workflow.lock().map_err(AppError::internal)?;
         w.release(|| audit(&state, &who, "estop_released", "", None))?;
     }
-    let _ = state.cell.commands.send(Command::ClearStop);
-    let mut watch = state.cell.state.clone();
+    let _ = state.cell.arm.release();
+    let mut watch = state.cell.arm.state();
     let _ = tokio::time::timeout(
         std::time::Duration::from_millis(500),
         watch.wait_for(|s| !s.estopped),
     )
     .await;
     Ok(Json(
-        json!({"estopped": state.cell.state.borrow().estopped}),
+        json!({"estopped": state.cell.arm.state().borrow().estopped}),
     ))
 }
 
@@ -54,14 +53,14 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
 /// lock and the database (which a login or a plan may be holding) are for the record, written
 /// after the answer.
 pub async fn estop(State(state): S, who: Auth) -> Json<Value> {
-    let _ = state.cell.commands.send(Command::EStop);
-    let mut watch = state.cell.state.clone();
+    state.cell.arm.stop();
+    let mut watch = state.cell.arm.state();
     let _ = tokio::time::timeout(
         std::time::Duration::from_millis(500),
         watch.wait_for(|s| s.estopped),
     )
     .await;
-    let stopped = state.cell.state.borrow().estopped;
+    let stopped = state.cell.arm.state().borrow().estopped;
     let reason = format!("e-stop by {}", who.user);
     // The workflow sees the stop before the answer when its lock is free, which it nearly always
     // is (it is held for short sections); when another request holds it, the e-stop does not

@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 /// Reacts to the cell: suspicions, the end of an execution and its verification.
 pub async fn watch_cell(state: Arc<AppState>) {
-    let mut rx = state.cell.events.subscribe();
+    let mut rx = state.cell.arm.events();
     loop {
         let ev = match rx.recv().await {
             Ok(e) => e,
@@ -35,28 +35,32 @@ pub async fn watch_cell(state: Arc<AppState>) {
                 );
             }
             CellEvent::ExecutionStopped(id) => {
-                let reason = "the cell stopped the plan";
-                // Unless the e-stop's record already aborted it.
-                let mine = match state.workflow.lock() {
-                    Ok(mut w) => w.execution_stopped(&id, reason),
-                    Err(_) => false,
-                };
-                if mine {
-                    log_failed(
-                        "an aborted plan",
-                        state.db.set_plan_status(
-                            &id,
-                            PlanStatus::Aborted.name(),
-                            Some(reason),
-                            &[AuditEntry::system("cell", "plan_aborted", &id)],
-                        ),
-                    );
-                }
+                stopped_by_the_arm(&state, &id, "the cell stopped the plan");
             }
             CellEvent::ExecutionDone(id) => {
                 // The hold at rest can take seconds: the other events go on meanwhile.
                 tokio::spawn(finish_execution(state.clone(), id));
             }
         }
+    }
+}
+
+/// The arm stopped plan `id` before its end (or did not take it): aborted, with `reason`,
+/// unless the e-stop's record already aborted it.
+pub(super) fn stopped_by_the_arm(state: &AppState, id: &str, reason: &str) {
+    let mine = match state.workflow.lock() {
+        Ok(mut w) => w.execution_stopped(id, reason),
+        Err(_) => false,
+    };
+    if mine {
+        log_failed(
+            "an aborted plan",
+            state.db.set_plan_status(
+                id,
+                PlanStatus::Aborted.name(),
+                Some(reason),
+                &[AuditEntry::system("cell", "plan_aborted", id)],
+            ),
+        );
     }
 }

@@ -3,7 +3,7 @@
 
 use super::{audit, check_joint, S};
 use crate::server::auth::{Auth, Role};
-use crate::server::cell::{Command, Fault};
+use crate::server::cell::Fault;
 use crate::server::error::{finite, ApiJson, AppError};
 use axum::extract::State;
 use axum::Json;
@@ -42,6 +42,7 @@ pub async fn stage_fault(
     ApiJson(b): ApiJson<FaultBody>,
 ) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Trainer], "staging a fault")?;
+    refuse_unless_simulated(&state, "staging a fault")?;
     let j = check_joint(b.joint)?;
     let robot = &state.robot;
     let fault = match b.kind.as_str() {
@@ -94,7 +95,7 @@ pub async fn stage_fault(
             )
         })?;
     }
-    let _ = state.cell.commands.send(Command::SetFault(Some(fault)));
+    let _ = state.cell.arm.stage_fault(Some(fault));
     Ok(Json(json!({"staged": {"joint": j, "kind": b.kind}})))
 }
 
@@ -110,17 +111,15 @@ pub async fn stage_fault(
 /// a scenario starts where the paper's do. Refused while a plan is approved or executing.
 pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Trainer], "resetting the simulation")?;
+    refuse_unless_simulated(&state, "resetting the arm")?;
     {
         let mut w = state.workflow.lock().map_err(AppError::internal)?;
         w.reset_sim(|| audit(&state, &who, "sim_reset", "arm at home, no fault", None))?;
     }
-    let _ = state.cell.commands.send(Command::SetFault(None));
-    let _ = state.cell.commands.send(Command::ResetHome);
-    let _ = state.cell.commands.send(Command::ClearStop);
-    state
-        .cell
-        .lens_covered
-        .store(false, std::sync::atomic::Ordering::Release);
+    let _ = state.cell.arm.stage_fault(None);
+    let _ = state.cell.arm.reset_home();
+    let _ = state.cell.arm.release();
+    let _ = state.cell.camera.cover(false);
     Ok(Json(json!({"phase": "normal"})))
 }
 
@@ -163,8 +162,9 @@ pub async fn sim_camera(
         audit(&state, &who, action, detail, None)?;
         state
             .cell
-            .lens_covered
-            .store(b.covered, std::sync::atomic::Ordering::Release);
+            .camera
+            .cover(b.covered)
+            .map_err(|e| AppError::conflict(e.to_string()))?;
     }
     Ok(Json(json!({"covered": b.covered})))
 }
@@ -183,8 +183,8 @@ pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppE
         let mut w = state.workflow.lock().map_err(AppError::internal)?;
         w.clear_fault(|| audit(&state, &who, "fault_cleared", "", None))?;
     }
-    let _ = state.cell.commands.send(Command::SetFault(None));
-    let _ = state.cell.commands.send(Command::ClearStop);
+    let _ = state.cell.arm.stage_fault(None);
+    let _ = state.cell.arm.release();
     Ok(Json(json!({"phase": "normal"})))
 }
 
@@ -219,4 +219,17 @@ pub async fn confirm_joint(
         })?;
     }
     Ok(Json(json!({"phase": "joint_confirmed", "joint": j})))
+}
+
+/// Refuses (409) what only a simulated arm can do.
+fn refuse_unless_simulated(state: &crate::server::AppState, what: &str) -> Result<(), AppError> {
+    let caps = state.cell.arm.capabilities();
+    if caps.stage_faults && caps.reset_home {
+        Ok(())
+    } else {
+        Err(AppError::conflict(format!(
+            "{what} is for a simulated arm; this one is {}",
+            state.cell.arm.name()
+        )))
+    }
 }

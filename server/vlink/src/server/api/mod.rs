@@ -76,7 +76,7 @@ fn check_joint(j: i64) -> Result<usize, AppError> {
 /// Where the arm is, as the pipeline knows it: the encoder readings, the broken joint at its
 /// recovered angle.
 fn believed_joints(state: &AppState, joint: usize, angle: f64) -> Joints {
-    let m = state.cell.state.borrow().q_measured_deg;
+    let m = state.cell.arm.state().borrow().q_measured_deg;
     let mut q: Joints = m.map(f64::to_radians);
     q[joint - 1] = angle;
     q
@@ -84,7 +84,7 @@ fn believed_joints(state: &AppState, joint: usize, angle: f64) -> Joints {
 
 /// Refuses (409) while the cell holds after an e-stop.
 fn refuse_if_estopped(state: &AppState, what: &str) -> Result<(), AppError> {
-    if state.cell.state.borrow().estopped {
+    if state.cell.arm.state().borrow().estopped {
         return Err(AppError::conflict(format!(
             "{what} is not possible while the arm is e-stopped: release the e-stop first"
         )));

@@ -1,8 +1,8 @@
 //! Plans: preview (bounded before any work), read, approve by hash, withdraw, execute.
 
+use super::events::stopped_by_the_arm;
 use super::{believed_joints, entry, refuse_if_estopped, S};
 use crate::server::auth::{Auth, Role};
-use crate::server::cell::Command;
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
 use crate::server::workflow::{PlanRecord, PlanStatus, PlanningInputs};
 use axum::extract::State;
@@ -384,14 +384,13 @@ pub async fn execute(
             )
             .map_err(AppError::from)
     })?;
-    if let Ok(mut o) = state.cell.observations.lock() {
-        o.clear();
+    state.cell.camera.observations().clear();
+    if let Err(e) = state.cell.arm.execute(&id, p.times.clone(), qs) {
+        // The arm did not take it: nothing moves, and the plan is recorded stopped.
+        drop(w);
+        stopped_by_the_arm(&state, &id, &e.to_string());
+        return Err(AppError::conflict(format!("the arm refused {id}: {e}")));
     }
-    let _ = state.cell.commands.send(Command::Execute {
-        plan_id: id.clone(),
-        times: p.times.clone(),
-        qs,
-    });
     drop(w);
     Ok(Json(
         json!({"phase": "executing", "id": id, "duration_secs": p.times.last().copied().unwrap_or(0.0)}),

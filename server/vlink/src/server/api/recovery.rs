@@ -40,23 +40,17 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         .map_err(AppError::internal)?
         .recovery_inputs()?;
     // 30 fresh frames from the camera.
-    if let Ok(mut o) = state.cell.observations.lock() {
-        o.clear();
-    }
+    let seen = state.cell.camera.observations();
+    seen.clear();
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
     loop {
-        let n = state.cell.observations.lock().map(|o| o.len()).unwrap_or(0);
+        let n = seen.len();
         if n >= 30 || std::time::Instant::now() > deadline {
             break;
         }
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
-    let observed = state
-        .cell
-        .observations
-        .lock()
-        .map(|o| o.clone())
-        .map_err(AppError::internal)?;
+    let observed = seen.snapshot();
     let cell = pipeline_cell(&cal, &state.cell.sim);
     let robot = state.robot.clone();
     let fit = tokio::task::spawn_blocking(move || {
@@ -85,7 +79,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     .map_err(|e| AppError::conflict(format!("no estimate: {e}")))?;
     let (f, ranking, history) = fit;
     // A continuous joint's angle on the turn the controller last commanded.
-    let commanded = state.cell.state.borrow().q_cmd_deg[joint - 1].to_radians();
+    let commanded = state.cell.arm.state().borrow().q_cmd_deg[joint - 1].to_radians();
     let on_turn = |a: f64| {
         if state.robot.joints[joint - 1].is_continuous() {
             nearest_turn(a, commanded)
@@ -110,12 +104,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     };
     // The recording first, under a name of its own; it gets the recovery's id once that is
     // stored, so a failure leaves neither a recovery without its recording nor one half-written.
-    let frames: Vec<_> = state
-        .cell
-        .recent
-        .lock()
-        .map(|r| r.iter().rev().take(30).rev().cloned().collect())
-        .map_err(AppError::internal)?;
+    let frames = seen.last_frames(30);
     let recordings = state.config.data_dir.join("recordings");
     let partial = recordings.join(format!(
         ".partial-{}",

@@ -22,12 +22,12 @@ use vlink_engine::robot::N_JOINTS;
 )]
 pub async fn health(State(state): S) -> Json<Value> {
     Json(
-        json!({"status": "ok", "version": env!("CARGO_PKG_VERSION"), "camera": state.config.camera, "arm": state.robot.name}),
+        json!({"status": "ok", "version": env!("CARGO_PKG_VERSION"), "camera": state.cell.camera.name(), "arm": state.robot.name, "driver": state.cell.arm.name(), "capabilities": state.cell.arm.capabilities()}),
     )
 }
 
 pub fn state_json(state: &AppState) -> Value {
-    let js = state.cell.state.borrow().clone();
+    let js = state.cell.arm.state().borrow().clone();
     let wf = state.workflow.lock().map(|w| {
         json!({
             "phase": w.phase(),
@@ -43,18 +43,13 @@ pub fn state_json(state: &AppState) -> Value {
     });
     // The camera's latest frames: how many in a row have not shown the tag (a run that loses it
     // is warned of before its verification fails).
-    let frames_without_tag = state
-        .cell
-        .observations
-        .lock()
-        .map(|o| o.iter().rev().take_while(|f| f.detection.is_none()).count())
-        .unwrap_or(0);
+    let frames_without_tag = state.cell.camera.observations().frames_without_tag();
     json!({
         "workflow": wf.unwrap_or(Value::Null),
         "joints": js,
         "camera": {
             "frames_without_tag": frames_without_tag,
-            "lens_covered": state.cell.lens_covered.load(std::sync::atomic::Ordering::Acquire),
+            "lens_covered": state.cell.camera.covered(),
         },
         "server": {"started_unix": state.started_unix, "records": state.db.writes()},
     })

@@ -31,7 +31,9 @@ pub(super) async fn finish_execution(state: Arc<AppState>, id: String) {
         loop {
             let c = state
                 .cell
-                .observations
+                .camera
+                .observations()
+                .observed
                 .lock()
                 .map(|o| settled_counts(&o, &last_q, joint))
                 .unwrap_or_default();
@@ -157,18 +159,14 @@ fn verify(state: &AppState, id: &str) -> Value {
     let Some(last_q) = plan.qs.last().copied() else {
         return json!({"verified": false, "reason": "the plan has no waypoints"});
     };
-    let obs = state
-        .cell
-        .observations
-        .lock()
-        .map(|o| o.clone())
-        .unwrap_or_default();
+    let obs = state.cell.camera.observations().snapshot();
     let cell = pipeline_cell(&cal, &state.cell.sim);
     let target = nalgebra::Vector3::from(plan.target_m);
     // The encoders now, the arm at rest: where it ended (the camera's frames may lag behind).
     let end_reading = state
         .cell
-        .state
+        .arm
+        .state()
         .borrow()
         .q_measured_deg
         .map(f64::to_radians);

@@ -1,0 +1,138 @@
+//! The cell as the rest of the server sees it: an [`Arm`] and a [`Camera`]. The workflow's
+//! handlers, the recovery and the verification speak only these; the simulated cell (cell.rs)
+//! is one implementation of both, and the only code that sees the true world. A driver for a
+//! real arm is a new module implementing [`Arm`] (and a real camera one implementing
+//! [`Camera`]), chosen in `cell::start` by the configuration.
+//!
+//! Units: joint angles in the [`JointState`] are actuator degrees as the arm reports them;
+//! trajectories given to [`Arm::execute`] are radians (the engine's unit) with their times in s.
+
+use super::cell::{CameraFrame, CellEvent, Fault, JointState, RecentFrame};
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+use tokio::sync::{broadcast, watch};
+use vlink_engine::robot::Joints;
+use vlink_vision::pipeline::Observed;
+
+/// Why an arm or a camera refused a command.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RigError {
+    /// This arm or camera cannot do that (a real arm cannot have faults staged).
+    #[error("{0}")]
+    Unsupported(String),
+    /// The driver is gone (its thread or its connection ended).
+    #[error("the {0} is not answering")]
+    Gone(&'static str),
+}
+
+/// What an arm can do besides moving and stopping.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct ArmCapabilities {
+    /// Faults can be staged on it (simulation: a trainer's exercise).
+    pub stage_faults: bool,
+    /// It can be put back at home at once (simulation: no motion to approve).
+    pub reset_home: bool,
+}
+
+/// An arm: its joint states, its events, a trajectory to run, a stop.
+pub trait Arm: Send + Sync {
+    /// What it is ("simulated Jaco2", or a driver's name), for logs and health.
+    fn name(&self) -> &str;
+    fn capabilities(&self) -> ArmCapabilities;
+    /// The latest joint state (commanded and measured angles with their time stamp, and the
+    /// driver's status: moving, stopped, executing which plan how far).
+    fn state(&self) -> watch::Receiver<JointState>;
+    /// What the arm reports: a suspected fault, a plan stopped, a plan run to its end.
+    fn events(&self) -> broadcast::Receiver<CellEvent>;
+    /// Runs a trajectory (`qs[i]` in rad at `times[i]` s from its start) as plan `plan_id`; its
+    /// progress is in [`Arm::state`], its end an event.
+    fn execute(&self, plan_id: &str, times: Vec<f64>, qs: Vec<Joints>) -> Result<(), RigError>;
+    /// Stops now and holds (the e-stop). Never refused.
+    fn stop(&self);
+    /// Accepts commands again after a stop; nothing moves.
+    fn release(&self) -> Result<(), RigError>;
+    /// Stages `fault` (or clears it with `None`).
+    fn stage_fault(&self, fault: Option<Fault>) -> Result<(), RigError>;
+    /// Puts the arm at home at once.
+    fn reset_home(&self) -> Result<(), RigError>;
+}
+
+/// The camera's latest observations (detections with the joint readings of their frame), newest
+/// last, as many as a recovery or a verification reads; and the latest frames themselves for
+/// recordings.
+#[derive(Clone, Default)]
+pub struct Observations {
+    pub observed: Arc<Mutex<Vec<Observed>>>,
+    pub recent: Arc<Mutex<VecDeque<RecentFrame>>>,
+}
+
+/// Observations kept (about 100 s at 30 frames per second).
+pub const KEPT_OBSERVATIONS: usize = 3000;
+/// Frames kept for a recording.
+pub const KEPT_FRAMES: usize = 45;
+
+impl Observations {
+    /// Adds a frame's observation (and the frame, for recordings).
+    pub fn push(&self, observed: Observed, frame: RecentFrame) {
+        if let Ok(mut o) = self.observed.lock() {
+            o.push(observed);
+            let n = o.len();
+            if n > KEPT_OBSERVATIONS {
+                o.drain(0..n - KEPT_OBSERVATIONS);
+            }
+        }
+        if let Ok(mut r) = self.recent.lock() {
+            r.push_back(frame);
+            while r.len() > KEPT_FRAMES {
+                r.pop_front();
+            }
+        }
+    }
+
+    /// Forgets what was seen (a recovery or an execution starts afresh).
+    pub fn clear(&self) {
+        if let Ok(mut o) = self.observed.lock() {
+            o.clear();
+        }
+    }
+
+    /// How many observations there are.
+    pub fn len(&self) -> usize {
+        self.observed.lock().map(|o| o.len()).unwrap_or(0)
+    }
+
+    /// A copy of the observations.
+    pub fn snapshot(&self) -> Vec<Observed> {
+        self.observed.lock().map(|o| o.clone()).unwrap_or_default()
+    }
+
+    /// The latest frames in a row that did not show the tag.
+    pub fn frames_without_tag(&self) -> usize {
+        self.observed
+            .lock()
+            .map(|o| o.iter().rev().take_while(|f| f.detection.is_none()).count())
+            .unwrap_or(0)
+    }
+
+    /// The last `n` frames kept, oldest first.
+    pub fn last_frames(&self, n: usize) -> Vec<RecentFrame> {
+        self.recent
+            .lock()
+            .map(|r| r.iter().rev().take(n).rev().cloned().collect())
+            .unwrap_or_default()
+    }
+}
+
+/// A camera: its frames (JPEG and overlay, for the stream) and what its tag tracking observed.
+pub trait Camera: Send + Sync {
+    /// "sim", "device:0", ...
+    fn name(&self) -> &str;
+    /// Each frame as it comes, for the stream.
+    fn frames(&self) -> broadcast::Receiver<CameraFrame>;
+    /// What the tracking observed.
+    fn observations(&self) -> &Observations;
+    /// Covers the lens (simulation: the trainer's "tag lost" exercise).
+    fn cover(&self, covered: bool) -> Result<(), RigError>;
+    /// Whether the lens is covered.
+    fn covered(&self) -> bool;
+}
