@@ -216,7 +216,13 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         max_per_client: state.config.max_connections_per_client,
     };
     // The address on stdout, for whoever started us (tests bind port 0).
-    println!("vlink serving on http://{addr}");
+    // (A closed stdout is no reason not to serve.)
+    {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "vlink serving on http://{addr}");
+        let _ = out.flush();
+    }
     tracing::info!(%addr, "serving");
     net::serve(listener, app(state), limits, async {
         let _ = tokio::signal::ctrl_c().await;
