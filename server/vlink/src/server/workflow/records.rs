@@ -1,0 +1,182 @@
+//! What the workflow keeps and answers: its phases, the calibration, the recovery, plan records
+//! and their status, the camera's verdict, the inputs a step needs, and its refusals.
+
+use serde::Serialize;
+use vlink_engine::camera::Intrinsics;
+use vlink_engine::handeye::HandEye;
+use vlink_engine::robot::Joints;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Normal,
+    FaultSuspected,
+    JointConfirmed,
+    Calibrated,
+    AngleRecovered,
+    AngleAccepted,
+    PlanPreviewed,
+    Approved,
+    Executing,
+    Verified,
+    Aborted,
+}
+
+/// Why the workflow refused: not found (404) or not now (409), with a sentence for people.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Refused {
+    /// No such plan.
+    NotFound(String),
+    /// Not in this state, or not with these inputs.
+    Conflict(String),
+}
+
+impl Refused {
+    pub(super) fn conflict(s: impl Into<String>) -> Self {
+        Refused::Conflict(s.into())
+    }
+
+    pub fn sentence(&self) -> &str {
+        match self {
+            Refused::NotFound(s) | Refused::Conflict(s) => s,
+        }
+    }
+}
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.sentence())
+    }
+}
+
+impl std::error::Error for Refused {}
+
+#[derive(Debug, Clone)]
+pub struct Calibration {
+    pub hand_eye: HandEye,
+    pub intrinsics: Intrinsics,
+    pub method: String,
+    pub rms_px: f64,
+    /// Its covariance, carried into the recovery's interval.
+    pub uncertainty: Option<vlink_engine::handeye::Uncertainty>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Recovery {
+    /// 1-based.
+    pub joint: usize,
+    pub angle_deg: f64,
+    pub ci95_deg: f64,
+    pub frames_used: usize,
+    pub ranking: Vec<serde_json::Value>,
+    /// The estimate on the first frames, then more (the paper's Fig. 4): `{frames, angle_deg,
+    /// ci95_deg}`, the last one the estimate itself.
+    pub history: Vec<serde_json::Value>,
+    pub accepted: bool,
+}
+
+impl Recovery {
+    /// The recovered angle, rad (the engine's unit).
+    pub fn angle_rad(&self) -> f64 {
+        self.angle_deg.to_radians()
+    }
+}
+
+/// Where a plan is in its life. Stored as its name, one row per change (db.rs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanStatus {
+    Previewed,
+    Approved,
+    Executing,
+    Verified,
+    Aborted,
+}
+
+impl PlanStatus {
+    pub fn name(self) -> &'static str {
+        match self {
+            PlanStatus::Previewed => "previewed",
+            PlanStatus::Approved => "approved",
+            PlanStatus::Executing => "executing",
+            PlanStatus::Verified => "verified",
+            PlanStatus::Aborted => "aborted",
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct PlanRecord {
+    pub id: String,
+    pub hash: String,
+    pub json: serde_json::Value,
+    /// The adapted plan passed validation.
+    pub ok: bool,
+    pub times: Vec<f64>,
+    pub qs: Vec<Joints>,
+    pub target_m: [f64; 3],
+    /// The workflow epoch it was planned in.
+    pub epoch: u64,
+    pub status: PlanStatus,
+}
+
+/// The camera's verdict on an execution: verified or not, why not, and its figures as the API
+/// shows them.
+#[derive(Debug, Clone)]
+pub struct Verdict {
+    pub verified: bool,
+    pub reason: Option<String>,
+    /// `{verified, reason?, frames, median_px, ...}` (docs/API.md).
+    pub figures: serde_json::Value,
+}
+
+impl Verdict {
+    /// Not verified, for `reason` (no figures beyond it).
+    pub fn failed(reason: impl Into<String>) -> Self {
+        let reason = reason.into();
+        Self {
+            verified: false,
+            figures: serde_json::json!({"verified": false, "reason": reason}),
+            reason: Some(reason),
+        }
+    }
+
+    /// From the verification's figures (`verified` and `reason` read from them).
+    pub fn from_figures(figures: serde_json::Value) -> Self {
+        Self {
+            verified: figures
+                .get("verified")
+                .and_then(serde_json::Value::as_bool)
+                .unwrap_or(false),
+            reason: figures
+                .get("reason")
+                .and_then(serde_json::Value::as_str)
+                .map(str::to_string),
+            figures,
+        }
+    }
+}
+
+/// What `POST /api/calibration/hand-eye` does in the phase it is asked in.
+#[derive(Debug, Clone)]
+pub enum CalibrationStep {
+    /// Calibrate the healthy arm anew.
+    Run,
+    /// A joint is confirmed: reuse the healthy arm's calibration.
+    Reuse(Box<Calibration>),
+}
+
+/// What a recovery needs: the confirmed joint (1-based) and the calibration.
+#[derive(Debug, Clone)]
+pub struct RecoveryInputs {
+    pub joint: usize,
+    pub calibration: Calibration,
+}
+
+/// What planning needs: the locked joint (1-based), its accepted angle (rad), the epoch.
+#[derive(Debug, Clone, Copy)]
+pub struct PlanningInputs {
+    pub joint: usize,
+    pub angle_rad: f64,
+    pub epoch: u64,
+}

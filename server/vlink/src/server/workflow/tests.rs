@@ -1,0 +1,295 @@
+//! The workflow driven alone: every allowed and refused transition.
+
+use super::*;
+use nalgebra::Isometry3;
+use vlink_engine::camera::Intrinsics;
+use vlink_engine::handeye::HandEye;
+
+type R = Result<(), Refused>;
+fn ok() -> R {
+    Ok(())
+}
+
+fn calibration() -> Calibration {
+    Calibration {
+        hand_eye: HandEye {
+            base_from_camera: Isometry3::identity(),
+            tool_from_tag: Isometry3::identity(),
+        },
+        intrinsics: Intrinsics::pinhole(640, 480, 500.0, 500.0, 320.0, 240.0),
+        method: "test".into(),
+        rms_px: 0.5,
+        uncertainty: None,
+    }
+}
+
+fn recovery(joint: usize) -> Recovery {
+    Recovery {
+        joint,
+        angle_deg: 50.0,
+        ci95_deg: 0.1,
+        frames_used: 30,
+        ranking: Vec::new(),
+        history: Vec::new(),
+        accepted: false,
+    }
+}
+
+fn plan(ok: bool) -> PlanRecord {
+    PlanRecord {
+        id: String::new(),
+        hash: "h".into(),
+        json: serde_json::Value::Null,
+        ok,
+        times: vec![0.0, 1.0],
+        qs: vec![[0.0; 6]; 2],
+        target_m: [0.0; 3],
+        epoch: 0,
+        status: PlanStatus::Previewed,
+    }
+}
+
+const FAULT: Fault = Fault {
+    joint: 2,
+    locked_at: Some(0.87),
+    offset: None,
+};
+
+/// To a previewed plan on joint 3: staged, suspected, confirmed, calibrated, recovered,
+/// accepted, previewed.
+fn previewed(valid: bool) -> (Workflow, String) {
+    let mut w = Workflow::restore(0, Some(calibration()));
+    w.stage_fault(FAULT, ok).unwrap();
+    assert!(w.suspect(3));
+    w.confirm_joint(3, ok).unwrap();
+    w.reuse_calibration(|_| ok()).unwrap();
+    w.recovered(recovery(3), |_| ok()).unwrap();
+    w.accept(|_| ok()).unwrap();
+    let epoch = w.planning_inputs().unwrap().epoch;
+    let id = w.preview(epoch, |_| Ok::<_, Refused>(plan(valid))).unwrap();
+    (w, id)
+}
+
+#[test]
+fn the_whole_path_to_verified() {
+    let (mut w, id) = previewed(true);
+    assert_eq!(id, "plan-1");
+    assert_eq!(w.phase(), Phase::PlanPreviewed);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    assert_eq!(w.phase(), Phase::Approved);
+    let (_, (joint, angle)) = w.ready_to_execute(&id).unwrap();
+    assert_eq!(joint, 3);
+    assert!((angle - 50f64.to_radians()).abs() < 1e-12);
+    w.begin_execution(&id, |_| ok()).unwrap();
+    assert_eq!(w.phase(), Phase::Executing);
+    let verdict = Verdict::from_figures(serde_json::json!({"verified": true, "frames": 40}));
+    assert_eq!(w.finish(&id, &verdict), Some(PlanStatus::Verified));
+    assert_eq!(w.phase(), Phase::Verified);
+    assert_eq!(w.plan(&id).unwrap().status, PlanStatus::Verified);
+    assert!(
+        w.accepted_angle().is_some(),
+        "a verified run keeps the angle accepted"
+    );
+    // The next cycle is planned the same way, from verified.
+    assert!(w.planning_inputs().is_ok());
+}
+
+#[test]
+fn a_failed_verification_aborts_and_withdraws_the_angle() {
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    w.begin_execution(&id, |_| ok()).unwrap();
+    assert_eq!(
+        w.finish(&id, &Verdict::failed("the camera saw the tag in 0 frames")),
+        Some(PlanStatus::Aborted)
+    );
+    assert_eq!(w.phase(), Phase::Aborted);
+    assert_eq!(w.abort_reason(), Some("the camera saw the tag in 0 frames"));
+    assert!(w.accepted_angle().is_none());
+    assert!(
+        matches!(w.planning_inputs(), Err(Refused::Conflict(s)) if s.contains("no accepted angle"))
+    );
+    // Measuring again is allowed.
+    assert!(w.recovery_inputs().is_ok());
+}
+
+#[test]
+fn every_step_refuses_out_of_its_phase() {
+    let mut w = Workflow::new();
+    assert!(w.confirm_joint(3, ok).is_err());
+    assert!(w.accept(|_| ok()).is_err());
+    assert!(w.recovery_inputs().is_err());
+    assert!(w.planning_inputs().is_err());
+    assert!(matches!(w.calibration_step(), Ok(CalibrationStep::Run)));
+    assert!(w.reuse_calibration(|_| ok()).is_err());
+    assert!(matches!(
+        w.approve("plan-1", "h", |_| ok()),
+        Err(Refused::NotFound(_))
+    ));
+    assert!(matches!(
+        w.begin_execution("plan-1", |_| ok()),
+        Err(Refused::NotFound(_))
+    ));
+    assert!(w
+        .preview(w.epoch() + 1, |_| Ok::<_, Refused>(plan(true)))
+        .is_err());
+    // From a suspected fault: confirm only.
+    w.stage_fault(FAULT, ok).unwrap();
+    w.suspect(3);
+    assert!(w.stage_fault(FAULT, ok).is_err());
+    assert!(w.calibration_step().is_err());
+    assert!(w.recovery_inputs().is_err());
+    assert_eq!(w.phase(), Phase::FaultSuspected);
+    // Confirmed without a calibration: reuse names who can fix it.
+    w.confirm_joint(3, ok).unwrap();
+    let e = w.calibration_step().unwrap_err();
+    assert!(e.sentence().contains("clear the fault, calibrate"), "{e}");
+    assert_eq!(w.phase(), Phase::JointConfirmed);
+}
+
+#[test]
+fn a_record_that_fails_changes_nothing() {
+    let (mut w, id) = previewed(true);
+    let before = (w.phase(), w.epoch());
+    let failing = |_: &PlanRecord| Err(Refused::conflict("the audit could not be written"));
+    assert!(w.approve(&id, "h", failing).is_err());
+    assert_eq!((w.phase(), w.epoch()), before);
+    assert_eq!(w.plan(&id).unwrap().status, PlanStatus::Previewed);
+    let epoch = w.epoch();
+    assert!(w
+        .preview(epoch, |_| Err::<PlanRecord, _>(Refused::conflict(
+            "disk full"
+        )))
+        .is_err());
+    assert_eq!(w.current_plan(), Some(id.as_str()));
+    assert!(w.plan("plan-2").is_none());
+    // The next plan still gets plan-2: an id is given once it is stored.
+    let id2 = w.preview(epoch, |_| Ok::<_, Refused>(plan(true))).unwrap();
+    assert_eq!(id2, "plan-2");
+    assert!(w.clear_fault(|| Err(Refused::conflict("no"))).is_err());
+    assert_eq!(w.phase(), Phase::PlanPreviewed);
+}
+
+#[test]
+fn approval_needs_the_current_valid_plan_with_its_hash_and_epoch() {
+    let (mut w, id) = previewed(false);
+    let e = w.approve(&id, "h", |_| ok()).unwrap_err();
+    assert!(e.sentence().contains("failed validation"), "{e}");
+    let (mut w, id) = previewed(true);
+    let e = w.approve(&id, "other", |_| ok()).unwrap_err();
+    assert!(e.sentence().contains("content hash is h"), "{e}");
+    // An e-stop makes every earlier plan stale.
+    assert_eq!(w.estop("e-stop by t"), None);
+    let e = w.approve(&id, "h", |_| ok()).unwrap_err();
+    assert!(e.sentence().contains("is stale"), "{e}");
+    // Approving twice: the second is not "the plan being previewed".
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    let e = w.approve(&id, "h", |_| ok()).unwrap_err();
+    assert!(
+        e.sentence().contains("is not the plan being previewed"),
+        "{e}"
+    );
+}
+
+#[test]
+fn withdraw_makes_it_a_preview_again_and_execute_then_refuses() {
+    let (mut w, id) = previewed(true);
+    assert!(
+        w.withdraw(&id, |_| ok()).is_err(),
+        "withdraw before approval"
+    );
+    w.approve(&id, "h", |_| ok()).unwrap();
+    w.withdraw(&id, |_| ok()).unwrap();
+    assert_eq!(w.phase(), Phase::PlanPreviewed);
+    assert_eq!(w.plan(&id).unwrap().status, PlanStatus::Previewed);
+    let e = w.begin_execution(&id, |_| ok()).unwrap_err();
+    assert!(e.sentence().contains("is not approved"), "{e}");
+}
+
+#[test]
+fn the_estop_aborts_an_approved_or_executing_plan_once() {
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    w.begin_execution(&id, |_| ok()).unwrap();
+    let epoch = w.epoch();
+    assert_eq!(w.estop("e-stop by t").as_deref(), Some(id.as_str()));
+    assert_eq!(w.phase(), Phase::Aborted);
+    assert!(w.epoch() > epoch);
+    // The cell's own stop and the verdict that follow change nothing more.
+    assert!(!w.execution_stopped(&id, "the cell stopped the plan"));
+    assert_eq!(w.finish(&id, &Verdict::failed("late")), None);
+    assert_eq!(w.abort_reason(), Some("e-stop by t"));
+    // Released: nothing moves, the state stays; a second e-stop aborts nothing.
+    w.release(ok).unwrap();
+    assert_eq!(w.phase(), Phase::Aborted);
+    assert_eq!(w.estop("again"), None);
+    // Planning again from where it stopped is allowed (the angle is still accepted).
+    assert!(w.planning_inputs().is_ok());
+}
+
+#[test]
+fn the_cell_stopping_a_plan_aborts_it() {
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    w.begin_execution(&id, |_| ok()).unwrap();
+    assert!(w.execution_stopped(&id, "the cell stopped the plan"));
+    assert_eq!(w.phase(), Phase::Aborted);
+    assert_eq!(w.plan(&id).unwrap().status, PlanStatus::Aborted);
+}
+
+#[test]
+fn a_fault_suspected_during_a_run_takes_over() {
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    assert!(w.suspect(5));
+    assert_eq!(w.phase(), Phase::FaultSuspected);
+    assert_eq!(w.suspected_joint(), Some(5));
+    // Not from a phase where the joint is already being handled.
+    let (mut w, _) = previewed(true);
+    assert!(!w.suspect(5));
+    assert_eq!(w.phase(), Phase::PlanPreviewed);
+}
+
+#[test]
+fn reset_and_clear_keep_the_calibration_and_drop_the_fault() {
+    let (mut w, _) = previewed(true);
+    w.clear_fault(ok).unwrap();
+    assert_eq!(w.phase(), Phase::Normal);
+    assert!(w.calibration().is_some());
+    assert!(w.recovery().is_none() && w.current_plan().is_none() && w.staged_fault().is_none());
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    assert!(w.reset_sim(ok).is_err(), "reset while approved");
+    w.begin_execution(&id, |_| ok()).unwrap();
+    assert!(w.clear_fault(ok).is_err(), "clear while executing");
+}
+
+#[test]
+fn restore_continues_the_plan_ids() {
+    let mut w = Workflow::restore(41, Some(calibration()));
+    assert_eq!(w.phase(), Phase::Normal);
+    w.stage_fault(FAULT, ok).unwrap();
+    w.suspect(3);
+    w.confirm_joint(3, ok).unwrap();
+    w.reuse_calibration(|_| ok()).unwrap();
+    w.recovered(recovery(3), |_| ok()).unwrap();
+    w.accept(|_| ok()).unwrap();
+    let epoch = w.epoch();
+    assert_eq!(
+        w.preview(epoch, |_| Ok::<_, Refused>(plan(true))).unwrap(),
+        "plan-42"
+    );
+}
+
+#[test]
+fn a_recovery_of_another_joint_than_the_confirmed_one_is_refused() {
+    let mut w = Workflow::restore(0, Some(calibration()));
+    w.stage_fault(FAULT, ok).unwrap();
+    w.suspect(3);
+    w.confirm_joint(3, ok).unwrap();
+    w.reuse_calibration(|_| ok()).unwrap();
+    let e = w.recovered(recovery(2), |_| ok()).unwrap_err();
+    assert!(e.sentence().contains("confirmed joint changed"), "{e}");
+    assert_eq!(w.phase(), Phase::Calibrated);
+}
