@@ -42,7 +42,7 @@ pub struct JointState {
     pub moving: bool,
     pub estopped: bool,
     /// 1-based joint whose encoder disagrees with its command.
-    pub suspected_joint: Option<usize>,
+    pub suspected_joint: Option<super::workflow::JointNo>,
     pub executing: Option<Progress>,
 }
 
@@ -57,7 +57,8 @@ pub struct Progress {
 /// What the cell tells the workflow.
 #[derive(Debug, Clone, PartialEq)]
 pub enum CellEvent {
-    FaultSuspected(usize),
+    /// Commanded and encoder angles disagree on this joint.
+    FaultSuspected(super::workflow::JointNo),
     ExecutionDone(String),
     ExecutionStopped(String),
 }
@@ -260,7 +261,7 @@ pub fn start(
             let mut dead_reading = 0.0;
             let mut executing: Option<(String, Vec<f64>, Vec<Joints>, f64)> = None;
             let mut estopped = false;
-            let mut suspected: Option<usize> = None;
+            let mut suspected: Option<super::workflow::JointNo> = None;
             let mut mismatch_secs = [0.0f64; N_JOINTS];
             // The production cycle the line runs until something is wrong: a gentle motion about
             // the pose it stopped in, enough to expose a joint that does not follow.
@@ -396,11 +397,13 @@ pub fn start(
                         .filter(|&i| mismatch_secs[i] > 0.2)
                         .max_by(|&a, &b| mismatch_secs[a].total_cmp(&mismatch_secs[b]))
                     {
-                        suspected = Some(j + 1);
+                        suspected = super::workflow::JointNo::from_index(j);
                         if let Some((id, ..)) = executing.take() {
                             let _ = events.send(CellEvent::ExecutionStopped(id));
                         }
-                        let _ = events.send(CellEvent::FaultSuspected(j + 1));
+                        if let Some(joint) = suspected {
+                            let _ = events.send(CellEvent::FaultSuspected(joint));
+                        }
                     }
                 }
                 let _ = truth_tx.send(q_true);

@@ -51,10 +51,10 @@ pub async fn stage_fault(
                 AppError::bad_request("missing_field", "a locked fault needs angle_deg")
             })?;
             finite("angle_deg", &[a])?;
-            Locks::one(robot, j, a.to_radians())
+            Locks::one(robot, j.get(), a.to_radians())
                 .map_err(|e| AppError::bad_request("outside_limits", e.to_string()))?;
             Fault {
-                joint: j - 1,
+                joint: j.index(),
                 locked_at: Some(a.to_radians()),
                 offset: None,
             }
@@ -71,7 +71,7 @@ pub async fn stage_fault(
                 ));
             }
             Fault {
-                joint: j - 1,
+                joint: j.index(),
                 locked_at: None,
                 offset: Some(o.to_radians()),
             }

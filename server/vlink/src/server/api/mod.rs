@@ -5,6 +5,7 @@
 use super::auth::Auth;
 use super::db::{AuditEntry, DbError};
 use super::error::AppError;
+use super::workflow::JointNo;
 use super::AppState;
 use axum::extract::State;
 use std::sync::Arc;
@@ -62,23 +63,21 @@ fn log_failed(what: &str, r: Result<(), DbError>) {
     }
 }
 
-fn check_joint(j: i64) -> Result<usize, AppError> {
-    if (1..=N_JOINTS as i64).contains(&j) {
-        Ok(j as usize)
-    } else {
-        Err(AppError::bad_request(
+fn check_joint(j: i64) -> Result<JointNo, AppError> {
+    JointNo::new(j).ok_or_else(|| {
+        AppError::bad_request(
             "unknown_joint",
             format!("unknown joint {j}: joints are numbered 1 to {N_JOINTS}"),
-        ))
-    }
+        )
+    })
 }
 
 /// Where the arm is, as the pipeline knows it: the encoder readings, the broken joint at its
 /// recovered angle.
-fn believed_joints(state: &AppState, joint: usize, angle: f64) -> Joints {
+fn believed_joints(state: &AppState, joint: JointNo, angle: f64) -> Joints {
     let m = state.cell.arm.state().borrow().q_measured_deg;
     let mut q: Joints = m.map(f64::to_radians);
-    q[joint - 1] = angle;
+    q[joint.index()] = angle;
     q
 }
 

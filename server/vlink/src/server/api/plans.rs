@@ -4,6 +4,7 @@ use super::events::stopped_by_the_arm;
 use super::{believed_joints, entry, refuse_if_estopped, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
+use crate::server::workflow::JointNo;
 use crate::server::workflow::{PlanRecord, PlanStatus, PlanningInputs};
 use axum::extract::State;
 use axum::http::StatusCode;
@@ -155,7 +156,8 @@ pub async fn create_plan(
     };
     let robot = state.robot.clone();
     let start = believed_joints(&state, joint, angle);
-    let locks = Locks::one(&robot, joint, angle).map_err(|e| AppError::conflict(e.to_string()))?;
+    let locks =
+        Locks::one(&robot, joint.get(), angle).map_err(|e| AppError::conflict(e.to_string()))?;
     let opts = PlanOptions {
         speed_scale,
         ..PlanOptions::default()
@@ -357,7 +359,7 @@ pub async fn execute(
             return Err(AppError::conflict(format!(
                 "the arm is {:.3} rad from the plan's start on joint {}: plan again",
                 d,
-                i + 1
+                JointNo::from_index(i).map_or(0, JointNo::get)
             )));
         }
     }

@@ -4,6 +4,7 @@ use super::recordings::write_recording;
 use super::{audit, entry, S};
 use crate::server::auth::{new_token, Auth, Role};
 use crate::server::error::AppError;
+use crate::server::workflow::JointNo;
 use crate::server::workflow::{Calibration, Recovery, RecoveryInputs};
 use axum::extract::State;
 use axum::Json;
@@ -64,7 +65,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
             })
             .collect();
         let ranking = recover::rank_joints(&robot, &cell, &frames);
-        let unknown = Unknown::Locked(joint - 1);
+        let unknown = Unknown::Locked(joint.index());
         // How the estimate converges as frames come in (the paper's Fig. 4): the same fit on the
         // first 3, 6, 9, ... frames.
         let history: Vec<(usize, f64, f64)> = (3..frames.len())
@@ -79,9 +80,9 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     .map_err(|e| AppError::conflict(format!("no estimate: {e}")))?;
     let (f, ranking, history) = fit;
     // A continuous joint's angle on the turn the controller last commanded.
-    let commanded = state.cell.arm.state().borrow().q_cmd_deg[joint - 1].to_radians();
+    let commanded = state.cell.arm.state().borrow().q_cmd_deg[joint.index()].to_radians();
     let on_turn = |a: f64| {
-        if state.robot.joints[joint - 1].is_continuous() {
+        if state.robot.joints[joint.index()].is_continuous() {
             nearest_turn(a, commanded)
         } else {
             a
@@ -98,7 +99,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         angle_deg: angle.to_degrees(),
         ci95_deg: f.ci95[0].to_degrees(),
         frames_used: f.frames_used,
-        ranking: ranking.iter().map(|h| json!({"joint": h.joint + 1, "score": h.rms_px, "angle_deg": h.angle.to_degrees()})).collect(),
+        ranking: ranking.iter().map(|h| json!({"joint": JointNo::from_index(h.joint), "score": h.rms_px, "angle_deg": h.angle.to_degrees()})).collect(),
         history,
         accepted: false,
     };

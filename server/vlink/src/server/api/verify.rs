@@ -4,7 +4,7 @@
 use super::log_failed;
 use super::recovery::pipeline_cell;
 use crate::server::db::AuditEntry;
-use crate::server::workflow::Verdict;
+use crate::server::workflow::{JointNo, Verdict};
 use crate::server::AppState;
 use serde_json::{json, Value};
 use std::sync::Arc;
@@ -108,7 +108,7 @@ struct SettledCounts {
 fn settled_counts(
     obs: &[vlink_vision::pipeline::Observed],
     last_q: &Joints,
-    joint: usize,
+    joint: JointNo,
 ) -> SettledCounts {
     let mut c = SettledCounts::default();
     for o in obs {
@@ -125,9 +125,9 @@ fn settled_counts(
 /// The largest distance of a healthy joint (not the 1-based `joint`) of `reading` from
 /// `last_q`, rad, continuous joints on the nearest turn. A reading that is not a number gives
 /// not a number.
-fn healthy_deviation(reading: &Joints, last_q: &Joints, joint: usize) -> f64 {
+fn healthy_deviation(reading: &Joints, last_q: &Joints, joint: JointNo) -> f64 {
     (0..N_JOINTS)
-        .filter(|&i| i + 1 != joint)
+        .filter(|&i| i != joint.index())
         .map(|i| (nearest_turn(reading[i], last_q[i]) - last_q[i]).abs())
         .fold(0.0, |a: f64, b: f64| {
             if a.is_nan() || b.is_nan() {
@@ -187,7 +187,7 @@ fn verify(state: &AppState, id: &str) -> Value {
 fn judge(
     robot: &vlink_engine::Robot,
     cell: &Cell,
-    joint: usize,
+    joint: JointNo,
     angle: f64,
     (last_q, target): (&Joints, &nalgebra::Vector3<f64>),
     end_reading: &Joints,
@@ -196,7 +196,7 @@ fn judge(
     // The joints as the pipeline believes them: the readings, the broken joint at its angle.
     let believed = |reading: &Joints| {
         let mut q = *reading;
-        q[joint - 1] = angle;
+        q[joint.index()] = angle;
         q
     };
     // The tool where the virtual link puts it, for a frame in which the camera saw the tag.
@@ -410,7 +410,7 @@ mod tests {
         judge(
             robot,
             cell,
-            4,
+            JointNo::new(4).expect("joint 4"),
             believed_deg.to_radians(),
             (&plan_end, &target),
             end_reading,

@@ -42,8 +42,8 @@ pub struct Workflow {
     /// Bumped whenever the fault, the angle or the arm's state changes: plans from an older
     /// epoch are stale.
     epoch: u64,
-    suspected_joint: Option<usize>,
-    confirmed_joint: Option<usize>,
+    suspected_joint: Option<JointNo>,
+    confirmed_joint: Option<JointNo>,
     calibration: Option<Calibration>,
     recovery: Option<Recovery>,
     plans: HashMap<String, PlanRecord>,
@@ -99,10 +99,10 @@ impl Workflow {
     pub fn epoch(&self) -> u64 {
         self.epoch
     }
-    pub fn suspected_joint(&self) -> Option<usize> {
+    pub fn suspected_joint(&self) -> Option<JointNo> {
         self.suspected_joint
     }
-    pub fn confirmed_joint(&self) -> Option<usize> {
+    pub fn confirmed_joint(&self) -> Option<JointNo> {
         self.confirmed_joint
     }
     pub fn calibration(&self) -> Option<&Calibration> {
@@ -129,7 +129,7 @@ impl Workflow {
         self.staged_fault
     }
     /// The locked joint (1-based) and its accepted angle (rad), if a recovery is accepted.
-    pub fn accepted_angle(&self) -> Option<(usize, f64)> {
+    pub fn accepted_angle(&self) -> Option<(JointNo, f64)> {
         self.recovery
             .as_ref()
             .filter(|r| r.accepted)
@@ -227,9 +227,9 @@ impl Workflow {
 
     // ---------- the cell's events ----------
 
-    /// The cell saw commanded and encoder angles disagree on `joint` (1-based). Returns whether
+    /// The cell saw commanded and encoder angles disagree on `joint`. Returns whether
     /// the workflow took it (it does from normal, verified, approved or executing).
-    pub fn suspect(&mut self, joint: usize) -> bool {
+    pub fn suspect(&mut self, joint: JointNo) -> bool {
         if matches!(
             self.phase,
             Phase::Normal | Phase::Verified | Phase::Executing | Phase::Approved
@@ -294,10 +294,10 @@ impl Workflow {
 
     // ---------- the technician's steps ----------
 
-    /// A technician confirms `joint` (1-based) broken, while a fault is suspected.
+    /// A technician confirms `joint` broken, while a fault is suspected.
     pub fn confirm_joint<E: From<Refused>>(
         &mut self,
-        joint: usize,
+        joint: JointNo,
         record: impl FnOnce() -> Result<(), E>,
     ) -> Result<(), E> {
         self.expect(&[Phase::FaultSuspected], "confirming a joint")?;
@@ -521,7 +521,7 @@ impl Workflow {
     /// Plan `id` may start now: the approved current plan, of this epoch, with an accepted
     /// angle. Returns the plan and the locked joint (1-based) with its angle (rad), for the
     /// caller's check that the arm is where the plan starts.
-    pub fn ready_to_execute(&self, id: &str) -> Result<(PlanRecord, (usize, f64)), Refused> {
+    pub fn ready_to_execute(&self, id: &str) -> Result<(PlanRecord, (JointNo, f64)), Refused> {
         let p = self.approved_plan(id)?;
         self.refuse_stale(&p)?;
         let lock = self

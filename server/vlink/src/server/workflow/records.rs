@@ -4,7 +4,43 @@
 use serde::Serialize;
 use vlink_engine::camera::Intrinsics;
 use vlink_engine::handeye::HandEye;
-use vlink_engine::robot::Joints;
+use vlink_engine::robot::{Joints, N_JOINTS};
+
+/// A joint as people, the API and the workflow number it: 1 to 6. The engine's arrays are
+/// 0-based: [`JointNo::index`] is the one conversion, made where a value enters the engine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(transparent)]
+pub struct JointNo(usize);
+
+impl JointNo {
+    /// Joint `n` (1-based), if the arm has it.
+    pub fn new(n: i64) -> Option<Self> {
+        (1..=N_JOINTS as i64)
+            .contains(&n)
+            .then_some(Self(n as usize))
+    }
+
+    /// The joint at the engine's 0-based `index`.
+    pub fn from_index(index: usize) -> Option<Self> {
+        (index < N_JOINTS).then_some(Self(index + 1))
+    }
+
+    /// Its number, 1-based.
+    pub fn get(self) -> usize {
+        self.0
+    }
+
+    /// Its index in the engine's arrays, 0-based.
+    pub fn index(self) -> usize {
+        self.0 - 1
+    }
+}
+
+impl std::fmt::Display for JointNo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.0)
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -63,8 +99,7 @@ pub struct Calibration {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Recovery {
-    /// 1-based.
-    pub joint: usize,
+    pub joint: JointNo,
     pub angle_deg: f64,
     pub ci95_deg: f64,
     pub frames_used: usize,
@@ -169,14 +204,14 @@ pub enum CalibrationStep {
 /// What a recovery needs: the confirmed joint (1-based) and the calibration.
 #[derive(Debug, Clone)]
 pub struct RecoveryInputs {
-    pub joint: usize,
+    pub joint: JointNo,
     pub calibration: Calibration,
 }
 
 /// What planning needs: the locked joint (1-based), its accepted angle (rad), the epoch.
 #[derive(Debug, Clone, Copy)]
 pub struct PlanningInputs {
-    pub joint: usize,
+    pub joint: JointNo,
     pub angle_rad: f64,
     pub epoch: u64,
 }

@@ -6,6 +6,10 @@ use vlink_engine::camera::Intrinsics;
 use vlink_engine::handeye::HandEye;
 
 type R = Result<(), Refused>;
+
+fn j(n: i64) -> JointNo {
+    JointNo::new(n).expect("a joint")
+}
 fn ok() -> R {
     Ok(())
 }
@@ -23,7 +27,7 @@ fn calibration() -> Calibration {
     }
 }
 
-fn recovery(joint: usize) -> Recovery {
+fn recovery(joint: JointNo) -> Recovery {
     Recovery {
         joint,
         angle_deg: 50.0,
@@ -60,10 +64,10 @@ const FAULT: Fault = Fault {
 fn previewed(valid: bool) -> (Workflow, String) {
     let mut w = Workflow::restore(0, Some(calibration()));
     w.stage_fault(FAULT, ok).unwrap();
-    assert!(w.suspect(3));
-    w.confirm_joint(3, ok).unwrap();
+    assert!(w.suspect(j(3)));
+    w.confirm_joint(j(3), ok).unwrap();
     w.reuse_calibration(|_| ok()).unwrap();
-    w.recovered(recovery(3), |_| ok()).unwrap();
+    w.recovered(recovery(j(3)), |_| ok()).unwrap();
     w.accept(|_| ok()).unwrap();
     let epoch = w.planning_inputs().unwrap().epoch;
     let id = w.preview(epoch, |_| Ok::<_, Refused>(plan(valid))).unwrap();
@@ -78,7 +82,7 @@ fn the_whole_path_to_verified() {
     w.approve(&id, "h", |_| ok()).unwrap();
     assert_eq!(w.phase(), Phase::Approved);
     let (_, (joint, angle)) = w.ready_to_execute(&id).unwrap();
-    assert_eq!(joint, 3);
+    assert_eq!(joint, j(3));
     assert!((angle - 50f64.to_radians()).abs() < 1e-12);
     w.begin_execution(&id, |_| ok()).unwrap();
     assert_eq!(w.phase(), Phase::Executing);
@@ -116,7 +120,7 @@ fn a_failed_verification_aborts_and_withdraws_the_angle() {
 #[test]
 fn every_step_refuses_out_of_its_phase() {
     let mut w = Workflow::new();
-    assert!(w.confirm_joint(3, ok).is_err());
+    assert!(w.confirm_joint(j(3), ok).is_err());
     assert!(w.accept(|_| ok()).is_err());
     assert!(w.recovery_inputs().is_err());
     assert!(w.planning_inputs().is_err());
@@ -135,13 +139,13 @@ fn every_step_refuses_out_of_its_phase() {
         .is_err());
     // From a suspected fault: confirm only.
     w.stage_fault(FAULT, ok).unwrap();
-    w.suspect(3);
+    w.suspect(j(3));
     assert!(w.stage_fault(FAULT, ok).is_err());
     assert!(w.calibration_step().is_err());
     assert!(w.recovery_inputs().is_err());
     assert_eq!(w.phase(), Phase::FaultSuspected);
     // Confirmed without a calibration: reuse names who can fix it.
-    w.confirm_joint(3, ok).unwrap();
+    w.confirm_joint(j(3), ok).unwrap();
     let e = w.calibration_step().unwrap_err();
     assert!(e.sentence().contains("clear the fault, calibrate"), "{e}");
     assert_eq!(w.phase(), Phase::JointConfirmed);
@@ -242,12 +246,12 @@ fn the_cell_stopping_a_plan_aborts_it() {
 fn a_fault_suspected_during_a_run_takes_over() {
     let (mut w, id) = previewed(true);
     w.approve(&id, "h", |_| ok()).unwrap();
-    assert!(w.suspect(5));
+    assert!(w.suspect(j(5)));
     assert_eq!(w.phase(), Phase::FaultSuspected);
-    assert_eq!(w.suspected_joint(), Some(5));
+    assert_eq!(w.suspected_joint(), Some(j(5)));
     // Not from a phase where the joint is already being handled.
     let (mut w, _) = previewed(true);
-    assert!(!w.suspect(5));
+    assert!(!w.suspect(j(5)));
     assert_eq!(w.phase(), Phase::PlanPreviewed);
 }
 
@@ -270,10 +274,10 @@ fn restore_continues_the_plan_ids() {
     let mut w = Workflow::restore(41, Some(calibration()));
     assert_eq!(w.phase(), Phase::Normal);
     w.stage_fault(FAULT, ok).unwrap();
-    w.suspect(3);
-    w.confirm_joint(3, ok).unwrap();
+    w.suspect(j(3));
+    w.confirm_joint(j(3), ok).unwrap();
     w.reuse_calibration(|_| ok()).unwrap();
-    w.recovered(recovery(3), |_| ok()).unwrap();
+    w.recovered(recovery(j(3)), |_| ok()).unwrap();
     w.accept(|_| ok()).unwrap();
     let epoch = w.epoch();
     assert_eq!(
@@ -286,10 +290,23 @@ fn restore_continues_the_plan_ids() {
 fn a_recovery_of_another_joint_than_the_confirmed_one_is_refused() {
     let mut w = Workflow::restore(0, Some(calibration()));
     w.stage_fault(FAULT, ok).unwrap();
-    w.suspect(3);
-    w.confirm_joint(3, ok).unwrap();
+    w.suspect(j(3));
+    w.confirm_joint(j(3), ok).unwrap();
     w.reuse_calibration(|_| ok()).unwrap();
-    let e = w.recovered(recovery(2), |_| ok()).unwrap_err();
+    let e = w.recovered(recovery(j(2)), |_| ok()).unwrap_err();
     assert!(e.sentence().contains("confirmed joint changed"), "{e}");
     assert_eq!(w.phase(), Phase::Calibrated);
+}
+
+#[test]
+fn joint_numbers_are_one_based_with_one_conversion_to_the_engine() {
+    assert_eq!(JointNo::new(0), None);
+    assert_eq!(JointNo::new(7), None);
+    assert_eq!(JointNo::new(-1), None);
+    let three = j(3);
+    assert_eq!((three.get(), three.index()), (3, 2));
+    assert_eq!(JointNo::from_index(2), Some(three));
+    assert_eq!(JointNo::from_index(6), None);
+    assert_eq!(serde_json::to_value(three).unwrap(), serde_json::json!(3));
+    assert_eq!(three.to_string(), "3");
 }
