@@ -195,7 +195,7 @@ async fn sync_prediction(state: Arc<AppState>) {
                 lock: w
                     .recovery()
                     .filter(|r| Some(r.joint) == w.confirmed_joint())
-                    .map(|r| (r.joint.index(), r.angle_rad())),
+                    .map(|r| (r.joint, r.angle_rad())),
             }),
             Err(_) => return,
         };

@@ -77,12 +77,12 @@ pub enum Command {
 }
 
 /// What the pipeline believes, for the overlay's predicted tag: the calibration, and the locked
-/// joint's recovered angle (0-based joint, rad) once there is one. Never the truth.
+/// joint and its recovered angle (rad) once there is one. Never the truth.
 #[derive(Debug, Clone)]
 pub struct Prediction {
     pub hand_eye: vlink_engine::handeye::HandEye,
     pub intrinsics: vlink_engine::camera::Intrinsics,
-    pub lock: Option<(usize, f64)>,
+    pub lock: Option<(super::workflow::JointNo, f64)>,
 }
 
 /// A camera frame for the stream: the JPEG and its overlay.
@@ -580,10 +580,7 @@ fn overlay_geometry(
         Some(out)
     });
     let predicted = prediction.and_then(|pr| {
-        let mut q = *reading;
-        if let Some((j, a)) = pr.lock {
-            q[j] = a;
-        }
+        let q = super::workflow::believed(reading, pr.lock);
         let camera_from_tag = pr.hand_eye.camera_from_tag(robot, &q);
         vlink_engine::camera::project_tag(&pr.intrinsics, &camera_from_tag, size).map(|c| c.map(px))
     });

@@ -76,9 +76,7 @@ fn check_joint(j: i64) -> Result<JointNo, AppError> {
 /// recovered angle.
 fn believed_joints(state: &AppState, joint: JointNo, angle: f64) -> Joints {
     let m = state.cell.arm.state().borrow().q_measured_deg;
-    let mut q: Joints = m.map(f64::to_radians);
-    q[joint.index()] = angle;
-    q
+    super::workflow::believed(&m.map(f64::to_radians), Some((joint, angle)))
 }
 
 /// Refuses (409) while the cell holds after an e-stop.

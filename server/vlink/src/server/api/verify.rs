@@ -194,11 +194,8 @@ fn judge(
     obs: &[vlink_vision::pipeline::Observed],
 ) -> Value {
     // The joints as the pipeline believes them: the readings, the broken joint at its angle.
-    let believed = |reading: &Joints| {
-        let mut q = *reading;
-        q[joint.index()] = angle;
-        q
-    };
+    let believed =
+        |reading: &Joints| crate::server::workflow::believed(reading, Some((joint, angle)));
     // The tool where the virtual link puts it, for a frame in which the camera saw the tag.
     let camera_tool = |o: &vlink_vision::pipeline::Observed| {
         let d = o.detection.as_ref()?;

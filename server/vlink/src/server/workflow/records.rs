@@ -36,6 +36,17 @@ impl JointNo {
     }
 }
 
+/// The joints as the pipeline believes them: the encoder readings (rad), and the locked joint at
+/// its recovered angle (rad) in place of its dead encoder's reading. The one rule for it (the
+/// planner's start, the execution's start check, the verification, the overlay's prediction).
+pub fn believed(reading_rad: &Joints, lock: Option<(JointNo, f64)>) -> Joints {
+    let mut q = *reading_rad;
+    if let Some((joint, angle_rad)) = lock {
+        q[joint.index()] = angle_rad;
+    }
+    q
+}
+
 impl std::fmt::Display for JointNo {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}", self.0)
