@@ -304,13 +304,8 @@ function onStateMessage(data) {
   onState(doc, false);
 }
 
-/** The joints as the pipeline believes them: the readings, the broken joint at its recovered angle. */
-function believedJoints(doc) {
-  const q = [...doc.joints.q_measured_deg];
-  const r = doc.workflow?.recovery;
-  if (r && r.joint === doc.workflow.confirmed_joint) q[r.joint - 1] = r.angle_deg;
-  return q;
-}
+/** The joints as the pipeline believes them (the server's rule: the readings, the broken joint at its recovered angle). */
+const believedJoints = (doc) => doc.believed_deg || doc.joints.q_measured_deg;
 
 /**
  * A server that restarted keeps its calibrations, plans and audit but not the fault, the angle or

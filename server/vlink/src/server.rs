@@ -192,10 +192,7 @@ async fn sync_prediction(state: Arc<AppState>) {
             Ok(w) => w.calibration().map(|c| cell::Prediction {
                 hand_eye: c.hand_eye,
                 intrinsics: c.intrinsics,
-                lock: w
-                    .recovery()
-                    .filter(|r| Some(r.joint) == w.confirmed_joint())
-                    .map(|r| (r.joint, r.angle_rad())),
+                lock: w.belief_lock(),
             }),
             Err(_) => return,
         };

@@ -28,7 +28,9 @@ pub async fn health(State(state): S) -> Json<Value> {
 
 pub fn state_json(state: &AppState) -> Value {
     let js = state.cell.arm.state().borrow().clone();
+    let mut lock = None;
     let wf = state.workflow.lock().map(|w| {
+        lock = w.belief_lock();
         json!({
             "phase": w.phase(),
             "epoch": w.epoch(),
@@ -46,6 +48,8 @@ pub fn state_json(state: &AppState) -> Value {
     let frames_without_tag = state.cell.camera.observations().frames_without_tag();
     json!({
         "workflow": wf.unwrap_or(Value::Null),
+        // The arm as the pipeline believes it (deg): what the console draws.
+        "believed_deg": crate::server::workflow::believed(&js.q_measured_deg.map(f64::to_radians), lock).map(f64::to_degrees),
         "joints": js,
         "camera": {
             "frames_without_tag": frames_without_tag,

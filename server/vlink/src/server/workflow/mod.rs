@@ -136,6 +136,16 @@ impl Workflow {
             .map(|r| (r.joint, r.angle_rad()))
     }
 
+    /// What the pipeline takes the locked joint to be: the confirmed joint at its recovered
+    /// angle (rad), once there is a recovery of it (accepted or not: the overlay and the page
+    /// show it; plans need it accepted, [`Self::accepted_angle`]).
+    pub fn belief_lock(&self) -> Option<(JointNo, f64)> {
+        self.recovery
+            .as_ref()
+            .filter(|r| Some(r.joint) == self.confirmed_joint)
+            .map(|r| (r.joint, r.angle_rad()))
+    }
+
     /// Refuses unless the phase is one of `allowed`.
     pub fn expect(&self, allowed: &[Phase], what: &str) -> Result<(), Refused> {
         if allowed.contains(&self.phase) {
