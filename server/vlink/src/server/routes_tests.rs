@@ -413,6 +413,13 @@ async fn every_refusal_by_role_and_state_has_its_status_and_code() {
     )
     .await;
     assert_eq!(st["workflow"]["phase"], "normal", "{st}");
+    // With no recovery the arm is believed where its encoders read.
+    let believed = st["believed_deg"].as_array().expect("believed_deg");
+    let read = st["joints"]["q_measured_deg"].as_array().expect("readings");
+    assert_eq!(believed.len(), 6);
+    for (b, r) in believed.iter().zip(read) {
+        assert!((b.as_f64().unwrap() - r.as_f64().unwrap()).abs() < 1e-9, "{st}");
+    }
     let (_, audit) = call(
         &s.state,
         Method::GET,
