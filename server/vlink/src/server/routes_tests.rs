@@ -418,7 +418,10 @@ async fn every_refusal_by_role_and_state_has_its_status_and_code() {
     let read = st["joints"]["q_measured_deg"].as_array().expect("readings");
     assert_eq!(believed.len(), 6);
     for (b, r) in believed.iter().zip(read) {
-        assert!((b.as_f64().unwrap() - r.as_f64().unwrap()).abs() < 1e-9, "{st}");
+        assert!(
+            (b.as_f64().unwrap() - r.as_f64().unwrap()).abs() < 1e-9,
+            "{st}"
+        );
     }
     let (_, audit) = call(
         &s.state,

@@ -310,3 +310,27 @@ fn joint_numbers_are_one_based_with_one_conversion_to_the_engine() {
     assert_eq!(serde_json::to_value(three).unwrap(), serde_json::json!(3));
     assert_eq!(three.to_string(), "3");
 }
+
+#[test]
+fn the_arm_is_believed_at_the_recovered_angle_of_the_confirmed_joint() {
+    let mut w = Workflow::restore(0, Some(calibration()));
+    w.stage_fault(FAULT, ok).unwrap();
+    w.suspect(j(3));
+    w.confirm_joint(j(3), ok).unwrap();
+    assert_eq!(
+        w.belief_lock(),
+        None,
+        "no recovery yet: the readings are believed"
+    );
+    w.reuse_calibration(|_| ok()).unwrap();
+    w.recovered(recovery(j(3)), |_| ok()).unwrap();
+    let (joint, angle) = w.belief_lock().expect("a recovery");
+    assert_eq!(joint, j(3));
+    assert!((angle - 50f64.to_radians()).abs() < 1e-12);
+    assert!(w.accepted_angle().is_none(), "believed is not accepted");
+    let reading = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6];
+    let q = believed(&reading, w.belief_lock());
+    assert_eq!(q[2], angle);
+    assert_eq!([q[0], q[1], q[3], q[4], q[5]], [0.1, 0.2, 0.4, 0.5, 0.6]);
+    assert_eq!(believed(&reading, None), reading);
+}
