@@ -9,9 +9,11 @@ mod config;
 mod db;
 mod error;
 mod guard;
+mod joint;
 mod net;
 mod openapi;
 mod rig;
+mod roles;
 #[cfg(test)]
 mod routes_tests;
 mod sessions;
@@ -81,7 +83,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/estop/release", post(api::release_estop))
         .route("/api/audit", get(api::audit_log))
         .route("/api/recordings/{id}", get(api::recording))
-        .route("/api/openapi.json", get(api::openapi))
+        .route("/api/openapi.json", get(openapi::openapi_json))
         .route("/api/robot.urdf", get(api::robot_urdf))
         .route("/api/scenarios", get(api::scenarios))
         .route("/api/sweep", post(api::sweep))

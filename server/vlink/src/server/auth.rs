@@ -8,35 +8,7 @@ use axum::extract::FromRequestParts;
 use axum::http::request::Parts;
 use std::sync::Arc;
 
-/// What a user may do.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Role {
-    /// Watch.
-    Viewer,
-    /// Confirm, accept, approve, execute.
-    Technician,
-    /// Stage faults and scenarios (simulation only).
-    Trainer,
-}
-
-impl Role {
-    pub fn parse(s: &str) -> Option<Role> {
-        match s {
-            "viewer" => Some(Role::Viewer),
-            "technician" => Some(Role::Technician),
-            "trainer" => Some(Role::Trainer),
-            _ => None,
-        }
-    }
-    pub fn name(self) -> &'static str {
-        match self {
-            Role::Viewer => "viewer",
-            Role::Technician => "technician",
-            Role::Trainer => "trainer",
-        }
-    }
-}
+pub use super::roles::Role;
 
 pub const COOKIE: &str = "vlink_session";
 

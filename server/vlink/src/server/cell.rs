@@ -17,51 +17,11 @@ use vlink_vision::sim::{SimCell, SimConfig};
 use vlink_vision::source::{CaptureSource, FolderSource, FrameSource};
 
 use super::rig::{Arm, ArmCapabilities, Camera, Observations, RigError};
+pub use super::rig::{CameraFrame, CellEvent, Fault, JointState, Progress, RecentFrame};
 
 /// While a plan runs, the simulated world runs at most this far (s of simulated time) ahead of
 /// the simulated camera's last frame.
 pub const MAX_UNSEEN_SIM_SECS: f64 = 0.25;
-
-/// A fault the trainer staged.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct Fault {
-    /// 0-based joint.
-    pub joint: usize,
-    /// Locked at this true angle (rad), its encoder dead.
-    pub locked_at: Option<f64>,
-    /// Or: moving, its encoder off by this much (rad).
-    pub offset: Option<f64>,
-}
-
-/// What the arm reports, 100 times a second.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct JointState {
-    pub t_secs: f64,
-    pub q_cmd_deg: [f64; 6],
-    pub q_measured_deg: [f64; 6],
-    pub moving: bool,
-    pub estopped: bool,
-    /// 1-based joint whose encoder disagrees with its command.
-    pub suspected_joint: Option<super::workflow::JointNo>,
-    pub executing: Option<Progress>,
-}
-
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct Progress {
-    pub plan_id: String,
-    pub t_secs: f64,
-    pub duration_secs: f64,
-    pub fraction: f64,
-}
-
-/// What the cell tells the workflow.
-#[derive(Debug, Clone, PartialEq)]
-pub enum CellEvent {
-    /// Commanded and encoder angles disagree on this joint.
-    FaultSuspected(super::workflow::JointNo),
-    ExecutionDone(String),
-    ExecutionStopped(String),
-}
 
 pub enum Command {
     SetFault(Option<Fault>),
@@ -82,18 +42,8 @@ pub enum Command {
 pub struct Prediction {
     pub hand_eye: vlink_engine::handeye::HandEye,
     pub intrinsics: vlink_engine::camera::Intrinsics,
-    pub lock: Option<(super::workflow::JointNo, f64)>,
+    pub lock: Option<(super::joint::JointNo, f64)>,
 }
-
-/// A camera frame for the stream: the JPEG and its overlay.
-#[derive(Debug, Clone)]
-pub struct CameraFrame {
-    pub jpeg: Arc<Vec<u8>>,
-    pub overlay: serde_json::Value,
-}
-
-/// A camera frame kept for recordings: the image, the encoder readings (deg), the time (s).
-pub type RecentFrame = (vlink_vision::image::GrayImage, [f64; 6], f64);
 
 /// The cell as the server holds it: its arm and its camera behind their interfaces (rig.rs).
 pub struct CellHandle {
@@ -261,7 +211,7 @@ pub fn start(
             let mut dead_reading = 0.0;
             let mut executing: Option<(String, Vec<f64>, Vec<Joints>, f64)> = None;
             let mut estopped = false;
-            let mut suspected: Option<super::workflow::JointNo> = None;
+            let mut suspected: Option<super::joint::JointNo> = None;
             let mut mismatch_secs = [0.0f64; N_JOINTS];
             // The production cycle the line runs until something is wrong: a gentle motion about
             // the pose it stopped in, enough to expose a joint that does not follow.
@@ -397,7 +347,7 @@ pub fn start(
                         .filter(|&i| mismatch_secs[i] > 0.2)
                         .max_by(|&a, &b| mismatch_secs[a].total_cmp(&mismatch_secs[b]))
                     {
-                        suspected = super::workflow::JointNo::from_index(j);
+                        suspected = super::joint::JointNo::from_index(j);
                         if let Some((id, ..)) = executing.take() {
                             let _ = events.send(CellEvent::ExecutionStopped(id));
                         }
@@ -580,7 +530,7 @@ fn overlay_geometry(
         Some(out)
     });
     let predicted = prediction.and_then(|pr| {
-        let q = super::workflow::believed(reading, pr.lock);
+        let q = super::joint::believed(reading, pr.lock);
         let camera_from_tag = pr.hand_eye.camera_from_tag(robot, &q);
         vlink_engine::camera::project_tag(&pr.intrinsics, &camera_from_tag, size).map(|c| c.map(px))
     });

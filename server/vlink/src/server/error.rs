@@ -178,3 +178,12 @@ pub fn finite(name: &str, values: &[f64]) -> Result<(), AppError> {
         ))
     }
 }
+
+/// Every error's body.
+#[derive(serde::Serialize, utoipa::ToSchema)]
+pub struct ErrorBody {
+    /// A stable machine code such as `not_found`, `out_of_range`, `too_many_attempts`.
+    pub error: String,
+    /// What went wrong, for people (for a 5xx: only that it was internal; the log has the rest).
+    pub detail: String,
+}

@@ -2,17 +2,9 @@
 //! to each handler, the request bodies' types): what a client or a fuzzer reads at
 //! `/api/openapi.json`.
 
+use super::error::ErrorBody;
 use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::OpenApi;
-
-/// Every error's body.
-#[derive(serde::Serialize, utoipa::ToSchema)]
-pub struct ErrorBody {
-    /// A stable machine code such as `not_found`, `out_of_range`, `too_many_attempts`.
-    pub error: String,
-    /// What went wrong, for people (for a 5xx: only that it was internal; the log has the rest).
-    pub detail: String,
-}
 
 #[derive(OpenApi)]
 #[openapi(
@@ -44,7 +36,7 @@ pub struct ErrorBody {
         super::api::robot_urdf,
         super::api::scenarios,
         super::api::sweep,
-        super::api::openapi,
+        openapi_json,
         super::ws::state_ws,
         super::ws::camera_ws,
     ),
@@ -129,4 +121,15 @@ mod tests {
             assert!(plan_body[f].is_object(), "PlanBody.{f}: {plan_body}");
         }
     }
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/openapi.json",
+    tag = "system",
+    summary = "This document",
+    responses((status = 200, description = "the OpenAPI document", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+)]
+pub async fn openapi_json() -> axum::Json<utoipa::openapi::OpenApi> {
+    axum::Json(document())
 }

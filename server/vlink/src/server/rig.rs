@@ -7,12 +7,63 @@
 //! Units: joint angles in the [`JointState`] are actuator degrees as the arm reports them;
 //! trajectories given to [`Arm::execute`] are radians (the engine's unit) with their times in s.
 
-use super::cell::{CameraFrame, CellEvent, Fault, JointState, RecentFrame};
+use super::joint::JointNo;
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use tokio::sync::{broadcast, watch};
 use vlink_engine::robot::Joints;
 use vlink_vision::pipeline::Observed;
+
+/// A fault the trainer staged.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Fault {
+    /// 0-based joint.
+    pub joint: usize,
+    /// Locked at this true angle (rad), its encoder dead.
+    pub locked_at: Option<f64>,
+    /// Or: moving, its encoder off by this much (rad).
+    pub offset: Option<f64>,
+}
+
+/// What the arm reports, 100 times a second.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct JointState {
+    pub t_secs: f64,
+    pub q_cmd_deg: [f64; 6],
+    pub q_measured_deg: [f64; 6],
+    pub moving: bool,
+    pub estopped: bool,
+    /// 1-based joint whose encoder disagrees with its command.
+    pub suspected_joint: Option<JointNo>,
+    pub executing: Option<Progress>,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Progress {
+    pub plan_id: String,
+    pub t_secs: f64,
+    pub duration_secs: f64,
+    pub fraction: f64,
+}
+
+/// What the cell tells the workflow.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CellEvent {
+    /// Commanded and encoder angles disagree on this joint.
+    FaultSuspected(JointNo),
+    ExecutionDone(String),
+    ExecutionStopped(String),
+}
+
+/// A camera frame for the stream: the JPEG and its overlay.
+#[derive(Debug, Clone)]
+pub struct CameraFrame {
+    pub jpeg: Arc<Vec<u8>>,
+    pub overlay: serde_json::Value,
+}
+
+/// A camera frame kept for recordings: the image, the encoder readings (deg), the time (s).
+pub type RecentFrame = (vlink_vision::image::GrayImage, [f64; 6], f64);
 
 /// Why an arm or a camera refused a command.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -4,7 +4,7 @@
 //! A session expires after `idle_secs` without a REST request and `max_secs` after its login,
 //! whichever comes first. Only the tokens' SHA-256 is kept, here and in the database.
 
-use super::auth::Role;
+use super::roles::Role;
 use std::collections::{HashMap, VecDeque};
 use std::net::IpAddr;
 use std::sync::{Mutex, RwLock};

@@ -56,7 +56,7 @@ impl FromRequestParts<Arc<AppState>> for WsAuth {
     tag = "streams",
     summary = "WebSocket: the joints at 25 Hz and the workflow (JSON text)",
     params(("token" = Option<String>, Query, description = "the session token, for browsers (which cannot give a WebSocket headers)")),
-    responses((status = 101, description = "switching to the WebSocket protocol"), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody)),
+    responses((status = 101, description = "switching to the WebSocket protocol"), (status = "4XX", description = "refused: {error, detail}", body = super::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = []), ("token" = [])),
 )]
 pub async fn state_ws(
@@ -193,7 +193,7 @@ async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
     tag = "streams",
     summary = "WebSocket: each frame's overlay (JSON text) then its JPEG (binary)",
     params(("token" = Option<String>, Query, description = "the session token, for browsers (which cannot give a WebSocket headers)")),
-    responses((status = 101, description = "switching to the WebSocket protocol"), (status = "4XX", description = "refused: {error, detail}", body = super::openapi::ErrorBody)),
+    responses((status = 101, description = "switching to the WebSocket protocol"), (status = "4XX", description = "refused: {error, detail}", body = super::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = []), ("token" = [])),
 )]
 pub async fn camera_ws(

@@ -13,7 +13,7 @@ use serde_json::{json, Value};
     path = "/api/calibration/hand-eye",
     tag = "calibration",
     summary = "Technician: calibrate the healthy arm, or reuse its calibration once a joint is confirmed",
-    responses((status = 200, description = "calibrated or reused", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "calibrated or reused", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {

@@ -14,7 +14,7 @@ use serde_json::{json, Value};
     path = "/api/estop/release",
     tag = "estop",
     summary = "Technician: release the e-stop (nothing moves)",
-    responses((status = 200, description = "released", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "released", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// A technician releases the e-stop: the cell accepts commands again. Nothing moves: a plan
@@ -45,7 +45,7 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
     path = "/api/estop",
     tag = "estop",
     summary = "Every role: stop the arm now; never refused",
-    responses((status = 200, description = "stopped", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "stopped", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Every logged-in role, never refused: the arm is told first and the answer comes once it has

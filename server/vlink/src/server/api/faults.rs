@@ -33,7 +33,7 @@ pub struct FaultBody {
     tag = "faults",
     summary = "Trainer, simulation: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}",
     request_body = FaultBody,
-    responses((status = 200, description = "staged", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "staged", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn stage_fault(
@@ -85,7 +85,7 @@ pub async fn stage_fault(
     };
     {
         let mut w = state.workflow.lock().map_err(AppError::internal)?;
-        w.stage_fault(fault, || {
+        w.stage_fault(|| {
             audit(
                 &state,
                 &who,
@@ -104,7 +104,7 @@ pub async fn stage_fault(
     path = "/api/sim/reset",
     tag = "faults",
     summary = "Trainer, simulation: clear the fault and put the arm at home",
-    responses((status = 200, description = "reset", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "reset", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Trainer, simulation only: clears any fault and puts the simulated arm back at home, so that
@@ -136,7 +136,7 @@ pub struct LensBody {
     tag = "faults",
     summary = "Trainer, simulation: cover or uncover the simulated camera's lens (the tag is lost while covered)",
     request_body = LensBody,
-    responses((status = 200, description = "done", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "done", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Trainer, simulation only: covers or uncovers the simulated camera, in any state (a camera that
@@ -174,7 +174,7 @@ pub async fn sim_camera(
     path = "/api/faults",
     tag = "faults",
     summary = "Trainer: clear the fault",
-    responses((status = 200, description = "cleared", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "cleared", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
@@ -202,7 +202,7 @@ pub struct JointBody {
     tag = "faults",
     summary = "Technician: confirm the broken joint",
     request_body = JointBody,
-    responses((status = 200, description = "confirmed", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "confirmed", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn confirm_joint(

@@ -133,7 +133,7 @@ fn checked_task(robot: &vlink_engine::Robot, b: &PlanBody) -> Result<(Task, f64)
     tag = "plans",
     summary = "Technician: plan a task from where the arm is (the healthy, unadapted and adapted plans with a validation report, and an offer when the adapted one fails)",
     request_body = PlanBody,
-    responses((status = 201, description = "the previewed plan: its id and content hash", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 201, description = "the previewed plan: its id and content hash", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn create_plan(
@@ -228,7 +228,7 @@ pub async fn create_plan(
     tag = "plans",
     summary = "A plan: its three plans, validation report and latest status",
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "the plan", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the plan", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn get_plan(
@@ -268,7 +268,7 @@ pub struct ApproveBody {
     summary = "Technician: approve the plan being previewed by its content hash",
     request_body = ApproveBody,
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "approved", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "approved", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn approve(
@@ -300,7 +300,7 @@ pub async fn approve(
     tag = "plans",
     summary = "Technician: withdraw the approval of the approved plan (it is previewed again; nothing moves)",
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "the approval is withdrawn", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the approval is withdrawn", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Approving and executing are two acts: between them the technician may change their mind.
@@ -332,7 +332,7 @@ pub async fn withdraw(
     tag = "plans",
     summary = "Technician: execute the approved plan",
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "executing", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "executing", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn execute(

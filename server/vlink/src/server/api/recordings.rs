@@ -37,7 +37,7 @@ pub(super) fn write_recording(
     tag = "recovery",
     summary = "A recovery's frames and readings as a bundle (tar)",
     params(("id" = String, Path, description = "a recording id such as rec-1")),
-    responses((status = 200, description = "the bundle", content_type = "application/x-tar", body = Vec<u8>), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the bundle", content_type = "application/x-tar", body = Vec<u8>), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn recording(

@@ -27,7 +27,7 @@ pub(super) fn pipeline_cell(c: &Calibration, sim: &vlink_vision::sim::SimCell) -
     path = "/api/recovery",
     tag = "recovery",
     summary = "Technician: recover the locked joint's angle from 30 camera frames",
-    responses((status = 200, description = "the recovered angle, its interval and the joint ranking", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the recovered angle, its interval and the joint ranking", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
@@ -162,7 +162,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     path = "/api/recovery",
     tag = "recovery",
     summary = "The latest recovery",
-    responses((status = 200, description = "the recovery", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the recovery", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
@@ -178,7 +178,7 @@ pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, Ap
     path = "/api/recovery/accept",
     tag = "recovery",
     summary = "Technician: accept the recovered angle",
-    responses((status = 200, description = "accepted", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "accepted", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {

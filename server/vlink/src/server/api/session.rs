@@ -38,7 +38,7 @@ const MAX_USER_NAME: usize = 64;
     tag = "session",
     summary = "Log in: sets the session cookie and returns a bearer token; failed logins are throttled (429 with Retry-After)",
     request_body = Login,
-    responses((status = 200, description = "logged in", body = Object), (status = 429, description = "too many failed logins: see Retry-After", body = crate::server::openapi::ErrorBody, headers(("Retry-After" = u64, description = "seconds to wait"))), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "logged in", body = Object), (status = 429, description = "too many failed logins: see Retry-After", body = crate::server::error::ErrorBody, headers(("Retry-After" = u64, description = "seconds to wait"))), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
 )]
 pub async fn login(
     State(state): S,
@@ -128,7 +128,7 @@ async fn login_from(
     path = "/api/session",
     tag = "session",
     summary = "Who this session is: {user, role}, nulls without a session",
-    responses((status = 200, description = "the session's user, or nulls", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the session's user, or nulls", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
 )]
 /// Who this session is: `{"user", "role"}`, or `{"user": null, "role": null}` without a valid
 /// session (the console asks on load; an answer, not a 401, for a page that is not logged in yet).
@@ -147,7 +147,7 @@ pub async fn whoami(State(state): S, req: axum::extract::Request) -> Result<Json
     path = "/api/session",
     tag = "session",
     summary = "Log out: ends the session and closes its WebSockets",
-    responses((status = 204, description = "logged out"), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 204, description = "logged out"), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn logout(State(state): S, who: Auth) -> Result<Response, AppError> {

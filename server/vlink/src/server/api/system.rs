@@ -18,7 +18,7 @@ use vlink_engine::robot::N_JOINTS;
     path = "/api/health",
     tag = "system",
     summary = "Liveness: the server, its camera and arm",
-    responses((status = 200, description = "the server is up", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the server is up", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
 )]
 pub async fn health(State(state): S) -> Json<Value> {
     Json(
@@ -64,7 +64,7 @@ pub fn state_json(state: &AppState) -> Value {
     path = "/api/state",
     tag = "system",
     summary = "The workflow's state, the joints, the fault, the calibration, the recovery and the current plan",
-    responses((status = 200, description = "the state", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the state", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn get_state(State(state): S, _who: Auth) -> Json<Value> {
@@ -76,7 +76,7 @@ pub async fn get_state(State(state): S, _who: Auth) -> Json<Value> {
     path = "/api/audit",
     tag = "system",
     summary = "The audit log, newest first (500 rows)",
-    responses((status = 200, description = "the entries", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the entries", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn audit_log(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
@@ -89,7 +89,7 @@ pub async fn audit_log(State(state): S, _who: Auth) -> Result<Json<Value>, AppEr
     path = "/api/robot.urdf",
     tag = "system",
     summary = "The arm as URDF (joint positions: actuator angles, rad)",
-    responses((status = 200, description = "the URDF", content_type = "application/xml", body = String), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the URDF", content_type = "application/xml", body = String), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// The arm the server runs, as URDF (joint positions are actuator angles, rad): what the web
@@ -107,7 +107,7 @@ pub async fn robot_urdf(State(state): S, _who: Auth) -> Response {
     path = "/api/scenarios",
     tag = "faults",
     summary = "The paper's scenarios: fault and task for each, points A, B, C",
-    responses((status = 200, description = "the scenarios", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the scenarios", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// The paper's scenarios, for the trainer: which joint to lock where, and the task.
@@ -138,7 +138,7 @@ pub async fn scenarios(_who: Auth) -> Json<Value> {
     path = "/api/sweep",
     tag = "plans",
     summary = "Technician or trainer: the paper's Table II sweep (planning only; nothing moves)",
-    responses((status = 200, description = "the sweep", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
+    responses((status = 200, description = "the sweep", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// The Table II sweep (technician or trainer): planning only, nothing moves.
@@ -163,15 +163,4 @@ pub async fn sweep(State(state): S, who: Auth) -> Result<Json<Value>, AppError> 
     v["angles_deg"] = json!(vlink_engine::scenario::TABLE2_ANGLES_DEG);
     v["secs"] = json!(started.elapsed().as_secs_f64());
     Ok(Json(v))
-}
-
-#[utoipa::path(
-    get,
-    path = "/api/openapi.json",
-    tag = "system",
-    summary = "This document",
-    responses((status = 200, description = "the OpenAPI document", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::openapi::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::openapi::ErrorBody)),
-)]
-pub async fn openapi() -> Json<utoipa::openapi::OpenApi> {
-    Json(crate::server::openapi::document())
 }

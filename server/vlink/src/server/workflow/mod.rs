@@ -6,10 +6,10 @@
 //!
 //! It knows nothing of HTTP, the database or the cell: unit tests drive it alone (below).
 
-use super::cell::Fault;
 use std::collections::HashMap;
 
 mod records;
+pub use super::joint::{believed, JointNo};
 pub use records::*;
 
 /// After an execution or before any fault: where a new fault may be staged and the healthy arm
@@ -51,8 +51,6 @@ pub struct Workflow {
     next_plan: u64,
     verification: Option<serde_json::Value>,
     abort_reason: Option<String>,
-    /// What the trainer staged (simulation only; the pipeline never reads it).
-    staged_fault: Option<Fault>,
 }
 
 impl Default for Workflow {
@@ -75,7 +73,6 @@ impl Workflow {
             next_plan: 1,
             verification: None,
             abort_reason: None,
-            staged_fault: None,
         }
     }
 
@@ -122,11 +119,6 @@ impl Workflow {
     }
     pub fn abort_reason(&self) -> Option<&str> {
         self.abort_reason.as_deref()
-    }
-    /// What the trainer staged (for tests: the pipeline never reads it).
-    #[cfg(test)]
-    pub fn staged_fault(&self) -> Option<Fault> {
-        self.staged_fault
     }
     /// The locked joint (1-based) and its accepted angle (rad), if a recovery is accepted.
     pub fn accepted_angle(&self) -> Option<(JointNo, f64)> {
@@ -178,16 +170,15 @@ impl Workflow {
 
     // ---------- the trainer's faults (simulation) ----------
 
-    /// A trainer stages `fault` (normal, verified or aborted): back to normal with it staged.
+    /// A trainer stages a fault (normal, verified or aborted): back to normal, the arm told by
+    /// the caller. (What was staged is the simulator's: the workflow never knows it.)
     pub fn stage_fault<E: From<Refused>>(
         &mut self,
-        fault: Fault,
         record: impl FnOnce() -> Result<(), E>,
     ) -> Result<(), E> {
         self.expect(AT_REST, "staging a fault")?;
         record()?;
         self.reset();
-        self.staged_fault = Some(fault);
         Ok(())
     }
 
@@ -213,7 +204,6 @@ impl Workflow {
         )?;
         record()?;
         self.reset();
-        self.staged_fault = None;
         Ok(())
     }
 
@@ -231,7 +221,6 @@ impl Workflow {
         }
         record()?;
         self.reset();
-        self.staged_fault = None;
         Ok(())
     }
 

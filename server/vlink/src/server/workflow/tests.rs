@@ -53,17 +53,11 @@ fn plan(ok: bool) -> PlanRecord {
     }
 }
 
-const FAULT: Fault = Fault {
-    joint: 2,
-    locked_at: Some(0.87),
-    offset: None,
-};
-
 /// To a previewed plan on joint 3: staged, suspected, confirmed, calibrated, recovered,
 /// accepted, previewed.
 fn previewed(valid: bool) -> (Workflow, String) {
     let mut w = Workflow::restore(0, Some(calibration()));
-    w.stage_fault(FAULT, ok).unwrap();
+    w.stage_fault(ok).unwrap();
     assert!(w.suspect(j(3)));
     w.confirm_joint(j(3), ok).unwrap();
     w.reuse_calibration(|_| ok()).unwrap();
@@ -138,9 +132,9 @@ fn every_step_refuses_out_of_its_phase() {
         .preview(w.epoch() + 1, |_| Ok::<_, Refused>(plan(true)))
         .is_err());
     // From a suspected fault: confirm only.
-    w.stage_fault(FAULT, ok).unwrap();
+    w.stage_fault(ok).unwrap();
     w.suspect(j(3));
-    assert!(w.stage_fault(FAULT, ok).is_err());
+    assert!(w.stage_fault(ok).is_err());
     assert!(w.calibration_step().is_err());
     assert!(w.recovery_inputs().is_err());
     assert_eq!(w.phase(), Phase::FaultSuspected);
@@ -261,7 +255,7 @@ fn reset_and_clear_keep_the_calibration_and_drop_the_fault() {
     w.clear_fault(ok).unwrap();
     assert_eq!(w.phase(), Phase::Normal);
     assert!(w.calibration().is_some());
-    assert!(w.recovery().is_none() && w.current_plan().is_none() && w.staged_fault().is_none());
+    assert!(w.recovery().is_none() && w.current_plan().is_none());
     let (mut w, id) = previewed(true);
     w.approve(&id, "h", |_| ok()).unwrap();
     assert!(w.reset_sim(ok).is_err(), "reset while approved");
@@ -273,7 +267,7 @@ fn reset_and_clear_keep_the_calibration_and_drop_the_fault() {
 fn restore_continues_the_plan_ids() {
     let mut w = Workflow::restore(41, Some(calibration()));
     assert_eq!(w.phase(), Phase::Normal);
-    w.stage_fault(FAULT, ok).unwrap();
+    w.stage_fault(ok).unwrap();
     w.suspect(j(3));
     w.confirm_joint(j(3), ok).unwrap();
     w.reuse_calibration(|_| ok()).unwrap();
@@ -289,7 +283,7 @@ fn restore_continues_the_plan_ids() {
 #[test]
 fn a_recovery_of_another_joint_than_the_confirmed_one_is_refused() {
     let mut w = Workflow::restore(0, Some(calibration()));
-    w.stage_fault(FAULT, ok).unwrap();
+    w.stage_fault(ok).unwrap();
     w.suspect(j(3));
     w.confirm_joint(j(3), ok).unwrap();
     w.reuse_calibration(|_| ok()).unwrap();
@@ -314,7 +308,7 @@ fn joint_numbers_are_one_based_with_one_conversion_to_the_engine() {
 #[test]
 fn the_arm_is_believed_at_the_recovered_angle_of_the_confirmed_joint() {
     let mut w = Workflow::restore(0, Some(calibration()));
-    w.stage_fault(FAULT, ok).unwrap();
+    w.stage_fault(ok).unwrap();
     w.suspect(j(3));
     w.confirm_joint(j(3), ok).unwrap();
     assert_eq!(
