@@ -17,11 +17,13 @@ mod roles;
 #[cfg(test)]
 mod routes_tests;
 mod sessions;
+pub mod state;
 mod workflow;
 mod ws;
 
 pub use api::add_user;
 pub use config::{ServeConfig, ServeFlags};
+pub use state::AppState;
 
 use axum::http::{header, HeaderValue};
 use axum::routing::{get, post};
@@ -29,25 +31,6 @@ use axum::Router;
 use std::sync::{Arc, Mutex};
 use tower_http::services::ServeDir;
 use tower_http::set_header::SetResponseHeaderLayer;
-use vlink_engine::Robot;
-
-pub struct AppState {
-    pub config: ServeConfig,
-    pub robot: Robot,
-    pub db: Arc<db::Db>,
-    pub cell: cell::CellHandle,
-    /// Held only for short, IO-free sections: the e-stop takes it too.
-    pub workflow: Mutex<workflow::Workflow>,
-    /// The live sessions: every request's authentication reads them, never the database.
-    pub sessions: sessions::Sessions,
-    pub throttle: sessions::LoginThrottle,
-    /// Password hashing is CPU work: off the async runtime, one at a time, so a flood of logins
-    /// keeps a core free for the cell, the streams and the e-stop.
-    pub hashing: tokio::sync::Semaphore,
-    /// When this server process started (Unix s): a page that sees it change knows the server
-    /// restarted, and that the fault, the angle and the plan it showed are gone.
-    pub started_unix: f64,
-}
 
 /// The router: one group per resource, merged.
 pub fn app(state: Arc<AppState>) -> Router {
@@ -160,10 +143,6 @@ impl tower_http::request_id::MakeRequestId for RequestIds {
             .map(tower_http::request_id::RequestId::new)
     }
 }
-
-/// The largest request body (bytes): a plan request is a few hundred. Read whole by the guard
-/// (guard.rs) before any handler.
-pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
 /// The page may load only its own files and talk only to its own server (WebSockets included).
 const CSP: &str = "default-src 'self'; img-src 'self' blob: data:; style-src 'self'; \

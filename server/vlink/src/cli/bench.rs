@@ -4,9 +4,9 @@
 
 use super::args::{BenchArgs, BenchKind};
 use super::bench_vision;
+use super::failure::Failure;
 use super::output;
 use super::parse::number;
-use super::Failure;
 use crate::{bench, bench_serve};
 use std::time::Duration;
 

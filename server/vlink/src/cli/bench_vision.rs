@@ -1,9 +1,9 @@
 //! `vlink bench vision` and `vlink bench recover`: the camera's timings, and the locked-angle
 //! accuracy on the simulated cell.
 
+use super::failure::Failure;
 use super::output;
 use super::vision::detector;
-use super::Failure;
 use serde::Serialize;
 use std::time::Instant;
 use vlink_engine::Robot;

@@ -1,9 +1,9 @@
 //! `vlink fk`, `ik`, `plan`, `sweep`, `urdf` and `demo`: the engine's kinematics and planning.
 
 use super::args::{ArmArgs, FkArgs, IkArgs, PlanArgs, PlanCmdArgs, RequireArg, SweepArgs};
+use super::failure::Failure;
 use super::output::{self, Out};
 use super::parse::{self, number};
-use super::Failure;
 use crate::wire;
 use std::io;
 use vlink_engine::ik::{self, Goal, IkOptions, Require};

@@ -4,6 +4,7 @@
 mod args;
 mod bench;
 mod bench_vision;
+mod failure;
 mod kinematics;
 pub(crate) mod output;
 mod parse;
@@ -13,20 +14,7 @@ mod vision;
 
 pub(crate) use args::Cli;
 use args::Command;
-
-/// A command that did not finish: what to say, and how to exit.
-pub(crate) enum Failure {
-    /// One line on standard error, exit code 2.
-    Message(String),
-    /// Standard output was closed by its reader: stop, say nothing, exit 0.
-    Closed,
-}
-
-impl From<String> for Failure {
-    fn from(s: String) -> Self {
-        Failure::Message(s)
-    }
-}
+pub(crate) use failure::Failure;
 
 /// Runs one command.
 pub(crate) fn run(command: Command) -> Result<(), Failure> {

@@ -5,7 +5,7 @@
 //! write's broken pipe becomes [`Failure::Closed`], which exits 0 without a word, where
 //! `println!` would have panicked ("failed printing to stdout: Broken pipe").
 
-use super::Failure;
+use super::failure::Failure;
 use serde::Serialize;
 use std::io::{self, Write};
 

@@ -2,10 +2,10 @@
 //! the tag is not seen, a view that brings it back.
 
 use super::args::{KindArg, RecoverArgs};
+use super::failure::Failure;
 use super::output;
 use super::parse;
 use super::vision::detector;
-use super::Failure;
 use serde::Serialize;
 use vlink_engine::recover::propose_view;
 use vlink_vision::bundle::{Bundle, HandEyeFile};

@@ -1,9 +1,9 @@
 //! `vlink serve` and `vlink user`: the flags handed to the server, and its users.
 
 use super::args::{ServeArgs, UserAction};
+use super::failure::Failure;
 use super::output;
 use super::parse::number;
-use super::Failure;
 use crate::server;
 
 /// `vlink serve`: the flags checked and resolved with the environment and the config file,

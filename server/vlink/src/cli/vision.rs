@@ -2,9 +2,9 @@
 //! `recover`; `vlink bench vision|recover` is `bench_vision`.
 
 use super::args::{CalibrateArgs, DetectArgs, SimulateArgs};
+use super::failure::Failure;
 use super::output;
 use super::parse::{self, number};
-use super::Failure;
 use serde::Serialize;
 use vlink_vision::bundle::{Bundle, HandEyeFile};
 use vlink_vision::detect::{DetectorConfig, TagDetector};

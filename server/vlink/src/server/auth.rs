@@ -1,7 +1,7 @@
 //! Users, roles, password hashes (argon2) and sessions (cookie or bearer token).
 
 use super::error::AppError;
-use super::AppState;
+use super::state::AppState;
 use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
 use argon2::Argon2;
 use axum::extract::FromRequestParts;

@@ -9,7 +9,7 @@
 //!   never cached.
 
 use super::error::{code_for, AppError};
-use super::{AppState, BODY_LIMIT_BYTES};
+use super::state::AppState;
 use axum::extract::{Request, State};
 use axum::http::{header, HeaderValue, Method, StatusCode};
 use axum::middleware::Next;
@@ -153,6 +153,10 @@ pub async fn guard(State(state): State<Arc<AppState>>, req: Request, next: Next)
     }
     r
 }
+
+/// The largest request body (bytes): a plan request is a few hundred. Read whole by the guard
+/// (guard.rs) before any handler.
+pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
 /// Reads the whole request body (at most [`BODY_LIMIT_BYTES`]) before the handler runs. Every
 /// answer then leaves the connection clean for the next request, whether or not its handler

@@ -8,7 +8,7 @@
 
 use super::auth::{authenticate, ws_token_of, Auth};
 use super::error::AppError;
-use super::AppState;
+use super::state::AppState;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{FromRequestParts, State};
 use axum::http::request::Parts;

@@ -1,6 +1,6 @@
 //! The hand-eye calibration: made on the healthy arm, reused once a joint is confirmed.
 
-use super::{audit, entry, S};
+use super::common::{audit, entry, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::error::AppError;
 use crate::server::workflow::{Calibration, CalibrationStep};

@@ -1,10 +1,10 @@
 //! The e-stop (every role, never refused, answered before anything is written) and its release.
 
-use super::{audit, entry, log_failed, S};
+use super::common::{audit, entry, log_failed, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::error::AppError;
+use crate::server::state::AppState;
 use crate::server::workflow::PlanStatus;
-use crate::server::AppState;
 use axum::extract::State;
 use axum::Json;
 use serde_json::{json, Value};

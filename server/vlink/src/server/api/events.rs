@@ -1,12 +1,12 @@
 //! The cell's events: a suspected fault, a plan stopped, a plan run to its end (verified in
 //! verify.rs).
 
-use super::log_failed;
+use super::common::log_failed;
 use super::verify::finish_execution;
 use crate::server::cell::CellEvent;
 use crate::server::db::AuditEntry;
+use crate::server::state::AppState;
 use crate::server::workflow::PlanStatus;
-use crate::server::AppState;
 use std::sync::Arc;
 
 /// Reacts to the cell: suspicions, the end of an execution and its verification.

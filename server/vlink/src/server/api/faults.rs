@@ -1,7 +1,7 @@
 //! The fault: a trainer stages, clears or resets it (simulation), covers the simulated camera;
 //! a technician confirms the broken joint.
 
-use super::{audit, check_joint, S};
+use super::common::{audit, check_joint, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::cell::Fault;
 use crate::server::error::{finite, ApiJson, AppError};
@@ -222,7 +222,10 @@ pub async fn confirm_joint(
 }
 
 /// Refuses (409) what only a simulated arm can do.
-fn refuse_unless_simulated(state: &crate::server::AppState, what: &str) -> Result<(), AppError> {
+fn refuse_unless_simulated(
+    state: &crate::server::state::AppState,
+    what: &str,
+) -> Result<(), AppError> {
     let caps = state.cell.arm.capabilities();
     if caps.stage_faults && caps.reset_home {
         Ok(())

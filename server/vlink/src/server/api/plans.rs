@@ -1,7 +1,7 @@
 //! Plans: preview (bounded before any work), read, approve by hash, withdraw, execute.
 
+use super::common::{believed_joints, entry, refuse_if_estopped, S};
 use super::events::stopped_by_the_arm;
-use super::{believed_joints, entry, refuse_if_estopped, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
 use crate::server::workflow::JointNo;

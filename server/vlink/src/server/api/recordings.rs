@@ -1,6 +1,6 @@
 //! Recordings: the frames a recovery used, as a bundle `vlink recover` reproduces off-line.
 
-use super::S;
+use super::common::S;
 use crate::server::auth::Auth;
 use crate::server::error::{ApiPath, AppError};
 use axum::extract::State;

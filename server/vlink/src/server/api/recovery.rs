@@ -1,7 +1,7 @@
 //! The recovery of the locked joint's angle from the camera, and its acceptance.
 
+use super::common::{audit, entry, S};
 use super::recordings::write_recording;
-use super::{audit, entry, S};
 use crate::server::auth::{new_token, Auth, Role};
 use crate::server::error::AppError;
 use crate::server::workflow::JointNo;

@@ -1,10 +1,10 @@
 //! Sessions: log in (throttled), who am I, log out.
 
-use super::{entry, S};
+use super::common::{entry, S};
 use crate::server::auth::{hash_password, new_token, verify_password, Auth, Role, COOKIE};
 use crate::server::db::AuditEntry;
 use crate::server::error::{ApiJson, AppError};
-use crate::server::AppState;
+use crate::server::state::AppState;
 use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};

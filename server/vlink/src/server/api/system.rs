@@ -1,10 +1,10 @@
 //! The system's reads: health, the state document (also streamed on /ws/state), the audit,
 //! the arm's URDF, the scenarios, the Table II sweep and the OpenAPI document.
 
-use super::S;
+use super::common::S;
 use crate::server::auth::{Auth, Role};
 use crate::server::error::AppError;
-use crate::server::AppState;
+use crate::server::state::AppState;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};

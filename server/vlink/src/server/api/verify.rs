@@ -1,11 +1,11 @@
 //! The camera's verdict on an execution: the arm holds at the end until the camera has frames
 //! at rest, then the tag is compared with where the calibration and the accepted angle put it.
 
-use super::log_failed;
+use super::common::log_failed;
 use super::recovery::pipeline_cell;
 use crate::server::db::AuditEntry;
+use crate::server::state::AppState;
 use crate::server::workflow::{JointNo, Verdict};
-use crate::server::AppState;
 use serde_json::{json, Value};
 use std::sync::Arc;
 use vlink_engine::recover::Cell;

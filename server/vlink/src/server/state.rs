@@ -1,0 +1,24 @@
+//! What every handler shares: the configuration, the arm's model, the database, the cell, the
+//! workflow (behind its lock), the sessions and the login throttle.
+
+use super::{cell, config::ServeConfig, db, sessions, workflow};
+use std::sync::{Arc, Mutex};
+use vlink_engine::Robot;
+
+pub struct AppState {
+    pub config: ServeConfig,
+    pub robot: Robot,
+    pub db: Arc<db::Db>,
+    pub cell: cell::CellHandle,
+    /// Held only for short, IO-free sections: the e-stop takes it too.
+    pub workflow: Mutex<workflow::Workflow>,
+    /// The live sessions: every request's authentication reads them, never the database.
+    pub sessions: sessions::Sessions,
+    pub throttle: sessions::LoginThrottle,
+    /// Password hashing is CPU work: off the async runtime, one at a time, so a flood of logins
+    /// keeps a core free for the cell, the streams and the e-stop.
+    pub hashing: tokio::sync::Semaphore,
+    /// When this server process started (Unix s): a page that sees it change knows the server
+    /// restarted, and that the fault, the angle and the plan it showed are gone.
+    pub started_unix: f64,
+}
