@@ -187,3 +187,24 @@ pub struct ErrorBody {
     /// What went wrong, for people (for a 5xx: only that it was internal; the log has the rest).
     pub detail: String,
 }
+
+/// A value that did not serialise: the server's fault (500, logged).
+impl From<serde_json::Error> for AppError {
+    fn from(e: serde_json::Error) -> Self {
+        AppError::internal(e)
+    }
+}
+
+/// A blocking task that panicked or was cancelled: the server's fault (500, logged).
+impl From<tokio::task::JoinError> for AppError {
+    fn from(e: tokio::task::JoinError) -> Self {
+        AppError::internal(e)
+    }
+}
+
+/// A file the server writes that could not be (a recording, say): the server's fault (500).
+impl From<std::io::Error> for AppError {
+    fn from(e: std::io::Error) -> Self {
+        AppError::internal(e)
+    }
+}

@@ -22,3 +22,14 @@ pub struct AppState {
     /// restarted, and that the fault, the angle and the plan it showed are gone.
     pub started_unix: f64,
 }
+
+impl AppState {
+    /// The workflow, locked (briefly: never across the engine or a wait).
+    pub fn lock_workflow(
+        &self,
+    ) -> Result<std::sync::MutexGuard<'_, workflow::Workflow>, super::error::AppError> {
+        self.workflow
+            .lock()
+            .map_err(super::error::AppError::internal)
+    }
+}

@@ -19,7 +19,7 @@ use serde_json::{json, Value};
 pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "hand-eye calibration")?;
     let (phase, step) = {
-        let w = state.workflow.lock().map_err(AppError::internal)?;
+        let w = state.lock_workflow()?;
         (w.phase(), w.calibration_step()?)
     };
     match step {
@@ -34,8 +34,7 @@ pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppErro
                 vlink_vision::evaluate::calibrate_cell(&sim, &det, 25, 7, true)
                     .map_err(|e| e.to_string())
             })
-            .await
-            .map_err(AppError::internal)?
+            .await?
             .map_err(|e| AppError::conflict(format!("calibration failed: {e}")))?;
             let (cal, _) = result;
             let rec = Calibration {
@@ -51,8 +50,8 @@ pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppErro
                 Some(&cal.intrinsics),
                 cal.uncertainty.as_ref(),
             );
-            let text = serde_json::to_string(&file).map_err(AppError::internal)?;
-            let mut w = state.workflow.lock().map_err(AppError::internal)?;
+            let text = serde_json::to_string(&file)?;
+            let mut w = state.lock_workflow()?;
             w.calibrated(rec, || {
                 state
                     .db
@@ -73,7 +72,7 @@ pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<Value>, AppErro
         }
         CalibrationStep::Reuse(_) => {
             // Reuse the healthy arm's calibration: a broken joint cannot visit calibration poses.
-            let mut w = state.workflow.lock().map_err(AppError::internal)?;
+            let mut w = state.lock_workflow()?;
             let c = w.reuse_calibration(|c| {
                 audit(&state, &who, "calibration_reused", &c.method, None)
             })?;

@@ -25,7 +25,7 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
         return Err(AppError::conflict("the arm is not e-stopped"));
     }
     {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let mut w = state.lock_workflow()?;
         w.release(|| audit(&state, &who, "estop_released", "", None))?;
     }
     let _ = state.cell.arm.release();

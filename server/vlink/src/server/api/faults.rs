@@ -84,7 +84,7 @@ pub async fn stage_fault(
         }
     };
     {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let mut w = state.lock_workflow()?;
         w.stage_fault(|| {
             audit(
                 &state,
@@ -113,7 +113,7 @@ pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppErr
     who.require(&[Role::Trainer], "resetting the simulation")?;
     refuse_unless_simulated(&state, "resetting the arm")?;
     {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let mut w = state.lock_workflow()?;
         w.reset_sim(|| audit(&state, &who, "sim_reset", "arm at home, no fault", None))?;
     }
     let _ = state.cell.arm.stage_fault(None);
@@ -153,7 +153,7 @@ pub async fn sim_camera(
         ));
     }
     {
-        let _w = state.workflow.lock().map_err(AppError::internal)?;
+        let _w = state.lock_workflow()?;
         let (action, detail) = if b.covered {
             ("camera_covered", "the simulated camera's lens covered")
         } else {
@@ -180,7 +180,7 @@ pub async fn sim_camera(
 pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Trainer], "clearing a fault")?;
     {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let mut w = state.lock_workflow()?;
         w.clear_fault(|| audit(&state, &who, "fault_cleared", "", None))?;
     }
     let _ = state.cell.arm.stage_fault(None);
@@ -213,7 +213,7 @@ pub async fn confirm_joint(
     who.require(&[Role::Technician], "confirming the broken joint")?;
     let j = check_joint(b.joint)?;
     {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let mut w = state.lock_workflow()?;
         w.confirm_joint(j, || {
             audit(&state, &who, "joint_confirmed", &format!("joint {j}"), None)
         })?;

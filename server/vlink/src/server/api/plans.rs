@@ -149,7 +149,7 @@ pub async fn create_plan(
         angle_rad: angle,
         epoch,
     } = {
-        let w = state.workflow.lock().map_err(AppError::internal)?;
+        let w = state.lock_workflow()?;
         let inputs = w.planning_inputs()?;
         refuse_if_estopped(&state, "planning")?;
         inputs
@@ -167,14 +167,13 @@ pub async fn create_plan(
     let (c, offer) = tokio::task::spawn_blocking(move || {
         compare_with_offer(&robot, &start, &task, &locks, &opts)
     })
-    .await
-    .map_err(AppError::internal)?
+    .await?
     .map_err(|e| AppError::bad_request("invalid_task", e.to_string()))?;
     let wire = crate::wire::Comparison::new(&state.robot, &task, &c, offer.as_ref(), speed_scale);
-    let json = serde_json::to_value(&wire).map_err(AppError::internal)?;
+    let json = serde_json::to_value(&wire)?;
     let hash = format!(
         "{:x}",
-        sha2::Sha256::digest(serde_json::to_vec(&json["adapted"]).map_err(AppError::internal)?)
+        sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
     );
     let times: Vec<f64> = c.adapted.waypoints.iter().map(|w| w.t_secs).collect();
     let qs: Vec<Joints> = c.adapted.waypoints.iter().map(|w| w.q).collect();
@@ -185,37 +184,33 @@ pub async fn create_plan(
         .map(|w| w.target_position_m.into())
         .unwrap_or([0.0; 3]);
     let ok = c.adapted.report.ok;
-    let plan_json = serde_json::to_string(&json).map_err(AppError::internal)?;
-    let id = state
-        .workflow
-        .lock()
-        .map_err(AppError::internal)?
-        .preview(epoch, |id| {
-            // Stored (with its audit row) before it exists for anyone: a plan that is not in the
-            // database cannot be approved.
-            state.db.save_plan(
-                id,
-                &hash,
-                &plan_json,
-                &entry(
-                    &who,
-                    "plan_previewed",
-                    &format!("{id} ok={ok}"),
-                    Some(&hash),
-                ),
-            )?;
-            Ok::<_, AppError>(PlanRecord {
-                id: id.to_string(),
-                hash: hash.clone(),
-                json: json.clone(),
-                ok,
-                times,
-                qs,
-                target_m: target,
-                epoch,
-                status: PlanStatus::Previewed,
-            })
-        })?;
+    let plan_json = serde_json::to_string(&json)?;
+    let id = state.lock_workflow()?.preview(epoch, |id| {
+        // Stored (with its audit row) before it exists for anyone: a plan that is not in the
+        // database cannot be approved.
+        state.db.save_plan(
+            id,
+            &hash,
+            &plan_json,
+            &entry(
+                &who,
+                "plan_previewed",
+                &format!("{id} ok={ok}"),
+                Some(&hash),
+            ),
+        )?;
+        Ok::<_, AppError>(PlanRecord {
+            id: id.to_string(),
+            hash: hash.clone(),
+            json: json.clone(),
+            ok,
+            times,
+            qs,
+            target_m: target,
+            epoch,
+            status: PlanStatus::Previewed,
+        })
+    })?;
     Ok((
         StatusCode::CREATED,
         Json(json!({"id": id, "hash": hash, "ok": ok, "plans": json, "offer": json.get("offer")})),
@@ -236,7 +231,7 @@ pub async fn get_plan(
     _who: Auth,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<Value>, AppError> {
-    if let Some(p) = state.workflow.lock().map_err(AppError::internal)?.plan(&id) {
+    if let Some(p) = state.lock_workflow()?.plan(&id) {
         return Ok(Json(
             json!({"id": p.id, "hash": p.hash, "ok": p.ok, "status": p.status, "plans": p.json}),
         ));
@@ -278,7 +273,7 @@ pub async fn approve(
     ApiJson(b): ApiJson<ApproveBody>,
 ) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "approving a plan")?;
-    let mut w = state.workflow.lock().map_err(AppError::internal)?;
+    let mut w = state.lock_workflow()?;
     w.approve(&id, &b.hash, |p| {
         refuse_if_estopped(&state, "approving a plan")?;
         state
@@ -310,7 +305,7 @@ pub async fn withdraw(
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "withdrawing an approval")?;
-    let mut w = state.workflow.lock().map_err(AppError::internal)?;
+    let mut w = state.lock_workflow()?;
     let reason = format!("approval withdrawn by {}", who.user);
     w.withdraw(&id, |p| {
         state
@@ -343,7 +338,7 @@ pub async fn execute(
     who.require(&[Role::Technician], "executing a plan")?;
     // One hold of the workflow's lock from the checks to the command: two requests cannot both
     // start it.
-    let mut w = state.workflow.lock().map_err(AppError::internal)?;
+    let mut w = state.lock_workflow()?;
     let (p, (joint, angle)) = w.ready_to_execute(&id)?;
     refuse_if_estopped(&state, "executing")?;
     // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.

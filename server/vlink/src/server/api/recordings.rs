@@ -63,8 +63,7 @@ pub async fn recording(
         b.append_dir_all(&id, &dir).map_err(|e| e.to_string())?;
         b.into_inner().map_err(|e| e.to_string())
     })
-    .await
-    .map_err(AppError::internal)?
+    .await?
     .map_err(AppError::internal)?;
     Ok(([(header::CONTENT_TYPE, "application/x-tar")], tar).into_response())
 }

@@ -35,11 +35,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     let RecoveryInputs {
         joint,
         calibration: cal,
-    } = state
-        .workflow
-        .lock()
-        .map_err(AppError::internal)?
-        .recovery_inputs()?;
+    } = state.lock_workflow()?.recovery_inputs()?;
     // 30 fresh frames from the camera.
     let seen = state.cell.camera.observations();
     seen.clear();
@@ -75,8 +71,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
             .collect();
         recover::fit(&robot, &cell, &frames, unknown).map(|f| (f, ranking, history))
     })
-    .await
-    .map_err(AppError::internal)?
+    .await?
     .map_err(|e| AppError::conflict(format!("no estimate: {e}")))?;
     let (f, ranking, history) = fit;
     // A continuous joint's angle on the turn the controller last commanded.
@@ -120,17 +115,16 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     );
     let dir = partial.clone();
     tokio::task::spawn_blocking(move || write_recording(&dir, &sim, &frames, &file))
-        .await
-        .map_err(AppError::internal)?
+        .await?
         .map_err(AppError::internal)?;
     let stored = (|| -> Result<String, AppError> {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let mut w = state.lock_workflow()?;
         w.recovered(rec.clone(), |rec| {
             let rec_id = state.db.next_recovery_id()?;
             let recording = format!("rec-{rec_id}");
             state.db.save_recovery(
                 rec_id,
-                &serde_json::to_string(&rec).map_err(AppError::internal)?,
+                &serde_json::to_string(&rec)?,
                 &entry(
                     &who,
                     "angle_recovered",
@@ -141,7 +135,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
                     None,
                 ),
             )?;
-            std::fs::rename(&partial, recordings.join(&recording)).map_err(AppError::internal)?;
+            std::fs::rename(&partial, recordings.join(&recording))?;
             Ok(recording)
         })
     })();
@@ -152,7 +146,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
             return Err(e);
         }
     };
-    let mut v = serde_json::to_value(&rec).map_err(AppError::internal)?;
+    let mut v = serde_json::to_value(&rec)?;
     v["recording"] = json!(recording);
     Ok(Json(v))
 }
@@ -166,9 +160,9 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
-    let w = state.workflow.lock().map_err(AppError::internal)?;
+    let w = state.lock_workflow()?;
     match w.recovery() {
-        Some(r) => Ok(Json(serde_json::to_value(r).map_err(AppError::internal)?)),
+        Some(r) => Ok(Json(serde_json::to_value(r)?)),
         None => Err(AppError::not_found("no recovery yet")),
     }
 }
@@ -184,7 +178,7 @@ pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, Ap
 pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
     who.require(&[Role::Technician], "accepting the recovered angle")?;
     {
-        let mut w = state.workflow.lock().map_err(AppError::internal)?;
+        let mut w = state.lock_workflow()?;
         w.accept(|r| {
             let detail = format!("joint {} at {:.4} deg", r.joint, r.angle_deg);
             audit(&state, &who, "angle_accepted", &detail, None)

@@ -84,8 +84,7 @@ async fn login_from(
         Some(h) => verify_password(&password, h),
         None => verify_password(&password, dummy_hash()),
     })
-    .await
-    .map_err(AppError::internal)?;
+    .await?;
     drop(permit);
     if !ok || user.is_none() {
         state

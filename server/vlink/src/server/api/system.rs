@@ -154,12 +154,11 @@ pub async fn sweep(State(state): S, who: Auth) -> Result<Json<Value>, AppError> 
     let cells = tokio::task::spawn_blocking(move || {
         vlink_engine::scenario::sweep(&robot, &joints, &angles, &PlanOptions::default())
     })
-    .await
-    .map_err(AppError::internal)?;
+    .await?;
     let out = crate::wire::Sweep {
         cells: cells.iter().map(Into::into).collect(),
     };
-    let mut v = serde_json::to_value(&out).map_err(AppError::internal)?;
+    let mut v = serde_json::to_value(&out)?;
     v["angles_deg"] = json!(vlink_engine::scenario::TABLE2_ANGLES_DEG);
     v["secs"] = json!(started.elapsed().as_secs_f64());
     Ok(Json(v))
