@@ -1,5 +1,6 @@
 //! The e-stop (every role, never refused, answered before anything is written) and its release.
 
+use super::answers::StopAnswer;
 use super::common::{audit, entry, log_failed, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::error::AppError;
@@ -7,19 +8,18 @@ use crate::server::state::AppState;
 use crate::server::workflow::PlanStatus;
 use axum::extract::State;
 use axum::Json;
-use serde_json::{json, Value};
 
 #[utoipa::path(
     post,
     path = "/api/estop/release",
     tag = "estop",
     summary = "Technician: release the e-stop (nothing moves)",
-    responses((status = 200, description = "released", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "released", body = super::answers::StopAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// A technician releases the e-stop: the cell accepts commands again. Nothing moves: a plan
 /// still has to be previewed, approved and executed. Refused while nothing is stopped.
-pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<StopAnswer>, AppError> {
     who.require(&[Role::Technician], "releasing the e-stop")?;
     if !state.cell.arm.state().borrow().estopped {
         return Err(AppError::conflict("the arm is not e-stopped"));
@@ -35,9 +35,9 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
         watch.wait_for(|s| !s.estopped),
     )
     .await;
-    Ok(Json(
-        json!({"estopped": state.cell.arm.state().borrow().estopped}),
-    ))
+    Ok(Json(StopAnswer {
+        estopped: state.cell.arm.state().borrow().estopped,
+    }))
 }
 
 #[utoipa::path(
@@ -45,14 +45,14 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<Value>, Ap
     path = "/api/estop",
     tag = "estop",
     summary = "Every role: stop the arm now; never refused",
-    responses((status = 200, description = "stopped", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "stopped", body = super::answers::StopAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Every logged-in role, never refused: the arm is told first and the answer comes once it has
 /// stopped. Its path reads only the sessions in memory and the cell's state: the workflow's
 /// lock and the database (which a login or a plan may be holding) are for the record, written
 /// after the answer.
-pub async fn estop(State(state): S, who: Auth) -> Json<Value> {
+pub async fn estop(State(state): S, who: Auth) -> Json<StopAnswer> {
     state.cell.arm.stop();
     let mut watch = state.cell.arm.state();
     let _ = tokio::time::timeout(
@@ -71,7 +71,7 @@ pub async fn estop(State(state): S, who: Auth) -> Json<Value> {
     };
     let st = state.clone();
     tokio::task::spawn_blocking(move || record_estop(&st, &who, &reason, applied));
-    Json(json!({"estopped": stopped}))
+    Json(StopAnswer { estopped: stopped })
 }
 
 /// The e-stop's record (and its transition, when the answer could not make it).

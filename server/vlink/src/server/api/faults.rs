@@ -1,10 +1,12 @@
 //! The fault: a trainer stages, clears or resets it (simulation), covers the simulated camera;
 //! a technician confirms the broken joint.
 
+use super::answers::{LensAnswer, PhaseAnswer};
 use super::common::{audit, check_joint, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::cell::Fault;
 use crate::server::error::{finite, ApiJson, AppError};
+use crate::server::workflow::Phase;
 use axum::extract::State;
 use axum::Json;
 use serde::Deserialize;
@@ -104,12 +106,12 @@ pub async fn stage_fault(
     path = "/api/sim/reset",
     tag = "faults",
     summary = "Trainer, simulation: clear the fault and put the arm at home",
-    responses((status = 200, description = "reset", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "reset", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Trainer, simulation only: clears any fault and puts the simulated arm back at home, so that
 /// a scenario starts where the paper's do. Refused while a plan is approved or executing.
-pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<PhaseAnswer>, AppError> {
     who.require(&[Role::Trainer], "resetting the simulation")?;
     refuse_unless_simulated(&state, "resetting the arm")?;
     {
@@ -120,7 +122,7 @@ pub async fn reset_sim(State(state): S, who: Auth) -> Result<Json<Value>, AppErr
     let _ = state.cell.arm.reset_home();
     let _ = state.cell.arm.release();
     let _ = state.cell.camera.cover(false);
-    Ok(Json(json!({"phase": "normal"})))
+    Ok(Json(PhaseAnswer::new(Phase::Normal)))
 }
 
 #[derive(Deserialize, utoipa::ToSchema)]
@@ -136,7 +138,7 @@ pub struct LensBody {
     tag = "faults",
     summary = "Trainer, simulation: cover or uncover the simulated camera's lens (the tag is lost while covered)",
     request_body = LensBody,
-    responses((status = 200, description = "done", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "done", body = super::answers::LensAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Trainer, simulation only: covers or uncovers the simulated camera, in any state (a camera that
@@ -145,7 +147,7 @@ pub async fn sim_camera(
     State(state): S,
     who: Auth,
     ApiJson(b): ApiJson<LensBody>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<LensAnswer>, AppError> {
     who.require(&[Role::Trainer], "covering the simulated camera")?;
     if state.config.camera != "sim" {
         return Err(AppError::conflict(
@@ -166,7 +168,7 @@ pub async fn sim_camera(
             .cover(b.covered)
             .map_err(|e| AppError::conflict(e.to_string()))?;
     }
-    Ok(Json(json!({"covered": b.covered})))
+    Ok(Json(LensAnswer { covered: b.covered }))
 }
 
 #[utoipa::path(
@@ -174,10 +176,10 @@ pub async fn sim_camera(
     path = "/api/faults",
     tag = "faults",
     summary = "Trainer: clear the fault",
-    responses((status = 200, description = "cleared", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "cleared", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
-pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<PhaseAnswer>, AppError> {
     who.require(&[Role::Trainer], "clearing a fault")?;
     {
         let mut w = state.lock_workflow()?;
@@ -185,7 +187,7 @@ pub async fn clear_fault(State(state): S, who: Auth) -> Result<Json<Value>, AppE
     }
     let _ = state.cell.arm.stage_fault(None);
     let _ = state.cell.arm.release();
-    Ok(Json(json!({"phase": "normal"})))
+    Ok(Json(PhaseAnswer::new(Phase::Normal)))
 }
 
 #[derive(Deserialize, utoipa::ToSchema)]
@@ -202,14 +204,14 @@ pub struct JointBody {
     tag = "faults",
     summary = "Technician: confirm the broken joint",
     request_body = JointBody,
-    responses((status = 200, description = "confirmed", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "confirmed", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn confirm_joint(
     State(state): S,
     who: Auth,
     ApiJson(b): ApiJson<JointBody>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<PhaseAnswer>, AppError> {
     who.require(&[Role::Technician], "confirming the broken joint")?;
     let j = check_joint(b.joint)?;
     {
@@ -218,7 +220,10 @@ pub async fn confirm_joint(
             audit(&state, &who, "joint_confirmed", &format!("joint {j}"), None)
         })?;
     }
-    Ok(Json(json!({"phase": "joint_confirmed", "joint": j})))
+    Ok(Json(PhaseAnswer {
+        joint: Some(j),
+        ..PhaseAnswer::new(Phase::JointConfirmed)
+    }))
 }
 
 /// Refuses (409) what only a simulated arm can do.

@@ -2,6 +2,7 @@
 //! typed request, calls the engine off the async runtime when it computes, calls one method of
 //! the workflow (which owns every phase change), stores and audits, and answers.
 
+pub mod answers;
 pub mod calibration;
 mod common;
 pub mod estop;

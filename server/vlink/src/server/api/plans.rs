@@ -1,10 +1,12 @@
 //! Plans: preview (bounded before any work), read, approve by hash, withdraw, execute.
 
+use super::answers::PhaseAnswer;
 use super::common::{believed_joints, entry, refuse_if_estopped, S};
 use super::events::stopped_by_the_arm;
 use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
 use crate::server::workflow::JointNo;
+use crate::server::workflow::Phase;
 use crate::server::workflow::{PlanRecord, PlanStatus, PlanningInputs};
 use axum::extract::State;
 use axum::http::StatusCode;
@@ -263,7 +265,7 @@ pub struct ApproveBody {
     summary = "Technician: approve the plan being previewed by its content hash",
     request_body = ApproveBody,
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "approved", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "approved", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn approve(
@@ -271,7 +273,7 @@ pub async fn approve(
     who: Auth,
     ApiPath(id): ApiPath<String>,
     ApiJson(b): ApiJson<ApproveBody>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<PhaseAnswer>, AppError> {
     who.require(&[Role::Technician], "approving a plan")?;
     let mut w = state.lock_workflow()?;
     w.approve(&id, &b.hash, |p| {
@@ -286,7 +288,7 @@ pub async fn approve(
             )
             .map_err(AppError::from)
     })?;
-    Ok(Json(json!({"phase": "approved", "id": id})))
+    Ok(Json(PhaseAnswer::plan(Phase::Approved, &id)))
 }
 
 #[utoipa::path(
@@ -295,7 +297,7 @@ pub async fn approve(
     tag = "plans",
     summary = "Technician: withdraw the approval of the approved plan (it is previewed again; nothing moves)",
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "the approval is withdrawn", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "the approval is withdrawn", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 /// Approving and executing are two acts: between them the technician may change their mind.
@@ -303,7 +305,7 @@ pub async fn withdraw(
     State(state): S,
     who: Auth,
     ApiPath(id): ApiPath<String>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<PhaseAnswer>, AppError> {
     who.require(&[Role::Technician], "withdrawing an approval")?;
     let mut w = state.lock_workflow()?;
     let reason = format!("approval withdrawn by {}", who.user);
@@ -318,7 +320,7 @@ pub async fn withdraw(
             )
             .map_err(AppError::from)
     })?;
-    Ok(Json(json!({"phase": "plan_previewed", "id": id})))
+    Ok(Json(PhaseAnswer::plan(Phase::PlanPreviewed, &id)))
 }
 
 #[utoipa::path(
@@ -327,14 +329,14 @@ pub async fn withdraw(
     tag = "plans",
     summary = "Technician: execute the approved plan",
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "executing", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "executing", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn execute(
     State(state): S,
     who: Auth,
     ApiPath(id): ApiPath<String>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<PhaseAnswer>, AppError> {
     who.require(&[Role::Technician], "executing a plan")?;
     // One hold of the workflow's lock from the checks to the command: two requests cannot both
     // start it.
@@ -389,7 +391,8 @@ pub async fn execute(
         return Err(AppError::conflict(format!("the arm refused {id}: {e}")));
     }
     drop(w);
-    Ok(Json(
-        json!({"phase": "executing", "id": id, "duration_secs": p.times.last().copied().unwrap_or(0.0)}),
-    ))
+    Ok(Json(PhaseAnswer {
+        duration_secs: Some(p.times.last().copied().unwrap_or(0.0)),
+        ..PhaseAnswer::plan(Phase::Executing, &id)
+    }))
 }

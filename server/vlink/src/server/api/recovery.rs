@@ -1,10 +1,12 @@
 //! The recovery of the locked joint's angle from the camera, and its acceptance.
 
+use super::answers::PhaseAnswer;
 use super::common::{audit, entry, S};
 use super::recordings::write_recording;
 use crate::server::auth::{new_token, Auth, Role};
 use crate::server::error::AppError;
 use crate::server::workflow::JointNo;
+use crate::server::workflow::Phase;
 use crate::server::workflow::{Calibration, Recovery, RecoveryInputs};
 use axum::extract::State;
 use axum::Json;
@@ -172,10 +174,10 @@ pub async fn get_recovery(State(state): S, _who: Auth) -> Result<Json<Value>, Ap
     path = "/api/recovery/accept",
     tag = "recovery",
     summary = "Technician: accept the recovered angle",
-    responses((status = 200, description = "accepted", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "accepted", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
-pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, AppError> {
+pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<PhaseAnswer>, AppError> {
     who.require(&[Role::Technician], "accepting the recovered angle")?;
     {
         let mut w = state.lock_workflow()?;
@@ -184,5 +186,5 @@ pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<Value>, 
             audit(&state, &who, "angle_accepted", &detail, None)
         })?;
     }
-    Ok(Json(json!({"phase": "angle_accepted"})))
+    Ok(Json(PhaseAnswer::new(Phase::AngleAccepted)))
 }
