@@ -78,6 +78,13 @@ function toast(message, kind = 'error') {
   toastTimer = setTimeout(() => (t.hidden = true), kind === 'error' ? 8000 : 3500);
 }
 
+// Whatever changes the header's size (the phase's words, the user's name, a rotated tablet), a
+// toast over it is laid out again.
+new ResizeObserver(() => {
+  const t = $('#toast');
+  if (t && !t.hidden) placeToast(t);
+}).observe($('.bar'));
+
 /** Lays the toast over the header, from its left edge, short of every button in it. */
 function placeToast(t) {
   const bar = $('#console:not([hidden]) .bar');
@@ -260,7 +267,11 @@ function showLink() {
   const up = String(all && !silent);
   if (l.dataset.up !== up) l.dataset.up = up;
   const words = !all ? 'reconnecting' : silent ? 'no word' : 'live';
-  if (l.textContent !== words) l.textContent = words;
+  if (l.textContent !== words) {
+    l.textContent = words;
+    const t = $('#toast');
+    if (t && !t.hidden) placeToast(t);
+  }
   const b = $('#banner');
   let text = '';
   if (!all && S.me) {
@@ -354,6 +365,9 @@ function onState(doc, force) {
   if (phaseEl.textContent !== phaseText || phaseEl.dataset.phase !== shownPhase) {
     phaseEl.dataset.phase = shownPhase;
     phaseEl.textContent = phaseText;
+    // The header may re-flow (a phone's wraps): a toast over it is laid out again at once.
+    const t = $('#toast');
+    if (t && !t.hidden) placeToast(t);
   }
   if (scene?.robot) {
     scene.setArm(believedJoints(doc));
