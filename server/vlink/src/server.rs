@@ -202,10 +202,13 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         let _ = out.flush();
     }
     tracing::info!(%addr, "serving");
-    net::serve(listener, app(state), limits, async {
+    net::serve(listener, app(state.clone()), limits, async {
         let _ = tokio::signal::ctrl_c().await;
     })
     .await;
+    // Interrupted: the arm is told to stop, then its thread and the camera's end.
+    state.cell.arm.stop();
+    state.cell.shutdown();
     Ok(())
 }
 

@@ -5,7 +5,7 @@
 //! and camera frames.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::{broadcast, mpsc, watch};
 use vlink_engine::rng::SplitMix64;
@@ -55,6 +55,25 @@ pub struct CellHandle {
     pub sim: Arc<SimCell>,
     /// Set by the server from the workflow; read by the camera for each frame's overlay.
     pub prediction: watch::Sender<Option<Prediction>>,
+    /// Tells the arm and camera threads to end ([`CellHandle::shutdown`]).
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+}
+
+impl CellHandle {
+    /// Ends the arm and camera threads and waits for them (a server in a test, before its
+    /// process exits: no thread is left inside OpenCV or AprilTag while the process tears down).
+    pub fn shutdown(&self) {
+        self.stop.store(true, Ordering::Release);
+        let threads = self
+            .threads
+            .lock()
+            .map(|mut t| std::mem::take(&mut *t))
+            .unwrap_or_default();
+        for t in threads {
+            let _ = t.join();
+        }
+    }
 }
 
 /// The simulated arm (a thread at 100 Hz, below), as an [`Arm`].
@@ -195,7 +214,10 @@ pub fn start(
     let arm_robot = robot.clone();
     // The arm: a thread of its own, so that nothing the server's runtime is doing (logins, plans,
     // streams) can delay a tick, or the e-stop that the next tick applies.
-    std::thread::Builder::new()
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let arm_stop = stop.clone();
+    let cam_stop = stop.clone();
+    let arm_thread = std::thread::Builder::new()
         .name("arm".into())
         .spawn(move || {
             let robot = arm_robot;
@@ -217,6 +239,9 @@ pub fn start(
             // the pose it stopped in, enough to expose a joint that does not follow.
             let mut cycle_centre = robot.home;
             loop {
+                if arm_stop.load(Ordering::Acquire) {
+                    break;
+                }
                 // Every 10 ms; a tick missed is skipped, not caught up.
                 next_tick += period;
                 let now = std::time::Instant::now();
@@ -374,7 +399,7 @@ pub fn start(
     let cam_tx = camera_tx.clone();
     let cam_obs = observations.clone();
     let state_for_cam = state_rx.clone();
-    std::thread::Builder::new()
+    let camera_thread = std::thread::Builder::new()
         .name("camera".into())
         .spawn(move || {
             let Ok(det) = TagDetector::spawn(&DetectorConfig::default()) else {
@@ -404,6 +429,9 @@ pub fn start(
                 (_, Some(k)) => (k, real.tag_size_m),
             };
             loop {
+                if cam_stop.load(Ordering::Acquire) {
+                    break;
+                }
                 let start = std::time::Instant::now();
                 let t_sim = state_for_cam.borrow().t_secs;
                 let q_true = *truth_rx.borrow();
@@ -499,6 +527,8 @@ pub fn start(
         }),
         sim,
         prediction: prediction_tx,
+        stop,
+        threads: Mutex::new(vec![arm_thread, camera_thread]),
     })
 }
 

@@ -453,4 +453,6 @@ async fn every_refusal_by_role_and_state_has_its_status_and_code() {
         actions.contains(&"estop") && actions.contains(&"estop_released"),
         "{actions:?}"
     );
+    // The cell's threads end before the test process does (none left inside OpenCV at exit).
+    s.state.cell.shutdown();
 }
