@@ -6,21 +6,12 @@
 // test-artifacts/web/vp-*.png.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { apiAs, openAs, phase, shot, useCell } from './harness.mjs';
+import { apiAs, openAs, phase, shot, useCell, waitPhase } from './harness.mjs';
 
 const cell = useCell();
 const VIEWPORTS = [['landscape', { width: 1180, height: 820 }], ['portrait', { width: 820, height: 1180 }], ['phone', { width: 390, height: 844 }]];
 const ok = (r, what) => assert.ok(r.status >= 200 && r.status < 300, `${what}: ${r.status} ${JSON.stringify(r.body)}`);
 
-async function waitPhase(c, want, ms = 30000) {
-  const end = Date.now() + ms;
-  for (;;) {
-    const p = await c.phase();
-    if (want.includes(p)) return p;
-    assert.ok(Date.now() < end, `never reached ${want}: ${p}`);
-    await new Promise((done) => setTimeout(done, 50));
-  }
-}
 
 /** The toast's box and every visible button it overlaps (none, or the test fails). */
 async function toastOverButtons(page) {

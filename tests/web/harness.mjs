@@ -142,3 +142,14 @@ export async function apiAs(url, user) {
   };
   return { call, phase: async () => (await call('GET', '/api/state')).body.workflow.phase };
 }
+
+/** Waits (polling the API as `c` from apiAs) until the workflow is in one of `want`. */
+export async function waitPhase(c, want, ms = 30000) {
+  const end = Date.now() + ms;
+  for (;;) {
+    const p = await c.phase();
+    if (want.includes(p)) return p;
+    if (Date.now() > end) throw new Error(`never reached ${want}: ${p}`);
+    await new Promise((done) => setTimeout(done, 50));
+  }
+}

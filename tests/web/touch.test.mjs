@@ -5,19 +5,10 @@
 // where the approve button was; an approval can be withdrawn.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { apiAs, openAs, phase, shot, useCell } from './harness.mjs';
+import { apiAs, openAs, phase, shot, useCell, waitPhase } from './harness.mjs';
 
 const cell = useCell();
 
-async function waitPhase(c, want, ms = 20000) {
-  const end = Date.now() + ms;
-  for (;;) {
-    const p = await c.phase();
-    if (want.includes(p)) return p;
-    assert.ok(Date.now() < end, `never reached ${want}: ${p}`);
-    await new Promise((ok) => setTimeout(ok, 50));
-  }
-}
 
 const PLAN = { task: 'pick_and_place', pick_m: [0.16, -0.25, 0.02], place_m: [-0.16, -0.5, 0.03], speed_scale: 1.0 };
 

@@ -6,19 +6,10 @@
 // bar is gone while the plan runs; the Joints tab shows the accepted angle beside the dead reading.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { apiAs, openAs, phase, shot, useCell } from './harness.mjs';
+import { apiAs, openAs, phase, shot, useCell, waitPhase } from './harness.mjs';
 
 const cell = useCell();
 
-async function waitPhase(c, want, ms = 30000) {
-  const end = Date.now() + ms;
-  for (;;) {
-    const p = await c.phase();
-    if (want.includes(p)) return p;
-    assert.ok(Date.now() < end, `never reached ${want}: ${p}`);
-    await new Promise((ok) => setTimeout(ok, 50));
-  }
-}
 
 const ok = (r, what) => assert.ok(r.status >= 200 && r.status < 300, `${what}: ${r.status} ${JSON.stringify(r.body)}`);
 

@@ -308,24 +308,15 @@ impl Comparison {
     }
 }
 
-/// A task near the asked one that validates (its last point moved at the same height).
+/// A task near the asked one that validates (its last point moved at the same height): a
+/// request in the shape `POST /api/plans` takes (the pick unchanged, the place or the target
+/// moved, the refused plan's speed scale), and how far and which way it moved.
 #[derive(Debug, Serialize)]
 pub struct Offer {
-    /// "pick_and_place" or "point_to_point", as the request.
-    pub task: &'static str,
-    /// The pick point, unchanged, m.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub pick_m: Option<[f64; 3]>,
-    /// The moved place point, m.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub place_m: Option<[f64; 3]>,
-    /// The moved target, m.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub target_m: Option<[f64; 3]>,
+    #[serde(flatten)]
+    pub request: Request,
     /// How far the point moved, mm.
     pub moved_mm: f64,
-    /// The speed scale the refused plan asked for (the offer is planned at it).
-    pub speed_scale: f64,
     /// "toward_base" or "away_from_base".
     pub direction: &'static str,
     /// In plain words.
@@ -336,21 +327,9 @@ impl Offer {
     /// From the engine's nearby task.
     pub fn new(n: &NearbyTask, speed_scale: f64) -> Self {
         let p = n.point_m;
-        let (task, pick_m, place_m, target_m, what) = match n.task {
-            Task::PickAndPlace { pick_m, place_m } => (
-                "pick_and_place",
-                Some(pick_m.into()),
-                Some(place_m.into()),
-                None,
-                "place",
-            ),
-            Task::PointToPoint { target_m } => (
-                "point_to_point",
-                None,
-                None,
-                Some(target_m.into()),
-                "target",
-            ),
+        let what = match n.task {
+            Task::PickAndPlace { .. } => "place",
+            Task::PointToPoint { .. } => "target",
         };
         let toward = if n.toward_base {
             "toward the arm's base"
@@ -358,12 +337,8 @@ impl Offer {
             "away from the arm's base"
         };
         Self {
-            task,
-            pick_m,
-            place_m,
-            target_m,
+            request: Request::new(&n.task, speed_scale),
             moved_mm: n.moved_m * 1e3,
-            speed_scale,
             direction: if n.toward_base {
                 "toward_base"
             } else {

@@ -147,8 +147,11 @@ impl Camera for ThreadCamera {
     fn observations(&self) -> &Observations {
         &self.observations
     }
+    fn can_cover(&self) -> bool {
+        self.name == "sim"
+    }
     fn cover(&self, covered: bool) -> Result<(), RigError> {
-        if self.name != "sim" {
+        if !self.can_cover() {
             return Err(RigError::Unsupported(
                 "the camera is a real one: only the simulated camera can be covered from here"
                     .into(),

@@ -115,6 +115,9 @@ pub trait Arm: Send + Sync {
 pub struct Observations {
     pub observed: Arc<Mutex<Vec<Observed>>>,
     pub recent: Arc<Mutex<VecDeque<RecentFrame>>>,
+    /// The latest frames in a row without the tag, kept as they come (the state stream reads
+    /// it 25 times a second for every client: no scan, no lock).
+    without_tag: Arc<std::sync::atomic::AtomicUsize>,
 }
 
 /// Observations kept (about 100 s at 30 frames per second).
@@ -125,6 +128,12 @@ pub const KEPT_FRAMES: usize = 45;
 impl Observations {
     /// Adds a frame's observation (and the frame, for recordings).
     pub fn push(&self, observed: Observed, frame: RecentFrame) {
+        use std::sync::atomic::Ordering;
+        if observed.detection.is_some() {
+            self.without_tag.store(0, Ordering::Release);
+        } else {
+            self.without_tag.fetch_add(1, Ordering::AcqRel);
+        }
         if let Ok(mut o) = self.observed.lock() {
             o.push(observed);
             let n = o.len();
@@ -145,6 +154,8 @@ impl Observations {
         if let Ok(mut o) = self.observed.lock() {
             o.clear();
         }
+        self.without_tag
+            .store(0, std::sync::atomic::Ordering::Release);
     }
 
     /// How many observations there are.
@@ -159,10 +170,7 @@ impl Observations {
 
     /// The latest frames in a row that did not show the tag.
     pub fn frames_without_tag(&self) -> usize {
-        self.observed
-            .lock()
-            .map(|o| o.iter().rev().take_while(|f| f.detection.is_none()).count())
-            .unwrap_or(0)
+        self.without_tag.load(std::sync::atomic::Ordering::Acquire)
     }
 
     /// The last `n` frames kept, oldest first.
@@ -182,6 +190,8 @@ pub trait Camera: Send + Sync {
     fn frames(&self) -> broadcast::Receiver<CameraFrame>;
     /// What the tracking observed.
     fn observations(&self) -> &Observations;
+    /// Whether its lens can be covered from here (the simulated camera's can).
+    fn can_cover(&self) -> bool;
     /// Covers the lens (simulation: the trainer's "tag lost" exercise).
     fn cover(&self, covered: bool) -> Result<(), RigError>;
     /// Whether the lens is covered.

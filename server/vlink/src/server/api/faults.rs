@@ -149,7 +149,7 @@ pub async fn sim_camera(
     ApiJson(b): ApiJson<LensBody>,
 ) -> Result<Json<LensAnswer>, AppError> {
     who.require(&[Role::Trainer], "covering the simulated camera")?;
-    if state.config.camera != "sim" {
+    if !state.cell.camera.can_cover() {
         return Err(AppError::conflict(
             "the camera is a real one: only the simulated camera can be covered from here",
         ));
