@@ -1,0 +1,9 @@
+<?xml version="1.0"?>
+<package format="2">
+  <name>geometry_msgs</name>
+  <version>1.13.1</version>
+  <description>ROS 1 message definitions of geometry_msgs, as Debian's ros-geometry-msgs package ships them (BSD-3-clause).</description>
+  <maintainer email="vlink@localhost">vlink</maintainer>
+  <license>BSD</license>
+  <buildtool_depend>catkin</buildtool_depend>
+</package>
