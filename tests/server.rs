@@ -1049,6 +1049,8 @@ async fn a_real_camera_with_its_camera_info_gets_poses() {
             vec!["--camera", &camera as &str, "--tag-size-m", "5"],
             "tag size",
         ),
+        // An arm driver vlink does not have is named, with the ones it has.
+        (vec!["--arm", "kuka"], "arm 'kuka' is not one of"),
     ] {
         let out = Command::new(BIN)
             .args([

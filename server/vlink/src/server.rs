@@ -247,12 +247,15 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
     }
     let cell = cell::start(
         robot.clone(),
-        config.time_scale,
-        &config.camera,
-        cell::RealCamera {
-            intrinsics: config.camera_info,
-            tag_id: config.tag_id,
-            tag_size_m: config.tag_size_m,
+        &cell::CellConfig {
+            arm: config.arm,
+            camera: config.camera.clone(),
+            time_scale: config.time_scale,
+            real: cell::RealCamera {
+                intrinsics: config.camera_info,
+                tag_id: config.tag_id,
+                tag_size_m: config.tag_size_m,
+            },
         },
     )?;
     // Plan ids go on from the last stored one (an id is never given to two plans); the latest
@@ -264,7 +267,8 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
         .and_then(|f| {
             Some(workflow::Calibration {
                 hand_eye: f.hand_eye().ok()?,
-                intrinsics: f.intrinsics(&cell.sim.nominal.intrinsics),
+                // Refined from the camera's own (a camera that knows none cannot reuse it).
+                intrinsics: f.intrinsics(&cell.camera.intrinsics()?),
                 method: f.method.clone().unwrap_or_default(),
                 rms_px: f64::NAN,
                 uncertainty: f.uncertainty(),

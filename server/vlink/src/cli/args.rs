@@ -244,6 +244,9 @@ pub(crate) struct ServeArgs {
     /// Robot URDF (env VLINK_URDF; default the built-in Jaco2).
     #[arg(long)]
     pub(crate) urdf: Option<PathBuf>,
+    /// The arm's driver (env VLINK_ARM; TOML `[arm] kind`): sim (default).
+    #[arg(long)]
+    pub(crate) arm: Option<String>,
     /// Camera source (env VLINK_CAMERA): sim, device:N, video:FILE or folder:DIR.
     #[arg(long)]
     pub(crate) camera: Option<String>,
@@ -281,7 +284,7 @@ pub(crate) struct ServeArgs {
     /// default 64).
     #[arg(long)]
     pub(crate) max_connections_per_client: Option<String>,
-    /// A TOML file with any of: addr, data_dir, urdf, camera, time_scale, web_dir,
+    /// A TOML file with any of: addr, data_dir, urdf, [arm] kind, camera, time_scale, web_dir,
     /// camera_info, tag_id, tag_size_m, allowed_origins, session_idle_secs,
     /// session_max_secs, header_timeout_secs, idle_timeout_secs, max_connections_per_client.
     #[arg(long)]

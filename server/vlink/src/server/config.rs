@@ -12,6 +12,8 @@ pub struct ServeConfig {
     pub data_dir: PathBuf,
     /// A URDF for the arm (default: the built-in Jaco2).
     pub urdf: Option<PathBuf>,
+    /// The arm's driver (`--arm`, `VLINK_ARM`, `[arm] kind`): "sim" (default).
+    pub arm: super::cell::ArmKind,
     /// "sim" (default), "device:N" (V4L2 /dev/videoN), "video:FILE" or "folder:DIR" (replayed
     /// in a loop).
     pub camera: String,
@@ -45,6 +47,7 @@ struct FileConfig {
     addr: Option<String>,
     data_dir: Option<PathBuf>,
     urdf: Option<PathBuf>,
+    arm: Option<ArmSection>,
     camera: Option<String>,
     time_scale: Option<f64>,
     allowed_origins: Option<Vec<String>>,
@@ -59,12 +62,20 @@ struct FileConfig {
     max_connections_per_client: Option<f64>,
 }
 
+/// The TOML file's `[arm]` table.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ArmSection {
+    kind: Option<String>,
+}
+
 /// What the command line gave.
 #[derive(Debug, Default, Clone)]
 pub struct ServeFlags {
     pub addr: Option<String>,
     pub data_dir: Option<PathBuf>,
     pub urdf: Option<PathBuf>,
+    pub arm: Option<String>,
     pub camera: Option<String>,
     pub time_scale: Option<f64>,
     pub web_dir: Option<PathBuf>,
@@ -135,6 +146,14 @@ impl ServeConfig {
             .clone()
             .or_else(|| env("VLINK_URDF").map(PathBuf::from))
             .or(file.urdf);
+        let arm = flags
+            .arm
+            .clone()
+            .or_else(|| env("VLINK_ARM"))
+            .or(file.arm.and_then(|a| a.kind))
+            .map(|a| super::cell::ArmKind::parse(&a).map_err(|e| format!("--arm: {e}")))
+            .transpose()?
+            .unwrap_or_default();
         let camera = flags
             .camera
             .clone()
@@ -245,6 +264,7 @@ impl ServeConfig {
             addr,
             data_dir,
             urdf,
+            arm,
             camera,
             time_scale,
             allowed_origins: file.allowed_origins.unwrap_or_default(),

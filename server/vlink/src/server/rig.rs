@@ -182,10 +182,23 @@ impl Observations {
     }
 }
 
+/// The tag a camera tracks: its family, id and printed side (the black square's edge, m).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TagSpec {
+    pub family: String,
+    pub id: u32,
+    pub size_m: f64,
+}
+
 /// A camera: its frames (JPEG and overlay, for the stream) and what its tag tracking observed.
 pub trait Camera: Send + Sync {
     /// "sim", "device:0", ...
     fn name(&self) -> &str;
+    /// The intrinsics it knows (the simulated camera's nominal ones, a real camera's
+    /// camera_info), or none: then its tag has no pose.
+    fn intrinsics(&self) -> Option<vlink_engine::camera::Intrinsics>;
+    /// The tag it tracks.
+    fn tag(&self) -> TagSpec;
     /// Each frame as it comes, for the stream.
     fn frames(&self) -> broadcast::Receiver<CameraFrame>;
     /// What the tracking observed.

@@ -181,7 +181,7 @@ async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
     let st = state.clone();
     let source = futures_util::stream::unfold((tick, st), |(mut tick, st)| async move {
         tick.tick().await;
-        let text = super::api::state_json(&st).to_string();
+        let text = serde_json::to_string(&super::api::state_doc(&st)).unwrap_or_default();
         Some((vec![Message::Text(text.into())], (tick, st)))
     });
     serve_socket(socket, state, digest, Box::pin(source)).await;

@@ -1,7 +1,7 @@
 //! The fault: a trainer stages, clears or resets it (simulation), covers the simulated camera;
 //! a technician confirms the broken joint.
 
-use super::answers::{LensAnswer, PhaseAnswer};
+use super::answers::{LensAnswer, PhaseAnswer, StagedAnswer, StagedFault};
 use super::common::{audit, check_joint, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::cell::Fault;
@@ -10,7 +10,6 @@ use crate::server::workflow::Phase;
 use axum::extract::State;
 use axum::Json;
 use serde::Deserialize;
-use serde_json::{json, Value};
 use vlink_engine::Locks;
 
 #[derive(Deserialize, utoipa::ToSchema)]
@@ -35,14 +34,14 @@ pub struct FaultBody {
     tag = "faults",
     summary = "Trainer, simulation: stage a fault {joint, kind: locked|encoder_offset, angle_deg?, offset_deg?}",
     request_body = FaultBody,
-    responses((status = 200, description = "staged", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "staged", body = super::answers::StagedAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn stage_fault(
     State(state): S,
     who: Auth,
     ApiJson(b): ApiJson<FaultBody>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<StagedAnswer>, AppError> {
     who.require(&[Role::Trainer], "staging a fault")?;
     refuse_unless_simulated(&state, "staging a fault")?;
     let j = check_joint(b.joint)?;
@@ -98,7 +97,12 @@ pub async fn stage_fault(
         })?;
     }
     let _ = state.cell.arm.stage_fault(Some(fault));
-    Ok(Json(json!({"staged": {"joint": j, "kind": b.kind}})))
+    Ok(Json(StagedAnswer {
+        staged: StagedFault {
+            joint: j,
+            kind: b.kind,
+        },
+    }))
 }
 
 #[utoipa::path(

@@ -1,6 +1,6 @@
 //! Plans: preview (bounded before any work), read, approve by hash, withdraw, execute.
 
-use super::answers::PhaseAnswer;
+use super::answers::{PhaseAnswer, PlanAnswer};
 use super::common::{believed_joints, entry, refuse_if_estopped, S};
 use super::events::stopped_by_the_arm;
 use crate::server::auth::{Auth, Role};
@@ -12,7 +12,7 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
 use serde::Deserialize;
-use serde_json::{json, Value};
+use serde_json::Value;
 use sha2::Digest;
 use vlink_engine::plan::{compare_with_offer, PlanOptions, Task};
 use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
@@ -135,14 +135,14 @@ fn checked_task(robot: &vlink_engine::Robot, b: &PlanBody) -> Result<(Task, f64)
     tag = "plans",
     summary = "Technician: plan a task from where the arm is (the healthy, unadapted and adapted plans with a validation report, and an offer when the adapted one fails)",
     request_body = PlanBody,
-    responses((status = 201, description = "the previewed plan: its id and content hash", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 201, description = "the previewed plan: its id and content hash", body = super::answers::PlanAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn create_plan(
     State(state): S,
     who: Auth,
     ApiJson(b): ApiJson<PlanBody>,
-) -> Result<(StatusCode, Json<Value>), AppError> {
+) -> Result<(StatusCode, Json<PlanAnswer>), AppError> {
     who.require(&[Role::Technician], "planning")?;
     // Every number bounded before any work (and before the workflow is asked).
     let (task, speed_scale) = checked_task(&state.robot, &b)?;
@@ -215,7 +215,15 @@ pub async fn create_plan(
     })?;
     Ok((
         StatusCode::CREATED,
-        Json(json!({"id": id, "hash": hash, "ok": ok, "plans": json, "offer": json.get("offer")})),
+        Json(PlanAnswer {
+            id: id.to_string(),
+            hash,
+            ok: Some(ok),
+            status: None,
+            status_reason: None,
+            offer: json.get("offer").cloned(),
+            plans: json,
+        }),
     ))
 }
 
@@ -225,27 +233,38 @@ pub async fn create_plan(
     tag = "plans",
     summary = "A plan: its three plans, validation report and latest status",
     params(("id" = String, Path, description = "a plan id such as plan-1")),
-    responses((status = 200, description = "the plan", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "the plan", body = super::answers::PlanAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
 pub async fn get_plan(
     State(state): S,
     _who: Auth,
     ApiPath(id): ApiPath<String>,
-) -> Result<Json<Value>, AppError> {
+) -> Result<Json<PlanAnswer>, AppError> {
     if let Some(p) = state.lock_workflow()?.plan(&id) {
-        return Ok(Json(
-            json!({"id": p.id, "hash": p.hash, "ok": p.ok, "status": p.status, "plans": p.json}),
-        ));
+        return Ok(Json(PlanAnswer {
+            id: p.id.clone(),
+            hash: p.hash.clone(),
+            ok: Some(p.ok),
+            status: Some(p.status.name().to_string()),
+            status_reason: None,
+            plans: p.json.clone(),
+            offer: None,
+        }));
     }
     // A plan of an earlier run: as it was stored, with its last status.
     match state.db.plan(&id)? {
         Some(row) => {
             let plans = serde_json::from_str::<Value>(&row.json).unwrap_or(Value::Null);
-            Ok(Json(
-                json!({"id": id, "hash": row.hash, "ok": plans.pointer("/adapted/ok"), "status": row.status,
-                       "status_reason": row.reason, "plans": plans}),
-            ))
+            Ok(Json(PlanAnswer {
+                ok: plans.pointer("/adapted/ok").and_then(Value::as_bool),
+                id,
+                hash: row.hash,
+                status: Some(row.status),
+                status_reason: row.reason,
+                plans,
+                offer: None,
+            }))
         }
         None => Err(AppError::not_found(format!("no plan {id}"))),
     }

@@ -11,17 +11,20 @@ use axum::response::{IntoResponse, Response};
 /// with the calibration it used, so that `vlink recover` reproduces it off-line.
 pub(super) fn write_recording(
     dir: &std::path::Path,
-    sim: &vlink_vision::sim::SimCell,
+    (intrinsics, tag): (
+        &vlink_engine::camera::Intrinsics,
+        &crate::server::rig::TagSpec,
+    ),
     frames: &[crate::server::cell::RecentFrame],
     handeye: &vlink_vision::bundle::HandEyeFile,
 ) -> Result<(), String> {
     let tag = vlink_vision::bundle::TagSpec {
-        family: sim.config.family.clone(),
-        id: sim.config.tag_id,
-        size_m: sim.config.tag_size_m,
+        family: tag.family.clone(),
+        id: tag.id,
+        size_m: tag.size_m,
         cube: Vec::new(),
     };
-    let mut w = vlink_vision::bundle::BundleWriter::create(dir, &sim.nominal.intrinsics, &tag)
+    let mut w = vlink_vision::bundle::BundleWriter::create(dir, intrinsics, &tag)
         .map_err(|e| e.to_string())?;
     for (image, q_deg, t) in frames {
         w.push(image, *t, *q_deg).map_err(|e| e.to_string())?;

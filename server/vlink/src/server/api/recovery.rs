@@ -7,18 +7,18 @@ use crate::server::auth::{new_token, Auth, Role};
 use crate::server::error::AppError;
 use crate::server::workflow::JointNo;
 use crate::server::workflow::Phase;
-use crate::server::workflow::{Calibration, Recovery, RecoveryInputs};
+use crate::server::workflow::{Calibration, Estimate, RankedJoint, Recovery, RecoveryInputs};
 use axum::extract::State;
 use axum::Json;
 use serde_json::{json, Value};
 use vlink_engine::recover::{self, Cell, Frame, Unknown};
 use vlink_engine::robot::nearest_turn;
 
-pub(super) fn pipeline_cell(c: &Calibration, sim: &vlink_vision::sim::SimCell) -> Cell {
+pub(super) fn pipeline_cell(c: &Calibration, tag: &crate::server::rig::TagSpec) -> Cell {
     Cell {
         hand_eye: c.hand_eye,
         intrinsics: c.intrinsics,
-        tag_size_m: sim.config.tag_size_m,
+        tag_size_m: tag.size_m,
         uncertainty: c.uncertainty.clone(),
         layout: Vec::new(),
     }
@@ -50,7 +50,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
     let observed = seen.snapshot();
-    let cell = pipeline_cell(&cal, &state.cell.sim);
+    let cell = pipeline_cell(&cal, &state.cell.camera.tag());
     let robot = state.robot.clone();
     let fit = tokio::task::spawn_blocking(move || {
         let frames: Vec<Frame> = observed
@@ -88,15 +88,27 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     let angle = on_turn(f.params[0]);
     let history = history
         .iter()
-        .map(|&(n, a, ci)| json!({"frames": n, "angle_deg": on_turn(a).to_degrees(), "ci95_deg": ci.to_degrees()}))
-        .chain(std::iter::once(json!({"frames": f.frames_used, "angle_deg": angle.to_degrees(), "ci95_deg": f.ci95[0].to_degrees()})))
+        .map(|&(frames, a, ci)| (frames, on_turn(a), ci))
+        .chain(std::iter::once((f.frames_used, angle, f.ci95[0])))
+        .map(|(frames, a, ci)| Estimate {
+            frames,
+            angle_deg: a.to_degrees(),
+            ci95_deg: ci.to_degrees(),
+        })
         .collect();
     let rec = Recovery {
         joint,
-        angle_deg: angle.to_degrees(),
-        ci95_deg: f.ci95[0].to_degrees(),
+        angle_rad: angle,
+        ci95_rad: f.ci95[0],
         frames_used: f.frames_used,
-        ranking: ranking.iter().map(|h| json!({"joint": JointNo::from_index(h.joint), "score": h.rms_px, "angle_deg": h.angle.to_degrees()})).collect(),
+        ranking: ranking
+            .iter()
+            .map(|h| RankedJoint {
+                joint: JointNo::from_index(h.joint),
+                score: h.rms_px,
+                angle_deg: h.angle.to_degrees(),
+            })
+            .collect(),
         history,
         accepted: false,
     };
@@ -108,7 +120,9 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         ".partial-{}",
         new_token().map_err(AppError::internal)?
     ));
-    let sim = state.cell.sim.clone();
+    // The camera's own intrinsics and tag (a camera that knows none: the calibration's).
+    let camera_k = state.cell.camera.intrinsics().unwrap_or(cal.intrinsics);
+    let tag = state.cell.camera.tag();
     let file = vlink_vision::bundle::HandEyeFile::new(
         &cal.hand_eye,
         Some(cal.method.clone()),
@@ -116,7 +130,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         cal.uncertainty.as_ref(),
     );
     let dir = partial.clone();
-    tokio::task::spawn_blocking(move || write_recording(&dir, &sim, &frames, &file))
+    tokio::task::spawn_blocking(move || write_recording(&dir, (&camera_k, &tag), &frames, &file))
         .await?
         .map_err(AppError::internal)?;
     let stored = (|| -> Result<String, AppError> {
@@ -132,7 +146,8 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
                     "angle_recovered",
                     &format!(
                         "joint {joint}: {:.4} +- {:.4} deg ({recording})",
-                        rec.angle_deg, rec.ci95_deg
+                        rec.angle_rad.to_degrees(),
+                        rec.ci95_rad.to_degrees()
                     ),
                     None,
                 ),
@@ -182,7 +197,7 @@ pub async fn accept_recovery(State(state): S, who: Auth) -> Result<Json<PhaseAns
     {
         let mut w = state.lock_workflow()?;
         w.accept(|r| {
-            let detail = format!("joint {} at {:.4} deg", r.joint, r.angle_deg);
+            let detail = format!("joint {} at {:.4} deg", r.joint, r.angle_rad.to_degrees());
             audit(&state, &who, "angle_accepted", &detail, None)
         })?;
     }

@@ -1,5 +1,6 @@
 //! Sessions: log in (throttled), who am I, log out.
 
+use super::answers::{LoginAnswer, SessionAnswer};
 use super::common::{entry, S};
 use crate::server::auth::{hash_password, new_token, verify_password, Auth, Role, COOKIE};
 use crate::server::db::AuditEntry;
@@ -10,7 +11,6 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Deserialize;
-use serde_json::{json, Value};
 use std::sync::Arc;
 
 #[derive(Deserialize, utoipa::ToSchema)]
@@ -38,7 +38,7 @@ const MAX_USER_NAME: usize = 64;
     tag = "session",
     summary = "Log in: sets the session cookie and returns a bearer token; failed logins are throttled (429 with Retry-After)",
     request_body = Login,
-    responses((status = 200, description = "logged in", body = Object), (status = 429, description = "too many failed logins: see Retry-After", body = crate::server::error::ErrorBody, headers(("Retry-After" = u64, description = "seconds to wait"))), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "logged in", body = super::answers::LoginAnswer), (status = 429, description = "too many failed logins: see Retry-After", body = crate::server::error::ErrorBody, headers(("Retry-After" = u64, description = "seconds to wait"))), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
 )]
 pub async fn login(
     State(state): S,
@@ -117,7 +117,11 @@ async fn login_from(
     let cookie = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/");
     Ok((
         [(header::SET_COOKIE, cookie)],
-        Json(json!({"token": token, "user": body.user, "role": role})),
+        Json(LoginAnswer {
+            token,
+            user: body.user,
+            role,
+        }),
     )
         .into_response())
 }
@@ -127,17 +131,20 @@ async fn login_from(
     path = "/api/session",
     tag = "session",
     summary = "Who this session is: {user, role}, nulls without a session",
-    responses((status = 200, description = "the session's user, or nulls", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "the session's user, or nulls", body = super::answers::SessionAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
 )]
 /// Who this session is: `{"user", "role"}`, or `{"user": null, "role": null}` without a valid
 /// session (the console asks on load; an answer, not a 401, for a page that is not logged in yet).
-pub async fn whoami(State(state): S, req: axum::extract::Request) -> Result<Json<Value>, AppError> {
+pub async fn whoami(
+    State(state): S,
+    req: axum::extract::Request,
+) -> Result<Json<SessionAnswer>, AppError> {
     let (parts, _) = req.into_parts();
     let who = crate::server::auth::token_of(&parts)
         .and_then(|t| crate::server::auth::authenticate(&state, &t, false).ok());
-    Ok(Json(match who {
-        Some(a) => json!({"user": a.user, "role": a.role}),
-        None => json!({"user": null, "role": null}),
+    Ok(Json(SessionAnswer {
+        user: who.as_ref().map(|a| a.user.clone()),
+        role: who.map(|a| a.role.name().to_string()),
     }))
 }
 

@@ -1,6 +1,9 @@
 //! The system's reads: health, the state document (also streamed on /ws/state), the audit,
 //! the arm's URDF, the scenarios, the Table II sweep and the OpenAPI document.
 
+use super::answers::{
+    AuditAnswer, CalibrationView, CameraView, HealthAnswer, ServerView, StateDoc, WorkflowView,
+};
 use super::common::S;
 use crate::server::auth::{Auth, Role};
 use crate::server::error::AppError;
@@ -18,45 +21,57 @@ use vlink_engine::robot::N_JOINTS;
     path = "/api/health",
     tag = "system",
     summary = "Liveness: the server, its camera and arm",
-    responses((status = 200, description = "the server is up", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "the server is up", body = super::answers::HealthAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
 )]
-pub async fn health(State(state): S) -> Json<Value> {
-    Json(
-        json!({"status": "ok", "version": env!("CARGO_PKG_VERSION"), "camera": state.cell.camera.name(), "arm": state.robot.name, "driver": state.cell.arm.name(), "capabilities": state.cell.arm.capabilities()}),
-    )
+pub async fn health(State(state): S) -> Json<HealthAnswer> {
+    Json(HealthAnswer {
+        status: "ok",
+        version: env!("CARGO_PKG_VERSION"),
+        camera: state.cell.camera.name().to_string(),
+        arm: state.robot.name.clone(),
+        driver: state.cell.arm.name().to_string(),
+        capabilities: state.cell.arm.capabilities(),
+    })
 }
 
-pub fn state_json(state: &AppState) -> Value {
-    let js = state.cell.arm.state().borrow().clone();
+pub fn state_doc(state: &AppState) -> StateDoc {
+    let joints = state.cell.arm.state().borrow().clone();
     let mut lock = None;
-    let wf = state.workflow.lock().map(|w| {
+    let workflow = state.workflow.lock().ok().map(|w| {
         lock = w.belief_lock();
-        json!({
-            "phase": w.phase(),
-            "epoch": w.epoch(),
-            "suspected_joint": w.suspected_joint(),
-            "confirmed_joint": w.confirmed_joint(),
-            "calibration": w.calibration().map(|c| json!({"method": c.method, "rms_px": c.rms_px})),
-            "recovery": w.recovery(),
-            "current_plan": w.current_plan(),
-            "verification": w.verification(),
-            "abort_reason": w.abort_reason(),
-        })
+        WorkflowView {
+            phase: w.phase(),
+            epoch: w.epoch(),
+            suspected_joint: w.suspected_joint(),
+            confirmed_joint: w.confirmed_joint(),
+            calibration: w.calibration().map(|c| CalibrationView {
+                method: c.method.clone(),
+                rms_px: Some(c.rms_px).filter(|r| r.is_finite()),
+            }),
+            recovery: w.recovery().cloned(),
+            current_plan: w.current_plan().map(str::to_string),
+            verification: w.verification().cloned(),
+            abort_reason: w.abort_reason().map(str::to_string),
+        }
     });
-    // The camera's latest frames: how many in a row have not shown the tag (a run that loses it
-    // is warned of before its verification fails).
-    let frames_without_tag = state.cell.camera.observations().frames_without_tag();
-    json!({
-        "workflow": wf.unwrap_or(Value::Null),
-        // The arm as the pipeline believes it (deg): what the console draws.
-        "believed_deg": crate::server::workflow::believed(&js.q_measured_deg.map(f64::to_radians), lock).map(f64::to_degrees),
-        "joints": js,
-        "camera": {
-            "frames_without_tag": frames_without_tag,
-            "lens_covered": state.cell.camera.covered(),
+    let believed_deg =
+        crate::server::workflow::believed(&joints.q_measured_deg.map(f64::to_radians), lock)
+            .map(f64::to_degrees);
+    StateDoc {
+        workflow,
+        believed_deg,
+        joints,
+        camera: CameraView {
+            // The camera's latest frames: how many in a row have not shown the tag (a run that
+            // loses it is warned of before its verification fails).
+            frames_without_tag: state.cell.camera.observations().frames_without_tag(),
+            lens_covered: state.cell.camera.covered(),
         },
-        "server": {"started_unix": state.started_unix, "records": state.db.writes()},
-    })
+        server: ServerView {
+            started_unix: state.started_unix,
+            records: state.db.writes(),
+        },
+    }
 }
 
 #[utoipa::path(
@@ -67,8 +82,8 @@ pub fn state_json(state: &AppState) -> Value {
     responses((status = 200, description = "the state", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
-pub async fn get_state(State(state): S, _who: Auth) -> Json<Value> {
-    Json(state_json(&state))
+pub async fn get_state(State(state): S, _who: Auth) -> Json<StateDoc> {
+    Json(state_doc(&state))
 }
 
 #[utoipa::path(
@@ -76,12 +91,13 @@ pub async fn get_state(State(state): S, _who: Auth) -> Json<Value> {
     path = "/api/audit",
     tag = "system",
     summary = "The audit log, newest first (500 rows)",
-    responses((status = 200, description = "the entries", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    responses((status = 200, description = "the entries", body = super::answers::AuditAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
 )]
-pub async fn audit_log(State(state): S, _who: Auth) -> Result<Json<Value>, AppError> {
-    let rows = state.db.audit_log(500)?;
-    Ok(Json(json!({"entries": rows})))
+pub async fn audit_log(State(state): S, _who: Auth) -> Result<Json<AuditAnswer>, AppError> {
+    Ok(Json(AuditAnswer {
+        entries: state.db.audit_log(500)?,
+    }))
 }
 
 #[utoipa::path(

@@ -160,7 +160,7 @@ fn verify(state: &AppState, id: &str) -> Value {
         return json!({"verified": false, "reason": "the plan has no waypoints"});
     };
     let obs = state.cell.camera.observations().snapshot();
-    let cell = pipeline_cell(&cal, &state.cell.sim);
+    let cell = pipeline_cell(&cal, &state.cell.camera.tag());
     let target = nalgebra::Vector3::from(plan.target_m);
     // The encoders now, the arm at rest: where it ended (the camera's frames may lag behind).
     let end_reading = state
@@ -174,7 +174,7 @@ fn verify(state: &AppState, id: &str) -> Value {
         &state.robot,
         &cell,
         rec.joint,
-        rec.angle_deg.to_radians(),
+        rec.angle_rad,
         (&last_q, &target),
         &end_reading,
         &obs,

@@ -125,7 +125,7 @@ impl Workflow {
         self.recovery
             .as_ref()
             .filter(|r| r.accepted)
-            .map(|r| (r.joint, r.angle_rad()))
+            .map(|r| (r.joint, r.angle_rad))
     }
 
     /// What the pipeline takes the locked joint to be: the confirmed joint at its recovered
@@ -135,7 +135,7 @@ impl Workflow {
         self.recovery
             .as_ref()
             .filter(|r| Some(r.joint) == self.confirmed_joint)
-            .map(|r| (r.joint, r.angle_rad()))
+            .map(|r| (r.joint, r.angle_rad))
     }
 
     /// Refuses unless the phase is one of `allowed`.
@@ -526,7 +526,7 @@ impl Workflow {
         let lock = self
             .recovery
             .as_ref()
-            .map(|r| (r.joint, r.angle_rad()))
+            .map(|r| (r.joint, r.angle_rad))
             .ok_or_else(|| Refused::conflict("no accepted angle"))?;
         Ok((p, lock))
     }

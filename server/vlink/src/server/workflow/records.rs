@@ -62,23 +62,64 @@ pub struct Calibration {
     pub uncertainty: Option<vlink_engine::handeye::Uncertainty>,
 }
 
-#[derive(Debug, Clone, Serialize)]
+/// A recovery: the locked joint's angle (rad, the engine's unit) with its 95 % interval, how it
+/// came (the estimate as frames came, the joints ranked), and whether the technician accepted
+/// it. Said in degrees on the wire and in the database (see [`RecoveryWire`]).
+#[derive(Debug, Clone, PartialEq)]
 pub struct Recovery {
+    pub joint: JointNo,
+    pub angle_rad: f64,
+    /// Half-width of the 95 % interval, rad.
+    pub ci95_rad: f64,
+    pub frames_used: usize,
+    pub ranking: Vec<RankedJoint>,
+    /// The estimate on the first frames, then more (the paper's Fig. 4), the last one the
+    /// estimate itself.
+    pub history: Vec<Estimate>,
+    pub accepted: bool,
+}
+
+/// One joint as the recovery ranked it: how well a lock there explains the frames.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RankedJoint {
+    pub joint: Option<JointNo>,
+    /// The reprojection error's RMS with the lock there, px.
+    pub score: f64,
+    pub angle_deg: f64,
+}
+
+/// The estimate after this many frames.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Estimate {
+    pub frames: usize,
+    pub angle_deg: f64,
+    pub ci95_deg: f64,
+}
+
+/// A [`Recovery`] as people read it: actuator degrees.
+#[derive(Serialize)]
+pub struct RecoveryWire<'a> {
     pub joint: JointNo,
     pub angle_deg: f64,
     pub ci95_deg: f64,
     pub frames_used: usize,
-    pub ranking: Vec<serde_json::Value>,
-    /// The estimate on the first frames, then more (the paper's Fig. 4): `{frames, angle_deg,
-    /// ci95_deg}`, the last one the estimate itself.
-    pub history: Vec<serde_json::Value>,
+    pub ranking: &'a [RankedJoint],
+    pub history: &'a [Estimate],
     pub accepted: bool,
 }
 
-impl Recovery {
-    /// The recovered angle, rad (the engine's unit).
-    pub fn angle_rad(&self) -> f64 {
-        self.angle_deg.to_radians()
+impl Serialize for Recovery {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        RecoveryWire {
+            joint: self.joint,
+            angle_deg: self.angle_rad.to_degrees(),
+            ci95_deg: self.ci95_rad.to_degrees(),
+            frames_used: self.frames_used,
+            ranking: &self.ranking,
+            history: &self.history,
+            accepted: self.accepted,
+        }
+        .serialize(s)
     }
 }
 

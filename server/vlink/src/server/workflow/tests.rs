@@ -30,8 +30,8 @@ fn calibration() -> Calibration {
 fn recovery(joint: JointNo) -> Recovery {
     Recovery {
         joint,
-        angle_deg: 50.0,
-        ci95_deg: 0.1,
+        angle_rad: 50f64.to_radians(),
+        ci95_rad: 0.1f64.to_radians(),
         frames_used: 30,
         ranking: Vec::new(),
         history: Vec::new(),

@@ -1,0 +1,95 @@
+//! The cell: an arm and a camera behind their interfaces ([`Arm`], [`Camera`] in rig.rs), chosen
+//! by the configuration. `sim` (the default) is the simulated Jaco2 with the simulated camera or
+//! a real camera source; a driver for a real arm is one more module here and one more
+//! [`ArmKind`].
+
+mod camera;
+mod sim;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use tokio::sync::watch;
+use vlink_engine::Robot;
+use vlink_vision::sim::SimCell;
+
+use super::rig::{Arm, Camera};
+pub use super::rig::{CellEvent, Fault, RecentFrame};
+pub use camera::RealCamera;
+
+/// Which arm the cell drives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ArmKind {
+    /// The simulated Jaco2 (no hardware).
+    #[default]
+    Sim,
+}
+
+impl ArmKind {
+    pub fn parse(s: &str) -> Result<Self, String> {
+        match s {
+            "sim" => Ok(Self::Sim),
+            other => Err(format!("arm '{other}' is not one of: sim")),
+        }
+    }
+}
+
+/// What the cell is made of.
+#[derive(Debug, Clone)]
+pub struct CellConfig {
+    pub arm: ArmKind,
+    /// "sim", "device:N", "video:FILE" or "folder:DIR".
+    pub camera: String,
+    /// The simulated arm's time runs this many times faster than the wall clock.
+    pub time_scale: f64,
+    /// A real camera source's intrinsics and tag.
+    pub real: RealCamera,
+}
+
+/// What the pipeline believes, for the overlay's predicted tag: the calibration, and the locked
+/// joint and its recovered angle (rad) once there is one. Never the truth.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    pub hand_eye: vlink_engine::handeye::HandEye,
+    pub intrinsics: vlink_engine::camera::Intrinsics,
+    pub lock: Option<(super::joint::JointNo, f64)>,
+}
+
+/// The cell as the server holds it: its arm and its camera behind their interfaces (rig.rs).
+pub struct CellHandle {
+    pub arm: Arc<dyn Arm>,
+    pub camera: Arc<dyn Camera>,
+    /// Simulation only: the simulator's calibration poses, rendered off-line with the nominal
+    /// intrinsics and tag the pipeline is told (`POST /api/calibration/hand-eye` runs them).
+    /// Never the true world, which stays inside the simulator. A real arm has none: its
+    /// calibration is a run of motions it makes.
+    pub offline_calibration: Option<Arc<SimCell>>,
+    /// Set by the server from the workflow; read by the camera for each frame's overlay.
+    pub prediction: watch::Sender<Option<Prediction>>,
+    /// Tells the arm and camera threads to end ([`CellHandle::shutdown`]).
+    stop: Arc<AtomicBool>,
+    threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
+}
+
+impl CellHandle {
+    /// Ends the arm and camera threads and waits for them (a server in a test, before its
+    /// process exits: no thread is left inside OpenCV or AprilTag while the process tears down).
+    pub fn shutdown(&self) {
+        self.stop.store(true, Ordering::Release);
+        let threads = self
+            .threads
+            .lock()
+            .map(|mut t| std::mem::take(&mut *t))
+            .unwrap_or_default();
+        for t in threads {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Starts the cell the configuration names.
+pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
+    match config.arm {
+        ArmKind::Sim => sim::start(robot, config),
+    }
+}

@@ -1,0 +1,334 @@
+//! The simulated arm: a thread at 100 Hz that holds the simulator's true world (commanded and
+//! true joints, the trainer's faults applied to the true joints, a dead encoder's reading), and
+//! a commanded-versus-encoder watch that raises "fault suspected". With the simulated camera,
+//! rendered from the same true joints. Only this module and the simulator see the true joints;
+//! the rest of the server sees encoder readings and camera frames, through [`Arm`] and
+//! [`Camera`] (rig.rs).
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::{broadcast, mpsc, watch};
+use vlink_engine::rng::SplitMix64;
+use vlink_engine::robot::{Joints, N_JOINTS};
+use vlink_engine::Robot;
+use vlink_vision::sim::{SimCell, SimConfig};
+
+use super::camera::{self, Supply};
+use super::{CellConfig, CellHandle, Prediction};
+use crate::server::rig::{Arm, ArmCapabilities, CellEvent, Fault, JointState, Progress, RigError};
+
+/// While a plan runs, the simulated world runs at most this far (s of simulated time) ahead of
+/// the simulated camera's last frame.
+pub const MAX_UNSEEN_SIM_SECS: f64 = 0.25;
+
+pub enum Command {
+    SetFault(Option<Fault>),
+    Execute {
+        plan_id: String,
+        times: Vec<f64>,
+        qs: Vec<Joints>,
+    },
+    EStop,
+    ClearStop,
+    /// Simulation only (the trainer's reset): the arm is put back at home at once.
+    ResetHome,
+}
+
+/// The simulated arm (a thread at 100 Hz, below), as an [`Arm`].
+struct SimArm {
+    name: String,
+    commands: mpsc::UnboundedSender<Command>,
+    state: watch::Receiver<JointState>,
+    events: broadcast::Sender<CellEvent>,
+}
+
+impl SimArm {
+    fn send(&self, c: Command) -> Result<(), RigError> {
+        self.commands.send(c).map_err(|_| RigError::Gone("arm"))
+    }
+}
+
+impl Arm for SimArm {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn capabilities(&self) -> ArmCapabilities {
+        ArmCapabilities {
+            stage_faults: true,
+            reset_home: true,
+        }
+    }
+    fn state(&self) -> watch::Receiver<JointState> {
+        self.state.clone()
+    }
+    fn events(&self) -> broadcast::Receiver<CellEvent> {
+        self.events.subscribe()
+    }
+    fn execute(&self, plan_id: &str, times: Vec<f64>, qs: Vec<Joints>) -> Result<(), RigError> {
+        self.send(Command::Execute {
+            plan_id: plan_id.to_string(),
+            times,
+            qs,
+        })
+    }
+    fn stop(&self) {
+        let _ = self.send(Command::EStop);
+    }
+    fn release(&self) -> Result<(), RigError> {
+        self.send(Command::ClearStop)
+    }
+    fn stage_fault(&self, fault: Option<Fault>) -> Result<(), RigError> {
+        self.send(Command::SetFault(fault))
+    }
+    fn reset_home(&self) -> Result<(), RigError> {
+        self.send(Command::ResetHome)
+    }
+}
+
+fn deg(q: &Joints) -> [f64; 6] {
+    q.map(f64::to_degrees)
+}
+
+/// Starts the simulated arm's thread and the camera's (the simulated camera, rendered from the
+/// arm's true joints, or the real source the configuration names).
+pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
+    let sim =
+        Arc::new(SimCell::new(robot.clone(), SimConfig::default()).map_err(|e| e.to_string())?);
+    let time_scale = config.time_scale;
+    let (cmd_tx, mut cmd_rx) = mpsc::unbounded_channel::<Command>();
+    let initial = JointState {
+        t_secs: 0.0,
+        q_cmd_deg: deg(&robot.home),
+        q_measured_deg: deg(&robot.home),
+        moving: false,
+        estopped: false,
+        suspected_joint: None,
+        executing: None,
+    };
+    let (state_tx, state_rx) = watch::channel(initial);
+    let (truth_tx, truth_rx) = watch::channel(robot.home);
+    // The simulated time of the camera's last frame (f64 bits), for the arm to keep within
+    // [`MAX_UNSEEN_SIM_SECS`] of it.
+    let camera_sim_t = Arc::new(AtomicU64::new(0f64.to_bits()));
+    let arm_camera_t = camera_sim_t.clone();
+    let simulated_camera = config.camera == "sim";
+    let (events_tx, _) = broadcast::channel(64);
+    let (prediction_tx, prediction_rx) = watch::channel::<Option<Prediction>>(None);
+    let events = events_tx.clone();
+    let arm_robot = robot.clone();
+    // The arm: a thread of its own, so that nothing the server's runtime is doing (logins, plans,
+    // streams) can delay a tick, or the e-stop that the next tick applies.
+    let stop = Arc::new(AtomicBool::new(false));
+    let arm_stop = stop.clone();
+    let arm_thread = std::thread::Builder::new()
+        .name("arm".into())
+        .spawn(move || {
+            let robot = arm_robot;
+            let mut rng = SplitMix64::new(17);
+            let period = Duration::from_millis(10);
+            let mut next_tick = std::time::Instant::now();
+            let mut last_camera_t = f64::NAN;
+            let mut camera_moved_at = std::time::Instant::now();
+            let dt = 0.01 * time_scale;
+            let mut t = 0.0f64;
+            let mut q_cmd = robot.home;
+            let mut fault: Option<Fault> = None;
+            let mut dead_reading = 0.0;
+            let mut executing: Option<(String, Vec<f64>, Vec<Joints>, f64)> = None;
+            let mut estopped = false;
+            let mut suspected: Option<crate::server::joint::JointNo> = None;
+            let mut mismatch_secs = [0.0f64; N_JOINTS];
+            // The production cycle the line runs until something is wrong: a gentle motion about
+            // the pose it stopped in, enough to expose a joint that does not follow.
+            let mut cycle_centre = robot.home;
+            loop {
+                if arm_stop.load(Ordering::Acquire) {
+                    break;
+                }
+                // Every 10 ms; a tick missed is skipped, not caught up.
+                next_tick += period;
+                let now = std::time::Instant::now();
+                match next_tick.checked_duration_since(now) {
+                    Some(rest) => std::thread::sleep(rest),
+                    None => next_tick = now,
+                }
+                while let Ok(c) = cmd_rx.try_recv() {
+                    match c {
+                        Command::SetFault(f) => {
+                            fault = f;
+                            suspected = None;
+                            mismatch_secs = [0.0; N_JOINTS];
+                            dead_reading = rng.range(-std::f64::consts::PI, std::f64::consts::PI);
+                            cycle_centre = q_cmd;
+                        }
+                        Command::Execute { plan_id, times, qs } => {
+                            if !estopped && !qs.is_empty() {
+                                executing = Some((plan_id, times, qs, t));
+                            }
+                        }
+                        Command::EStop => {
+                            estopped = true;
+                            if let Some((id, ..)) = executing.take() {
+                                let _ = events.send(CellEvent::ExecutionStopped(id));
+                            }
+                        }
+                        Command::ClearStop => estopped = false,
+                        Command::ResetHome => {
+                            if executing.is_none() {
+                                q_cmd = robot.home;
+                                cycle_centre = q_cmd;
+                            }
+                        }
+                    }
+                }
+                // A simulated camera sees only as fast as it is rendered: while a plan runs, the
+                // simulated world waits for it rather than move where it has not looked (a
+                // starved camera slows the simulation down; a real camera sees in real time).
+                // A camera that has delivered nothing for a second (stopped, not slow) is not
+                // waited for: the arm goes on, and the verification judges what was seen.
+                let camera_t = f64::from_bits(arm_camera_t.load(Ordering::Acquire));
+                if camera_t != last_camera_t {
+                    last_camera_t = camera_t;
+                    camera_moved_at = std::time::Instant::now();
+                }
+                let camera_alive = camera_moved_at.elapsed() < Duration::from_secs(1);
+                if simulated_camera && camera_alive && executing.is_some() && !estopped {
+                    let give_up = std::time::Instant::now() + Duration::from_secs(1);
+                    while t - f64::from_bits(arm_camera_t.load(Ordering::Acquire))
+                        > MAX_UNSEEN_SIM_SECS
+                        && std::time::Instant::now() < give_up
+                        && cmd_rx.is_empty()
+                    {
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                }
+                t += dt;
+                let mut progress = None;
+                if estopped {
+                    // Hold.
+                } else if let Some((id, times, qs, t0)) = &executing {
+                    let s = t - t0;
+                    let duration = *times.last().unwrap_or(&0.0);
+                    let k = times.partition_point(|&x| x <= s);
+                    q_cmd = if k == 0 {
+                        qs[0]
+                    } else if k >= qs.len() {
+                        qs[qs.len() - 1]
+                    } else {
+                        let f = (s - times[k - 1]) / (times[k] - times[k - 1]).max(1e-9);
+                        std::array::from_fn(|i| qs[k - 1][i] + f * (qs[k][i] - qs[k - 1][i]))
+                    };
+                    progress = Some(Progress {
+                        plan_id: id.clone(),
+                        t_secs: s.min(duration),
+                        duration_secs: duration,
+                        fraction: (s / duration.max(1e-9)).min(1.0),
+                    });
+                    if s >= duration {
+                        let _ = events.send(CellEvent::ExecutionDone(id.clone()));
+                        executing = None;
+                    }
+                } else if suspected.is_none() && fault.is_some() {
+                    for (i, q) in q_cmd.iter_mut().enumerate() {
+                        *q = cycle_centre[i]
+                            + 0.8f64.to_radians()
+                                * (2.0 * std::f64::consts::PI * 0.25 * t + i as f64).sin();
+                    }
+                }
+                // The true joints: healthy ones follow their commands; a locked one stays.
+                let mut q_true = q_cmd;
+                if let Some(Fault {
+                    joint,
+                    locked_at: Some(a),
+                    ..
+                }) = fault
+                {
+                    q_true[joint] = a;
+                }
+                let noise = 0.01f64.to_radians();
+                let mut measured: Joints =
+                    std::array::from_fn(|i| q_true[i] + noise * rng.normal());
+                match fault {
+                    Some(Fault {
+                        joint,
+                        locked_at: Some(_),
+                        ..
+                    }) => measured[joint] = dead_reading,
+                    Some(Fault {
+                        joint,
+                        offset: Some(o),
+                        ..
+                    }) => measured[joint] += o,
+                    _ => {}
+                }
+                // Commanded versus encoder: 0.5 deg for 0.2 s raises a suspicion and holds the arm.
+                if suspected.is_none() {
+                    for i in 0..N_JOINTS {
+                        let gap = vlink_engine::robot::wrap_pi(q_cmd[i] - measured[i]).abs();
+                        mismatch_secs[i] = if gap > 0.5f64.to_radians() {
+                            mismatch_secs[i] + dt
+                        } else {
+                            0.0
+                        };
+                    }
+                    if let Some(j) = (0..N_JOINTS)
+                        .filter(|&i| mismatch_secs[i] > 0.2)
+                        .max_by(|&a, &b| mismatch_secs[a].total_cmp(&mismatch_secs[b]))
+                    {
+                        suspected = crate::server::joint::JointNo::from_index(j);
+                        if let Some((id, ..)) = executing.take() {
+                            let _ = events.send(CellEvent::ExecutionStopped(id));
+                        }
+                        if let Some(joint) = suspected {
+                            let _ = events.send(CellEvent::FaultSuspected(joint));
+                        }
+                    }
+                }
+                let _ = truth_tx.send(q_true);
+                let _ = state_tx.send(JointState {
+                    t_secs: t,
+                    q_cmd_deg: deg(&q_cmd),
+                    q_measured_deg: deg(&measured),
+                    moving: progress.is_some(),
+                    estopped,
+                    suspected_joint: suspected,
+                    executing: progress,
+                });
+            }
+        })
+        .map_err(|e| e.to_string())?;
+    let supply = if simulated_camera {
+        Supply::Rendered {
+            sim: sim.clone(),
+            truth: truth_rx,
+            frame_sim_t: camera_sim_t,
+        }
+    } else {
+        Supply::Source {
+            spec: config.camera.clone(),
+            real: config.real,
+        }
+    };
+    let (camera, camera_thread) = camera::spawn(
+        config.camera.clone(),
+        supply,
+        robot.clone(),
+        state_rx.clone(),
+        prediction_rx,
+        stop.clone(),
+    )?;
+    Ok(CellHandle {
+        arm: Arc::new(SimArm {
+            name: format!("simulated {}", robot.name),
+            commands: cmd_tx,
+            state: state_rx,
+            events: events_tx,
+        }),
+        camera: Arc::new(camera),
+        offline_calibration: Some(sim),
+        prediction: prediction_tx,
+        stop,
+        threads: Mutex::new(vec![arm_thread, camera_thread]),
+    })
+}
