@@ -51,8 +51,36 @@ pub struct Progress {
 pub enum CellEvent {
     /// Commanded and encoder angles disagree on this joint.
     FaultSuspected(JointNo),
+    /// Plan `0` ran to its end.
     ExecutionDone(String),
-    ExecutionStopped(String),
+    /// The arm stopped plan `plan_id` before its end, or did not take it; `reason` in the arm's
+    /// (or its driver's) own words.
+    ExecutionStopped { plan_id: String, reason: String },
+    /// The arm's driver is lost (its connection, its master, its joint states): nothing can run
+    /// until it is back, and nothing approved before runs after.
+    LinkLost(String),
+    /// The driver answers again.
+    LinkRestored,
+}
+
+/// Whether the arm's driver answers. `epoch` counts the connections made: it changes at every
+/// reconnection.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Link {
+    pub connected: bool,
+    pub epoch: u64,
+    /// Why it is not connected.
+    pub reason: Option<String>,
+}
+
+impl Link {
+    pub fn up(epoch: u64) -> Self {
+        Self {
+            connected: true,
+            epoch,
+            reason: None,
+        }
+    }
 }
 
 /// A camera frame for the stream: the JPEG and its overlay.
@@ -93,8 +121,11 @@ pub trait Arm: Send + Sync {
     /// The latest joint state (commanded and measured angles with their time stamp, and the
     /// driver's status: moving, stopped, executing which plan how far).
     fn state(&self) -> watch::Receiver<JointState>;
-    /// What the arm reports: a suspected fault, a plan stopped, a plan run to its end.
+    /// What the arm reports: a suspected fault, a plan stopped, a plan run to its end, its
+    /// driver lost or back.
     fn events(&self) -> broadcast::Receiver<CellEvent>;
+    /// Whether its driver answers (the simulated arm's always does).
+    fn link(&self) -> watch::Receiver<Link>;
     /// Runs a trajectory (`qs[i]` in rad at `times[i]` s from its start) as plan `plan_id`; its
     /// progress is in [`Arm::state`], its end an event.
     fn execute(&self, plan_id: &str, times: Vec<f64>, qs: Vec<Joints>) -> Result<(), RigError>;

@@ -67,6 +67,9 @@ pub struct HealthAnswer {
     pub driver: String,
     #[schema(value_type = Object)]
     pub capabilities: crate::server::rig::ArmCapabilities,
+    /// Whether the arm's driver answers (`connected`, `epoch`, `reason`).
+    #[schema(value_type = Object)]
+    pub link: crate::server::rig::Link,
 }
 
 /// `POST /api/login`: the session's token (also set as an HttpOnly cookie), who and what role.
@@ -154,6 +157,8 @@ pub struct StateDoc {
     /// accepted angle. What the console draws.
     pub believed_deg: [f64; 6],
     pub joints: crate::server::rig::JointState,
+    /// Whether the arm's driver answers.
+    pub link: crate::server::rig::Link,
     pub camera: CameraView,
     pub server: ServerView,
 }

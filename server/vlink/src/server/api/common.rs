@@ -61,8 +61,15 @@ pub(super) fn believed_joints(state: &AppState, joint: JointNo, angle: f64) -> J
     crate::server::workflow::believed(&m.map(f64::to_radians), Some((joint, angle)))
 }
 
-/// Refuses (409) while the cell holds after an e-stop.
-pub(super) fn refuse_if_estopped(state: &AppState, what: &str) -> Result<(), AppError> {
+/// Refuses (409) while the arm's driver is lost, or the cell holds after an e-stop.
+pub(super) fn refuse_unless_arm_ready(state: &AppState, what: &str) -> Result<(), AppError> {
+    let link = state.cell.arm.link().borrow().clone();
+    if !link.connected {
+        return Err(AppError::conflict(format!(
+            "{what} is not possible while the arm's driver is disconnected ({}): nothing moves until it is back, and plans from before must be approved again",
+            link.reason.as_deref().unwrap_or("no word from it")
+        )));
+    }
     if state.cell.arm.state().borrow().estopped {
         return Err(AppError::conflict(format!(
             "{what} is not possible while the arm is e-stopped: release the e-stop first"

@@ -34,8 +34,46 @@ pub async fn watch_cell(state: Arc<AppState>) {
                     ),
                 );
             }
-            CellEvent::ExecutionStopped(id) => {
-                stopped_by_the_arm(&state, &id, "the cell stopped the plan");
+            CellEvent::ExecutionStopped { plan_id, reason } => {
+                stopped_by_the_arm(
+                    &state,
+                    &plan_id,
+                    &format!("the arm stopped the plan: {reason}"),
+                );
+            }
+            CellEvent::LinkLost(reason) => {
+                let aborted = match state.workflow.lock() {
+                    Ok(mut w) => w.link_lost(&format!("the arm's driver was lost: {reason}")),
+                    Err(_) => None,
+                };
+                let mut audit = vec![AuditEntry::system("cell", "arm_disconnected", &reason)];
+                if let Some(id) = &aborted {
+                    audit.push(AuditEntry::system("cell", "plan_aborted", id));
+                    log_failed(
+                        "a plan aborted by a lost driver",
+                        state.db.set_plan_status(
+                            id,
+                            PlanStatus::Aborted.name(),
+                            Some(&format!("the arm's driver was lost: {reason}")),
+                            &audit,
+                        ),
+                    );
+                } else {
+                    log_failed(
+                        "a lost driver",
+                        state
+                            .db
+                            .audit("cell", "system", "arm_disconnected", &reason, None),
+                    );
+                }
+            }
+            CellEvent::LinkRestored => {
+                log_failed(
+                    "a driver back",
+                    state
+                        .db
+                        .audit("cell", "system", "arm_reconnected", "", None),
+                );
             }
             CellEvent::ExecutionDone(id) => {
                 // The hold at rest can take seconds: the other events go on meanwhile.

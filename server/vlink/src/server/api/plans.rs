@@ -1,7 +1,7 @@
 //! Plans: preview (bounded before any work), read, approve by hash, withdraw, execute.
 
 use super::answers::{PhaseAnswer, PlanAnswer};
-use super::common::{believed_joints, entry, refuse_if_estopped, S};
+use super::common::{believed_joints, entry, refuse_unless_arm_ready, S};
 use super::events::stopped_by_the_arm;
 use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
@@ -153,7 +153,7 @@ pub async fn create_plan(
     } = {
         let w = state.lock_workflow()?;
         let inputs = w.planning_inputs()?;
-        refuse_if_estopped(&state, "planning")?;
+        refuse_unless_arm_ready(&state, "planning")?;
         inputs
     };
     let robot = state.robot.clone();
@@ -296,7 +296,7 @@ pub async fn approve(
     who.require(&[Role::Technician], "approving a plan")?;
     let mut w = state.lock_workflow()?;
     w.approve(&id, &b.hash, |p| {
-        refuse_if_estopped(&state, "approving a plan")?;
+        refuse_unless_arm_ready(&state, "approving a plan")?;
         state
             .db
             .set_plan_status(
@@ -361,7 +361,7 @@ pub async fn execute(
     // start it.
     let mut w = state.lock_workflow()?;
     let (p, (joint, angle)) = w.ready_to_execute(&id)?;
-    refuse_if_estopped(&state, "executing")?;
+    refuse_unless_arm_ready(&state, "executing")?;
     // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.
     let now = believed_joints(&state, joint, angle);
     let start = p.qs.first().copied().unwrap_or(now);

@@ -31,6 +31,7 @@ pub async fn health(State(state): S) -> Json<HealthAnswer> {
         arm: state.robot.name.clone(),
         driver: state.cell.arm.name().to_string(),
         capabilities: state.cell.arm.capabilities(),
+        link: state.cell.arm.link().borrow().clone(),
     })
 }
 
@@ -61,6 +62,7 @@ pub fn state_doc(state: &AppState) -> StateDoc {
         workflow,
         believed_deg,
         joints,
+        link: state.cell.arm.link().borrow().clone(),
         camera: CameraView {
             // The camera's latest frames: how many in a row have not shown the tag (a run that
             // loses it is warned of before its verification fails).

@@ -16,7 +16,9 @@ use vlink_vision::sim::{SimCell, SimConfig};
 
 use super::camera::{self, Supply};
 use super::{CellConfig, CellHandle, Prediction};
-use crate::server::rig::{Arm, ArmCapabilities, CellEvent, Fault, JointState, Progress, RigError};
+use crate::server::rig::{
+    Arm, ArmCapabilities, CellEvent, Fault, JointState, Link, Progress, RigError,
+};
 
 /// While a plan runs, the simulated world runs at most this far (s of simulated time) ahead of
 /// the simulated camera's last frame.
@@ -41,6 +43,8 @@ struct SimArm {
     commands: mpsc::UnboundedSender<Command>,
     state: watch::Receiver<JointState>,
     events: broadcast::Sender<CellEvent>,
+    /// Always up: the simulated arm is in this process.
+    link: watch::Sender<Link>,
 }
 
 impl SimArm {
@@ -64,6 +68,9 @@ impl Arm for SimArm {
     }
     fn events(&self) -> broadcast::Receiver<CellEvent> {
         self.events.subscribe()
+    }
+    fn link(&self) -> watch::Receiver<Link> {
+        self.link.subscribe()
     }
     fn execute(&self, plan_id: &str, times: Vec<f64>, qs: Vec<Joints>) -> Result<(), RigError> {
         self.send(Command::Execute {
@@ -170,7 +177,10 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                         Command::EStop => {
                             estopped = true;
                             if let Some((id, ..)) = executing.take() {
-                                let _ = events.send(CellEvent::ExecutionStopped(id));
+                                let _ = events.send(CellEvent::ExecutionStopped {
+                                    plan_id: id,
+                                    reason: "the e-stop".into(),
+                                });
                             }
                         }
                         Command::ClearStop => estopped = false,
@@ -278,7 +288,10 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                     {
                         suspected = crate::server::joint::JointNo::from_index(j);
                         if let Some((id, ..)) = executing.take() {
-                            let _ = events.send(CellEvent::ExecutionStopped(id));
+                            let _ = events.send(CellEvent::ExecutionStopped {
+                                plan_id: id,
+                                reason: "a joint does not follow its command".into(),
+                            });
                         }
                         if let Some(joint) = suspected {
                             let _ = events.send(CellEvent::FaultSuspected(joint));
@@ -324,6 +337,7 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
             commands: cmd_tx,
             state: state_rx,
             events: events_tx,
+            link: watch::channel(Link::up(1)).0,
         }),
         camera: Arc::new(camera),
         offline_calibration: Some(sim),

@@ -570,6 +570,12 @@ impl Workflow {
         aborted
     }
 
+    /// The arm's driver is lost: a plan approved or executing is aborted with `reason` (its id
+    /// returned), and every plan from before is stale (after the reconnection too).
+    pub fn link_lost(&mut self, reason: &str) -> Option<String> {
+        self.estop(reason)
+    }
+
     /// A technician releases the e-stop: nothing moves, and plans from before are stale.
     pub fn release<E: From<Refused>>(
         &mut self,

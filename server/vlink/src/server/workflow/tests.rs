@@ -227,6 +227,26 @@ fn the_estop_aborts_an_approved_or_executing_plan_once() {
 }
 
 #[test]
+fn a_lost_driver_aborts_the_approved_plan_and_its_approval_does_not_survive() {
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    let epoch = w.epoch();
+    assert_eq!(
+        w.link_lost("the arm's driver was lost: no joint state for 0.3 s")
+            .as_deref(),
+        Some(id.as_str())
+    );
+    assert_eq!(w.phase(), Phase::Aborted);
+    assert_eq!(w.plan(&id).unwrap().status, PlanStatus::Aborted);
+    assert!(w.epoch() > epoch);
+    // Once the driver is back, the old plan cannot run or be approved again.
+    assert!(w.ready_to_execute(&id).is_err());
+    assert!(w.approve(&id, "h", |_| ok()).is_err());
+    // A new plan from the current state can be made (the angle stays accepted).
+    assert!(w.planning_inputs().is_ok());
+}
+
+#[test]
 fn the_cell_stopping_a_plan_aborts_it() {
     let (mut w, id) = previewed(true);
     w.approve(&id, "h", |_| ok()).unwrap();
