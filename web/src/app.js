@@ -360,7 +360,8 @@ function onState(doc, force) {
   // A plan that failed validation has a state of its own on screen: refused, not "previewed".
   const refused = planRefused(wf);
   const shownPhase = refused ? 'plan_refused' : wf.phase || '';
-  const phaseText = (refused ? 'Plan refused' : PHASE_WORDS[wf.phase] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '');
+  const linkDown = doc.link && doc.link.connected === false;
+  const phaseText = (refused ? 'Plan refused' : PHASE_WORDS[wf.phase] || wf.phase || '-') + (doc.joints.estopped ? ' · E-STOPPED' : '') + (linkDown ? ' · ARM DISCONNECTED' : '');
   // 25 messages a second: touch the DOM only when something changed.
   if (phaseEl.textContent !== phaseText || phaseEl.dataset.phase !== shownPhase) {
     phaseEl.dataset.phase = shownPhase;
@@ -383,7 +384,7 @@ function onState(doc, force) {
     lens.textContent = covered === 'true' ? 'Uncover the camera' : 'Cover the camera';
   }
   // What a card shows: it is rebuilt when any of these changes (a calibration stored, say).
-  const key = `${wf.phase}|${wf.epoch}|${wf.current_plan}|${S.me?.role}|${doc.joints.estopped}|${wf.calibration?.method ?? ''}|${wf.calibration?.rms_px ?? ''}`;
+  const key = `${wf.phase}|${wf.epoch}|${wf.current_plan}|${S.me?.role}|${doc.joints.estopped}|${doc.link?.connected}|${doc.link?.epoch}|${wf.calibration?.method ?? ''}|${wf.calibration?.rms_px ?? ''}`;
   if (force || key !== S.shownKey) {
     S.shownKey = key;
     renderSteps(wf);
@@ -488,6 +489,11 @@ function renderAction(doc) {
   const parts = [];
   const cal = wf.calibration;
   const calText = cal ? `hand-eye calibration ${cal.method}${Number.isFinite(cal.rms_px) ? ` (${fmt(cal.rms_px)} px rms)` : ''}` : 'no hand-eye calibration yet';
+  if (doc.link && doc.link.connected === false) {
+    // The driver is gone: nothing can run, and what was approved before must be approved again.
+    parts.push(el('p', { class: 'warn', id: 'link-lost' },
+      `The arm's driver is disconnected (${doc.link.reason || 'no word from it'}). Nothing moves until it is back; vlink reconnects by itself, and every plan from before must be planned and approved again. Use the arm's own stop if it is moving.`));
+  }
   if (doc.joints.estopped) {
     parts.push(el('p', { class: 'warn' }, 'The arm was e-stopped and holds where it is.'));
     parts.push(techOnly(button('Release the e-stop (nothing moves)', { id: 'do-release' },

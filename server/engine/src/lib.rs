@@ -16,6 +16,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))]
 
 pub mod arms;
+pub mod calibration_run;
 pub mod camera;
 pub mod dh;
 pub mod handeye;
