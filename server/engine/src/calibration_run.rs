@@ -13,6 +13,15 @@ use crate::trajectory::{parameterise, Limits};
 use crate::validate::{validate, ValidationReport};
 use nalgebra::Isometry3;
 
+/// The tag's nominal mounting on the Jaco2's hand: on its back, facing back towards the base at
+/// home, 10 cm behind the tool point and 4.5 cm to its side (docs/CELL.md says how to mount it).
+pub fn default_tool_from_tag() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        nalgebra::Translation3::new(0.0, 0.045, -0.10),
+        nalgebra::UnitQuaternion::identity(),
+    )
+}
+
 /// Where the camera roughly is, from one view of the tag: the arm's forward kinematics at the
 /// readings `q`, the tag's nominal mounting on the tool, and the tag's pose as the camera saw it.
 /// Good to a few millimetres and degrees (the mounting's error): enough to choose poses that keep

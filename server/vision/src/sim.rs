@@ -175,10 +175,7 @@ impl SimCell {
         };
         // The tag on the back of the hand, facing back towards the base at home; 10 cm behind
         // the tool point and 4.5 cm to its side.
-        let nominal_tag = Isometry3::from_parts(
-            Translation3::new(0.0, 0.045, -0.10),
-            UnitQuaternion::identity(),
-        );
+        let nominal_tag = vlink_engine::calibration_run::default_tool_from_tag();
         let reference = robot.fk(&robot.home) * nominal_tag;
         let centre = reference.translation.vector;
         let outward = reference.rotation * -Vector3::z();

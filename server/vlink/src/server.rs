@@ -4,6 +4,8 @@
 
 mod api;
 mod auth;
+#[cfg(test)]
+mod calibration_run_tests;
 mod cell;
 mod config;
 mod db;
@@ -46,7 +48,12 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/fault/confirm", post(api::confirm_joint))
         .route("/api/sim/reset", post(api::reset_sim))
         .route("/api/sim/camera", post(api::sim_camera));
-    let calibration = Router::new().route("/api/calibration/hand-eye", post(api::hand_eye));
+    let calibration = Router::new()
+        .route("/api/calibration/hand-eye", post(api::hand_eye))
+        .route(
+            "/api/calibration/run",
+            post(api::calibration_run::plan_calibration_run),
+        );
     let recovery = Router::new()
         .route(
             "/api/recovery",

@@ -218,6 +218,20 @@ fn locks_out(l: &vlink_engine::Locks) -> Vec<LockOut> {
 }
 
 impl PlanOut {
+    /// A motion of the healthy arm (a calibration run): no locks.
+    pub fn motion(robot: &Robot, waypoints: &[Waypoint], report: &ValidationReport) -> Self {
+        Self {
+            ok: report.ok,
+            planned_locks: Vec::new(),
+            arm_locks: Vec::new(),
+            waypoints: waypoints
+                .iter()
+                .map(|w| WaypointOut::new(robot, w))
+                .collect(),
+            report: report.into(),
+        }
+    }
+
     /// From a plan.
     pub fn new(robot: &Robot, p: &Plan) -> Self {
         Self {

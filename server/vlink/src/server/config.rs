@@ -26,6 +26,9 @@ pub struct ServeConfig {
     /// A real camera's intrinsics (ROS camera_info YAML): with them a real source's tag gets a
     /// pose. The simulated camera has its own.
     pub camera_info: Option<vlink_engine::camera::Intrinsics>,
+    /// The tag's nominal mounting on the tool (the calibration run chooses its poses with it;
+    /// the calibration measures the real one).
+    pub tool_from_tag_nominal: nalgebra::Isometry3<f64>,
     /// The tag a real camera looks for, and its printed side (m).
     pub tag_id: u32,
     pub tag_size_m: f64,
@@ -258,6 +261,7 @@ impl ServeConfig {
             idle_timeout_secs,
             max_connections_per_client,
             camera_info,
+            tool_from_tag_nominal: vlink_engine::calibration_run::default_tool_from_tag(),
             tag_id,
             tag_size_m,
             web_dir,

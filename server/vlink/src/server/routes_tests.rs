@@ -12,9 +12,9 @@ use tower::ServiceExt;
 
 const PASSWORD: &str = "correct horse";
 
-struct Server {
-    state: Arc<AppState>,
-    tokens: std::collections::HashMap<&'static str, String>,
+pub(super) struct Server {
+    pub(super) state: Arc<AppState>,
+    pub(super) tokens: std::collections::HashMap<&'static str, String>,
     _dir: TempDir,
 }
 
@@ -25,7 +25,7 @@ impl Drop for TempDir {
     }
 }
 
-async fn call(
+pub(super) async fn call(
     state: &Arc<AppState>,
     method: Method,
     path: &str,
@@ -58,7 +58,7 @@ async fn call(
     )
 }
 
-async fn server() -> Server {
+pub(super) async fn server() -> Server {
     let dir = std::env::temp_dir().join(format!(
         "vlink-routes-{}-{}",
         std::process::id(),

@@ -1,12 +1,13 @@
 //! The cell's events: a suspected fault, a plan stopped, a plan run to its end (verified in
 //! verify.rs).
 
+use super::calibration_run::finish_calibration_run;
 use super::common::log_failed;
 use super::verify::finish_execution;
 use crate::server::cell::CellEvent;
 use crate::server::db::AuditEntry;
 use crate::server::state::AppState;
-use crate::server::workflow::PlanStatus;
+use crate::server::workflow::{PlanKind, PlanStatus};
 use std::sync::Arc;
 
 /// Reacts to the cell: suspicions, the end of an execution and its verification.
@@ -76,8 +77,17 @@ pub async fn watch_cell(state: Arc<AppState>) {
                 );
             }
             CellEvent::ExecutionDone(id) => {
-                // The hold at rest can take seconds: the other events go on meanwhile.
-                tokio::spawn(finish_execution(state.clone(), id));
+                // The hold at rest (or the calibration's solve) can take seconds: the other
+                // events go on meanwhile.
+                let calibration = state.workflow.lock().ok().is_some_and(|w| {
+                    w.plan(&id)
+                        .is_some_and(|p| matches!(p.kind, PlanKind::Calibration { .. }))
+                });
+                if calibration {
+                    tokio::spawn(finish_calibration_run(state.clone(), id));
+                } else {
+                    tokio::spawn(finish_execution(state.clone(), id));
+                }
             }
         }
     }

@@ -4,6 +4,7 @@
 
 pub mod answers;
 pub mod calibration;
+pub mod calibration_run;
 mod common;
 pub mod estop;
 pub mod events;

@@ -7,7 +7,7 @@ use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
 use crate::server::workflow::JointNo;
 use crate::server::workflow::Phase;
-use crate::server::workflow::{PlanRecord, PlanStatus, PlanningInputs};
+use crate::server::workflow::{PlanKind, PlanRecord, PlanStatus, PlanningInputs};
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
@@ -203,6 +203,7 @@ pub async fn create_plan(
         )?;
         Ok::<_, AppError>(PlanRecord {
             id: id.to_string(),
+            kind: PlanKind::Task,
             hash: hash.clone(),
             json: json.clone(),
             ok,
@@ -360,10 +361,19 @@ pub async fn execute(
     // One hold of the workflow's lock from the checks to the command: two requests cannot both
     // start it.
     let mut w = state.lock_workflow()?;
-    let (p, (joint, angle)) = w.ready_to_execute(&id)?;
+    let (p, lock) = w.ready_to_execute(&id)?;
     refuse_unless_arm_ready(&state, "executing")?;
     // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.
-    let now = believed_joints(&state, joint, angle);
+    let now = match lock {
+        Some((joint, angle)) => believed_joints(&state, joint, angle),
+        None => state
+            .cell
+            .arm
+            .state()
+            .borrow()
+            .q_measured_deg
+            .map(f64::to_radians),
+    };
     let start = p.qs.first().copied().unwrap_or(now);
     for i in 0..N_JOINTS {
         let d = if state.robot.joints[i].is_continuous() {

@@ -152,6 +152,22 @@ impl Workflow {
         }
     }
 
+    /// At rest, or only previewing a calibration run (which a new fault or calibration drops).
+    fn expect_at_rest(&self, what: &str) -> Result<(), Refused> {
+        if self.phase == Phase::PlanPreviewed && self.previewing_calibration() {
+            return Ok(());
+        }
+        self.expect(AT_REST, what)
+    }
+
+    /// Whether the current plan is a calibration run.
+    pub fn previewing_calibration(&self) -> bool {
+        self.current_plan
+            .as_ref()
+            .and_then(|id| self.plans.get(id))
+            .is_some_and(|p| matches!(p.kind, PlanKind::Calibration { .. }))
+    }
+
     fn bump(&mut self) {
         self.epoch += 1;
     }
@@ -176,7 +192,7 @@ impl Workflow {
         &mut self,
         record: impl FnOnce() -> Result<(), E>,
     ) -> Result<(), E> {
-        self.expect(AT_REST, "staging a fault")?;
+        self.expect_at_rest("staging a fault")?;
         record()?;
         self.reset();
         Ok(())
@@ -309,6 +325,9 @@ impl Workflow {
 
     /// What a hand-eye calibration asked now does: run anew (healthy arm) or reuse.
     pub fn calibration_step(&self) -> Result<CalibrationStep, Refused> {
+        if self.phase == Phase::PlanPreviewed && self.previewing_calibration() {
+            return Ok(CalibrationStep::Run);
+        }
         match self.phase {
             Phase::Normal | Phase::Verified | Phase::Aborted => Ok(CalibrationStep::Run),
             Phase::JointConfirmed => match &self.calibration {
@@ -328,7 +347,7 @@ impl Workflow {
         calibration: Calibration,
         record: impl FnOnce() -> Result<(), E>,
     ) -> Result<(), E> {
-        self.expect(AT_REST, "storing a calibration")?;
+        self.expect_at_rest("storing a calibration")?;
         record()?;
         self.calibration = Some(calibration);
         Ok(())
@@ -403,6 +422,54 @@ impl Workflow {
         self.phase = Phase::AngleAccepted;
         self.bump();
         Ok(())
+    }
+
+    /// A calibration run may be planned now: the healthy arm at rest (no fault suspected or
+    /// confirmed). Returns the epoch to plan it in.
+    pub fn calibration_run_epoch(&self) -> Result<u64, Refused> {
+        self.expect_at_rest("a calibration run")?;
+        if let Some(j) = self.confirmed_joint.or(self.suspected_joint) {
+            return Err(Refused::conflict(format!(
+                "a calibration run needs the healthy arm, and joint {j} is faulty: the healthy arm's calibration is reused once the joint is confirmed"
+            )));
+        }
+        Ok(self.epoch)
+    }
+
+    /// The calibration run `id` ended: its calibration (stored by `record`, the phase back to
+    /// normal) or why there is none (aborted with that reason). Returns whether this ended it
+    /// (not when an e-stop or a stop had ended it first).
+    pub fn calibration_run_finished<E: From<Refused>>(
+        &mut self,
+        id: &str,
+        outcome: Result<Calibration, String>,
+        record: impl FnOnce(&Result<Calibration, String>) -> Result<(), E>,
+    ) -> Result<bool, E> {
+        let mine = self.phase == Phase::Executing
+            && self.current_plan.as_deref() == Some(id)
+            && self
+                .plans
+                .get(id)
+                .is_some_and(|p| p.status == PlanStatus::Executing);
+        if !mine {
+            return Ok(false);
+        }
+        record(&outcome)?;
+        match outcome {
+            Ok(c) => {
+                self.calibration = Some(c);
+                self.phase = Phase::Normal;
+                self.abort_reason = None;
+                self.set_status(id, PlanStatus::Verified);
+            }
+            Err(reason) => {
+                self.phase = Phase::Aborted;
+                self.abort_reason = Some(reason);
+                self.set_status(id, PlanStatus::Aborted);
+            }
+        }
+        self.bump();
+        Ok(true)
     }
 
     /// What planning needs, when a plan may be made now.
@@ -518,16 +585,25 @@ impl Workflow {
     }
 
     /// Plan `id` may start now: the approved current plan, of this epoch, with an accepted
-    /// angle. Returns the plan and the locked joint (1-based) with its angle (rad), for the
-    /// caller's check that the arm is where the plan starts.
-    pub fn ready_to_execute(&self, id: &str) -> Result<(PlanRecord, (JointNo, f64)), Refused> {
+    /// angle (a task) or none (the healthy arm's calibration run). Returns the plan and the
+    /// locked joint (1-based) with its angle (rad), for the caller's check that the arm is where
+    /// the plan starts.
+    #[allow(clippy::type_complexity)]
+    pub fn ready_to_execute(
+        &self,
+        id: &str,
+    ) -> Result<(PlanRecord, Option<(JointNo, f64)>), Refused> {
         let p = self.approved_plan(id)?;
         self.refuse_stale(&p)?;
-        let lock = self
-            .recovery
-            .as_ref()
-            .map(|r| (r.joint, r.angle_rad))
-            .ok_or_else(|| Refused::conflict("no accepted angle"))?;
+        let lock = match p.kind {
+            PlanKind::Calibration { .. } => None,
+            PlanKind::Task => Some(
+                self.recovery
+                    .as_ref()
+                    .map(|r| (r.joint, r.angle_rad))
+                    .ok_or_else(|| Refused::conflict("no accepted angle"))?,
+            ),
+        };
         Ok((p, lock))
     }
 

@@ -146,9 +146,23 @@ impl PlanStatus {
     }
 }
 
+/// What a plan is for.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlanKind {
+    /// The technician's task (pick and place, point to point) with the locked joint fixed.
+    Task,
+    /// The hand-eye calibration run of the healthy arm: the poses it visits, in order, and when
+    /// it holds still at each (the camera's frames then are the calibration's samples).
+    Calibration {
+        poses: Vec<Joints>,
+        holds: Vec<vlink_engine::calibration_run::Hold>,
+    },
+}
+
 #[derive(Debug, Clone)]
 pub struct PlanRecord {
     pub id: String,
+    pub kind: PlanKind,
     pub hash: String,
     pub json: serde_json::Value,
     /// The adapted plan passed validation.

@@ -42,6 +42,7 @@ fn recovery(joint: JointNo) -> Recovery {
 fn plan(ok: bool) -> PlanRecord {
     PlanRecord {
         id: String::new(),
+        kind: PlanKind::Task,
         hash: "h".into(),
         json: serde_json::Value::Null,
         ok,
@@ -75,7 +76,8 @@ fn the_whole_path_to_verified() {
     assert_eq!(w.phase(), Phase::PlanPreviewed);
     w.approve(&id, "h", |_| ok()).unwrap();
     assert_eq!(w.phase(), Phase::Approved);
-    let (_, (joint, angle)) = w.ready_to_execute(&id).unwrap();
+    let (_, lock) = w.ready_to_execute(&id).unwrap();
+    let (joint, angle) = lock.expect("a task plan has its lock");
     assert_eq!(joint, j(3));
     assert!((angle - 50f64.to_radians()).abs() < 1e-12);
     w.begin_execution(&id, |_| ok()).unwrap();

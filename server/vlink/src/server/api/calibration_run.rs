@@ -1,0 +1,350 @@
+//! The hand-eye calibration run: the arm itself visits the calibration poses, as a plan that is
+//! previewed and approved by its hash like any other (`/api/plans/{id}/approve`, `execute`), and
+//! the camera's frames taken while it holds still at each pose are the calibration's samples.
+//! Only through the `Arm` and `Camera` interfaces: the same run in the simulated cell and on a
+//! real arm.
+
+use super::answers::PlanAnswer;
+use super::common::{entry, refuse_unless_arm_ready, S};
+use crate::server::auth::{Auth, Role};
+use crate::server::db::AuditEntry;
+use crate::server::error::AppError;
+use crate::server::state::AppState;
+use crate::server::workflow::{Calibration, PlanKind, PlanRecord, PlanStatus};
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::Json;
+use serde::Serialize;
+use sha2::Digest;
+use std::sync::Arc;
+use vlink_engine::calibration_run::{plan_run, rough_hand_eye, Hold, RunOptions, MIN_POSES};
+use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
+use vlink_engine::PlanOptions;
+use vlink_vision::pipeline::Observed;
+
+/// The speed scale a run moves at (of every joint's velocity and acceleration limit).
+pub const RUN_SPEED_SCALE: f64 = 0.25;
+/// A sample's frames: the encoders within this of the pose (rad), every joint.
+const AT_POSE_RAD: f64 = 0.25 * std::f64::consts::PI / 180.0;
+/// Frames at a pose skipped while the arm settles.
+const SETTLING_FRAMES: usize = 3;
+/// Frames averaged into a pose's sample.
+const FRAMES_PER_POSE: usize = 12;
+/// A calibration is stored only with at most this reprojection error (RMS, px).
+pub const MAX_RMS_PX: f64 = 1.0;
+
+/// What the run's plan shows: the trajectory as any plan's (`adapted`, so the console previews
+/// it the same way and its hash covers it), the poses and holds.
+#[derive(Debug, Serialize)]
+struct RunOut {
+    kind: &'static str,
+    adapted: crate::wire::PlanOut,
+    poses_deg: Vec<[f64; 6]>,
+    holds: Vec<HoldOut>,
+    /// The camera placement the poses were chosen with (from one view; not a calibration).
+    rough_base_from_camera: [[f64; 4]; 4],
+    request: RunRequest,
+}
+
+#[derive(Debug, Serialize)]
+struct HoldOut {
+    pose: usize,
+    from_secs: f64,
+    to_secs: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct RunRequest {
+    task: &'static str,
+    poses: usize,
+    hold_secs: f64,
+    speed_scale: f64,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/calibration/run",
+    tag = "calibration",
+    summary = "Technician: plan the hand-eye calibration run of the healthy arm (poses chosen from what the camera sees now), previewed like any plan: approve it by its hash, execute it, and the calibration is stored when it passes its gates",
+    responses((status = 201, description = "the previewed run: its id and content hash", body = super::answers::PlanAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn plan_calibration_run(
+    State(state): S,
+    who: Auth,
+) -> Result<(StatusCode, Json<PlanAnswer>), AppError> {
+    who.require(&[Role::Technician], "a calibration run")?;
+    let epoch = {
+        let w = state.lock_workflow()?;
+        let epoch = w.calibration_run_epoch()?;
+        refuse_unless_arm_ready(&state, "a calibration run")?;
+        epoch
+    };
+    let Some(k) = state.cell.camera.intrinsics() else {
+        return Err(AppError::conflict(format!(
+            "the camera {} knows no intrinsics: give its camera_info (--camera-info) so that the tag gets a pose",
+            state.cell.camera.name()
+        )));
+    };
+    let tag = state.cell.camera.tag();
+    // The latest view of the tag with its pose, from the last second of frames.
+    let seen = state.cell.camera.observations().snapshot();
+    let Some(view) = seen
+        .iter()
+        .rev()
+        .take(30)
+        .find(|o| o.detection.is_some() && o.pose.is_some())
+    else {
+        return Err(AppError::conflict(format!(
+            "the camera does not see tag {} now: move the arm (with its pendant) so that the tag faces the camera, then ask again",
+            tag.id
+        )));
+    };
+    let camera_from_tag = view.pose.map(|p| p.camera_from_tag).unwrap_or_default();
+    let start: Joints = state
+        .cell
+        .arm
+        .state()
+        .borrow()
+        .q_measured_deg
+        .map(f64::to_radians);
+    let rough = rough_hand_eye(
+        &state.robot,
+        &view.q_reading,
+        &camera_from_tag,
+        &state.config.tool_from_tag_nominal,
+    );
+    let robot = state.robot.clone();
+    let opts = RunOptions::default();
+    let plan_opts = PlanOptions {
+        speed_scale: RUN_SPEED_SCALE,
+        ..PlanOptions::default()
+    };
+    let size = tag.size_m;
+    let run = tokio::task::spawn_blocking(move || {
+        plan_run(&robot, &start, &rough, &k, size, &opts, &plan_opts)
+    })
+    .await?
+    .map_err(|e| AppError::conflict(e.to_string()))?;
+    let out = RunOut {
+        kind: "calibration",
+        adapted: crate::wire::PlanOut::motion(&state.robot, &run.waypoints, &run.report),
+        poses_deg: run.poses.iter().map(|q| q.map(f64::to_degrees)).collect(),
+        holds: run
+            .holds
+            .iter()
+            .map(|h| HoldOut {
+                pose: h.pose,
+                from_secs: h.from_secs,
+                to_secs: h.to_secs,
+            })
+            .collect(),
+        rough_base_from_camera: vlink_vision::bundle::to_rows(&rough.base_from_camera),
+        request: RunRequest {
+            task: "calibration_run",
+            poses: run.poses.len(),
+            hold_secs: opts.hold_secs,
+            speed_scale: RUN_SPEED_SCALE,
+        },
+    };
+    let json = serde_json::to_value(&out)?;
+    let hash = format!(
+        "{:x}",
+        sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
+    );
+    let ok = run.report.ok;
+    let text = serde_json::to_string(&json)?;
+    let times: Vec<f64> = run.waypoints.iter().map(|w| w.t_secs).collect();
+    let qs: Vec<Joints> = run.waypoints.iter().map(|w| w.q).collect();
+    let end = state.robot.fk(&start).translation.vector.into();
+    let id = state.lock_workflow()?.preview(epoch, |id| {
+        state.db.save_plan(
+            id,
+            &hash,
+            &text,
+            &entry(
+                &who,
+                "calibration_run_previewed",
+                &format!("{id} {} poses ok={ok}", run.poses.len()),
+                Some(&hash),
+            ),
+        )?;
+        Ok::<_, AppError>(PlanRecord {
+            id: id.to_string(),
+            kind: PlanKind::Calibration {
+                poses: run.poses.clone(),
+                holds: run.holds.clone(),
+            },
+            hash: hash.clone(),
+            json: json.clone(),
+            ok,
+            times,
+            qs,
+            target_m: end,
+            epoch,
+            status: PlanStatus::Previewed,
+        })
+    })?;
+    Ok((
+        StatusCode::CREATED,
+        Json(PlanAnswer {
+            id,
+            hash,
+            ok: Some(ok),
+            status: None,
+            status_reason: None,
+            plans: json,
+            offer: None,
+        }),
+    ))
+}
+
+/// One sample per pose held: the frames whose encoder readings are on the pose (after the
+/// first few, while the arm settles), their tag corners averaged, with the middle frame's pose.
+/// Poses where the camera did not see the tag give none.
+pub fn samples_at_holds(
+    observed: &[Observed],
+    poses: &[Joints],
+    holds: &[Hold],
+) -> Vec<vlink_engine::handeye::Sample> {
+    let mut out = Vec::new();
+    for h in holds {
+        let Some(pose) = poses.get(h.pose) else {
+            continue;
+        };
+        let at: Vec<&Observed> = observed
+            .iter()
+            .filter(|o| {
+                (0..N_JOINTS)
+                    .all(|i| (nearest_turn(o.q_reading[i], pose[i]) - pose[i]).abs() < AT_POSE_RAD)
+            })
+            .skip(SETTLING_FRAMES)
+            .filter(|o| o.detection.is_some() && o.pose.is_some())
+            .take(FRAMES_PER_POSE)
+            .collect();
+        if at.len() < 2 {
+            continue;
+        }
+        let mut corners = [nalgebra::Vector2::zeros(); 4];
+        let mut q = [0.0f64; N_JOINTS];
+        for o in &at {
+            if let Some(d) = &o.detection {
+                for (sum, p) in corners.iter_mut().zip(d.corners_opencv()) {
+                    *sum += p / at.len() as f64;
+                }
+            }
+            for (s, r) in q.iter_mut().zip(&o.q_reading) {
+                *s += r / at.len() as f64;
+            }
+        }
+        let middle = at[at.len() / 2];
+        let Some(p) = middle.pose else { continue };
+        out.push(vlink_engine::handeye::Sample {
+            q,
+            corners_px: corners,
+            camera_from_tag: p.camera_from_tag,
+        });
+    }
+    out
+}
+
+/// The run `id` ended at its start: the calibration from the frames at its holds, stored only
+/// when it passes its gates (enough poses, a small reprojection error); otherwise the run ends
+/// aborted with the reason.
+pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
+    let inputs = state
+        .workflow
+        .lock()
+        .ok()
+        .and_then(|w| match &w.plan(&id)?.kind {
+            PlanKind::Calibration { poses, holds } => Some((poses.clone(), holds.clone())),
+            PlanKind::Task => None,
+        });
+    let Some((poses, holds)) = inputs else {
+        return;
+    };
+    let observed = state.cell.camera.observations().snapshot();
+    let k = state.cell.camera.intrinsics();
+    let size = state.cell.camera.tag().size_m;
+    let robot = state.robot.clone();
+    let outcome = tokio::task::spawn_blocking(move || -> Result<_, String> {
+        let k = k.ok_or("the camera knows no intrinsics")?;
+        let samples = samples_at_holds(&observed, &poses, &holds);
+        if samples.len() < MIN_POSES {
+            return Err(format!(
+                "the camera saw the tag at rest at {} of the {} poses ({MIN_POSES} are needed): nothing was stored",
+                samples.len(),
+                poses.len()
+            ));
+        }
+        let prior = vlink_vision::pipeline::default_prior(&k);
+        let cal = vlink_vision::handeye::calibrate(&robot, &samples, &k, size, Some(&prior), &[])
+            .map_err(|e| format!("the calibration failed: {e}"))?;
+        if !(cal.residuals.rms_px <= MAX_RMS_PX) {
+            return Err(format!(
+                "the calibration's reprojection error is {:.2} px RMS (at most {MAX_RMS_PX} px is stored): nothing was stored",
+                cal.residuals.rms_px
+            ));
+        }
+        Ok((cal, samples.len()))
+    })
+    .await
+    .unwrap_or_else(|e| Err(format!("the calibration failed: {e}")));
+    let (outcome, file) = match outcome {
+        Ok((cal, n)) => {
+            let file = vlink_vision::bundle::HandEyeFile::new(
+                &cal.hand_eye,
+                Some(cal.chosen.clone()),
+                Some(&cal.intrinsics),
+                cal.uncertainty.as_ref(),
+            );
+            let rec = Calibration {
+                hand_eye: cal.hand_eye,
+                intrinsics: cal.intrinsics,
+                method: cal.chosen.clone(),
+                rms_px: cal.residuals.rms_px,
+                uncertainty: cal.uncertainty.clone(),
+            };
+            tracing::info!(plan = %id, samples = n, rms_px = cal.residuals.rms_px, method = %cal.chosen, "calibration run: calibrated");
+            (Ok(rec), Some((file, n)))
+        }
+        Err(reason) => (Err(reason), None),
+    };
+    let Ok(mut w) = state.workflow.lock() else {
+        return;
+    };
+    let r = w.calibration_run_finished(&id, outcome, |o| -> Result<(), AppError> {
+        match (o, &file) {
+            (Ok(c), Some((file, n))) => {
+                let text = serde_json::to_string(file)?;
+                state.db.save_calibration(
+                    &text,
+                    &AuditEntry::system(
+                        "cell",
+                        "calibrated",
+                        &format!("{id}: {} from {n} poses, rms {:.3} px", c.method, c.rms_px),
+                    ),
+                )?;
+                state.db.set_plan_status(
+                    &id,
+                    PlanStatus::Verified.name(),
+                    None,
+                    &[AuditEntry::system("cell", "calibration_run_done", &id)],
+                )?;
+            }
+            (o, _) => {
+                let reason = o.as_ref().err().map_or("no calibration", String::as_str);
+                state.db.set_plan_status(
+                    &id,
+                    PlanStatus::Aborted.name(),
+                    Some(reason),
+                    &[AuditEntry::system("cell", "calibration_run_failed", reason)],
+                )?;
+            }
+        }
+        Ok(())
+    });
+    if let Err(e) = r {
+        tracing::error!(plan = %id, error = ?e, "could not record a calibration run's end");
+    }
+}
