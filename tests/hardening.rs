@@ -2031,6 +2031,7 @@ async fn the_openapi_document_describes_every_endpoint() {
         ("/api/fault/confirm", &["post"]),
         ("/api/sim/reset", &["post"]),
         ("/api/calibration/hand-eye", &["post"]),
+        ("/api/calibration/run", &["post"]),
         ("/api/recovery", &["post", "get"]),
         ("/api/recovery/accept", &["post"]),
         ("/api/plans", &["post"]),

@@ -191,8 +191,23 @@ async function stage(scenarioId) {
 }
 
 test('the paper scenario (joint 3 at 50 deg, A to C): recovered, planned, and refused as out of reach', async () => {
+  // The calibration run: planned, previewed, held to approve, executed by the simulated arm; the
+  // calibration is stored when the run ends.
   await tech.click('#do-calibrate');
-  await tech.waitForFunction(() => window.vlink.S.state.workflow.calibration !== null, null, { timeout: 60000 });
+  await phase(tech, 'plan_previewed');
+  await tech.waitForFunction(() => /calibration run previewed/.test(document.querySelector('#action h2')?.textContent || ''), null, { timeout: 10000 });
+  assert.match(await tech.textContent('#action'), /visits \d+ poses/);
+  assert.match(await tech.textContent('#do-approve'), /calibration run/);
+  await holdApprove(tech, 1800);
+  await phase(tech, 'approved');
+  await tech.waitForSelector('#do-execute:not([disabled])');
+  await tech.click('#do-execute');
+  await phase(tech, 'executing');
+  assert.match(await tech.textContent('#action h2'), /Calibrating/);
+  await tech.waitForFunction(() => ['normal', 'aborted'].includes(window.vlink.S.state.workflow.phase), null, { timeout: 120000 });
+  const after = (await stateOf(tech)).workflow;
+  assert.equal(after.phase, 'normal', `the calibration run ended: ${after.abort_reason}`);
+  assert.ok(after.calibration && after.calibration.rms_px < 1, JSON.stringify(after.calibration));
   // The card says so without a reload (it was left saying "no hand-eye calibration yet").
   await tech.waitForFunction(() => /hand-eye calibration \w+ \(/i.test(document.querySelector('#action').textContent), null, { timeout: 3000 });
   assert.doesNotMatch(await tech.textContent("#action"), /no hand-eye calibration yet/i);

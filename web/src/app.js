@@ -509,8 +509,9 @@ function renderAction(doc) {
   switch (wf.phase) {
     case 'normal':
       parts.push(el('h2', {}, 'The arm is healthy'), el('p', {}, `The cell compares commanded and encoder angles. ${calText[0].toUpperCase()}${calText.slice(1)}.`));
-      parts.push(techOnly(button(cal ? 'Calibrate hand-eye again' : 'Calibrate hand-eye', { class: 'primary big', id: 'do-calibrate' },
-        (e) => act(e.target, () => api('POST', '/api/calibration/hand-eye'), 'Hand-eye calibration stored.'))));
+      parts.push(el('p', {}, 'The calibration run: the arm visits about 25 poses near where it is, holding still at each while the camera looks at the tag. You preview the motion and approve it, as any plan.'));
+      parts.push(techOnly(button(cal ? 'Plan the calibration run again' : 'Plan the calibration run', { class: 'primary big', id: 'do-calibrate' },
+        (e) => act(e.target, () => api('POST', '/api/calibration/run'), 'Calibration run planned: check the motion, then hold to approve it.'))));
       break;
     case 'fault_suspected': {
       const sj = wf.suspected_joint;
@@ -568,7 +569,8 @@ function renderAction(doc) {
           (b) => act(b, () => api('POST', `/api/plans/${wf.current_plan}/execute`))))));
       break;
     case 'executing':
-      parts.push(el('h2', {}, `Executing ${wf.current_plan}`), tagWatch(), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
+      parts.push(el('h2', {}, S.plan?.plans?.kind === 'calibration' && S.planId === wf.current_plan
+        ? `Calibrating: ${wf.current_plan} visits ${S.plan.plans.poses_deg.length} poses` : `Executing ${wf.current_plan}`), tagWatch(), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
         el('p', { id: 'progress-text', class: 'mono' }), el('p', {}, 'Tap E-STOP to stop the arm at once.'));
       break;
     case 'verified': {
@@ -585,6 +587,11 @@ function renderAction(doc) {
       // The camera lost the tag during the run: measuring again needs it back first.
       if (/saw the tag in \d+ frames/.test(wf.abort_reason || '')) parts.push(el('p', { id: 'tag-way-back' }, tagWayBack()));
       parts.push(...nextMove());
+      // A calibration run that stopped or failed its gates: planned again from where the arm is.
+      if (!wf.recovery && !wf.confirmed_joint && !doc.joints.estopped) {
+        parts.push(techOnly(button('Plan the calibration run again', { id: 'do-calibrate' },
+          (e) => act(e.target, () => api('POST', '/api/calibration/run'), 'Calibration run planned: check the motion, then hold to approve it.'))));
+      }
       break;
     default:
       parts.push(el('p', {}, `State: ${wf.phase}`));
@@ -705,6 +712,7 @@ function planDecision(wf) {
     return [el('h2', {}, `${wf.current_plan} previewed`), el('p', { class: 'muted' }, 'Loading the plan…')];
   }
   const a = doc.plans.adapted;
+  if (doc.plans.kind === 'calibration') return calibrationDecision(wf, doc);
   // A refused plan says so first, with its reason, then what to do next.
   const parts = doc.ok
     ? [el('h2', {}, `${wf.current_plan} previewed`)]
@@ -740,6 +748,22 @@ function planDecision(wf) {
   } else {
     parts.push(holdButton(doc), el('details', {}, el('summary', {}, 'Plan again instead'), planForm()));
   }
+  return parts;
+}
+
+/** The calibration run's preview: its poses, its time, its checks, and the approval. */
+function calibrationDecision(wf, doc) {
+  const a = doc.plans.adapted;
+  const r = a.report;
+  const n = doc.plans.poses_deg.length;
+  const parts = [el('h2', doc.ok ? {} : { class: 'refused', id: 'plan-heading' },
+    `${wf.current_plan}: calibration run ${doc.ok ? 'previewed' : 'refused'}`)];
+  parts.push(el('p', {}, `The arm visits ${n} poses near where it is, holding still ${fmt(doc.plans.request.hold_secs, 1)} s at each while the camera looks at the tag, and comes back: ${fmt(r.duration_secs, 0)} s at ${fmt(100 * doc.plans.request.speed_scale, 0)} % speed, tool at most ${fmt(r.max_tool_speed_mm_s, 0)} mm/s, closest to the table ${fmt(r.min_clearance_mm, 0)} mm (${r.min_clearance_part}). Play it in the 3D view before approving.`));
+  if (r.reasons?.length) parts.push(el('ul', { class: 'reasons' }, ...r.reasons.map((x) => el('li', {}, x))));
+  if (!isTech()) parts.push(el('p', { class: 'muted' }, 'A technician approves the run; you are watching.'));
+  else if (!doc.ok) parts.push(el('p', { class: 'warn' }, 'This run failed validation: it cannot be approved. Move the arm with its pendant and plan it again.'),
+    button('Plan the calibration run again', { id: 'do-calibrate' }, (e) => act(e.target, () => api('POST', '/api/calibration/run'))));
+  else parts.push(holdButton(doc), button('Plan it again', { id: 'do-calibrate' }, (e) => act(e.target, () => api('POST', '/api/calibration/run'))));
   return parts;
 }
 
@@ -840,7 +864,8 @@ function keepOffTheHold(box) {
 /** Approve is hold-to-confirm: 1.5 s of pressure, and it names what it approves. */
 function holdButton(doc) {
   const short = doc.hash.slice(0, 12);
-  const what = (doc.plans.request || S.task)?.task === 'point_to_point' ? 'point to point' : 'pick and place';
+  const asked = (doc.plans.request || S.task)?.task;
+  const what = asked === 'calibration_run' ? 'calibration run' : asked === 'point_to_point' ? 'point to point' : 'pick and place';
   const fill = el('span', { class: 'fill' });
   const label = el('span', { class: 'label' }, `Hold to approve ${doc.id} (${what}, hash ${short})`);
   const b = el('button', { type: 'button', class: 'hold big', id: 'do-approve', dataset: { hash: doc.hash } }, fill, label);
@@ -920,9 +945,11 @@ function showPlan(doc) {
   scene?.setPaths(doc.plans);
   $('#plan-summary').replaceChildren(
     el('p', {}, el('b', {}, `${doc.id}`), ` · ${doc.status || ''} · hash ${doc.hash.slice(0, 12)}`),
-    el('p', { class: 'path healthy' }, planWords('Healthy arm', healthy)),
-    el('p', { class: 'path unadapted' }, planWords('Locked arm, unadapted', unadapted)),
-    el('p', { class: 'path adapted' }, planWords('Locked arm, adapted', adapted)),
+    ...(doc.plans.kind === 'calibration'
+      ? [el('p', { class: 'path adapted' }, planWords(`Calibration run, ${doc.plans.poses_deg.length} poses`, adapted))]
+      : [el('p', { class: 'path healthy' }, planWords('Healthy arm', healthy)),
+        el('p', { class: 'path unadapted' }, planWords('Locked arm, unadapted', unadapted)),
+        el('p', { class: 'path adapted' }, planWords('Locked arm, adapted', adapted))]),
   );
   const visible = !$('.tab[data-tab="plan"]').hidden;
   if (visible) drawPlanCharts();
@@ -1113,6 +1140,11 @@ const AUDIT_WORDS = {
   verification_failed: 'found the run not verified',
   estop: 'pressed E-STOP',
   estop_released: 'released the e-stop',
+  calibration_run_previewed: 'planned a calibration run',
+  calibration_run_done: 'finished the calibration run',
+  calibration_run_failed: 'found the calibration run not good enough',
+  arm_disconnected: "lost the arm's driver",
+  arm_reconnected: "reconnected to the arm's driver",
 };
 const words = (key) => AUDIT_WORDS[key] || String(key).replace(/_/g, ' ');
 

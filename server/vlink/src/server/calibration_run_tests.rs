@@ -116,3 +116,90 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     );
     s.state.cell.shutdown();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_calibration_run_is_refused_blind_or_broken_and_an_estop_stores_nothing() {
+    let s = server().await;
+    let tech = s.tokens["tech"].as_str();
+    let train = s.tokens["train"].as_str();
+    let post = |path: String, token: &str, body: Option<serde_json::Value>| {
+        let (state, token) = (s.state.clone(), token.to_string());
+        async move { call(&state, Method::POST, &path, Some(&token), body).await }
+    };
+    // The camera covered: no view of the tag, no run.
+    let (st, b) = post(
+        "/api/sim/camera".into(),
+        train,
+        Some(json!({"covered": true})),
+    )
+    .await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    let (st, b) = post("/api/calibration/run".into(), tech, None).await;
+    assert_eq!(st, StatusCode::CONFLICT, "{b}");
+    assert!(
+        b["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("does not see tag"),
+        "{b}"
+    );
+    let (st, b) = post(
+        "/api/sim/camera".into(),
+        train,
+        Some(json!({"covered": false})),
+    )
+    .await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    tokio::time::sleep(std::time::Duration::from_millis(800)).await;
+    // An e-stop during the run: aborted, nothing stored.
+    let (st, run) = post("/api/calibration/run".into(), tech, None).await;
+    assert_eq!(st, StatusCode::CREATED, "{run}");
+    let id = run["id"].as_str().expect("id").to_string();
+    let (st, b) = post(
+        format!("/api/plans/{id}/approve"),
+        tech,
+        Some(json!({"hash": run["hash"]})),
+    )
+    .await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    let (st, b) = post(format!("/api/plans/{id}/execute"), tech, None).await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    let (st, b) = post("/api/estop".into(), tech, Some(json!({}))).await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    let (_, doc) = call(&s.state, Method::GET, "/api/state", Some(tech), None).await;
+    assert_eq!(doc["workflow"]["phase"], "aborted", "{doc}");
+    assert!(doc["workflow"]["calibration"].is_null(), "{doc}");
+    let (_, plan) = call(
+        &s.state,
+        Method::GET,
+        &format!("/api/plans/{id}"),
+        Some(tech),
+        None,
+    )
+    .await;
+    assert_eq!(plan["status"], "aborted", "{plan}");
+    let (st, b) = post("/api/estop/release".into(), tech, Some(json!({}))).await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    // A fault suspected: the broken arm gets no calibration run.
+    let (st, b) = post(
+        "/api/faults".into(),
+        train,
+        Some(json!({"joint": 3, "kind": "locked", "angle_deg": 50})),
+    )
+    .await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    let started = std::time::Instant::now();
+    loop {
+        let (_, doc) = call(&s.state, Method::GET, "/api/state", Some(tech), None).await;
+        if doc["workflow"]["phase"] == "fault_suspected" {
+            break;
+        }
+        assert!(started.elapsed().as_secs() < 20, "no suspicion: {doc}");
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+    let (st, b) = post("/api/calibration/run".into(), tech, None).await;
+    assert_eq!(st, StatusCode::CONFLICT, "{b}");
+    s.state.cell.shutdown();
+}

@@ -193,6 +193,22 @@ async fn every_refusal_by_role_and_state_has_its_status_and_code() {
             Some("forbidden"),
         ),
         (
+            Some("view"),
+            Method::POST,
+            "/api/calibration/run",
+            None,
+            403,
+            Some("forbidden"),
+        ),
+        (
+            Some("train"),
+            Method::POST,
+            "/api/calibration/run",
+            None,
+            403,
+            Some("forbidden"),
+        ),
+        (
             Some("train"),
             Method::POST,
             "/api/recovery",

@@ -280,7 +280,7 @@ pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
         let prior = vlink_vision::pipeline::default_prior(&k);
         let cal = vlink_vision::handeye::calibrate(&robot, &samples, &k, size, Some(&prior), &[])
             .map_err(|e| format!("the calibration failed: {e}"))?;
-        if !(cal.residuals.rms_px <= MAX_RMS_PX) {
+        if cal.residuals.rms_px.is_nan() || cal.residuals.rms_px > MAX_RMS_PX {
             return Err(format!(
                 "the calibration's reprojection error is {:.2} px RMS (at most {MAX_RMS_PX} px is stored): nothing was stored",
                 cal.residuals.rms_px
