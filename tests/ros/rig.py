@@ -1,0 +1,246 @@
+#!/usr/bin/python3
+"""A private ROS 1 master plus the fake Jaco2, for tests.
+
+From Python:
+    from rig import Rig
+    with Rig(fake_args=["--camera"]) as rig:
+        os.environ.update(rig.env)      # ROS_MASTER_URI, ROS_HOME, ROS_HOSTNAME
+        ...
+        rig.restart_fake(signal.SIGKILL)
+
+From a shell:
+    /usr/bin/python3 tests/ros/rig.py --up [-- FAKE_ARGS...]
+        prints ROS_MASTER_URI=http://127.0.0.1:PORT once everything answers,
+        then stays up until SIGINT/SIGTERM, and tears everything down.
+    /usr/bin/python3 tests/ros/rig.py --run CMD [ARGS...] [-- FAKE_ARGS...]
+        runs CMD with the rig's environment and exits with its status.
+
+The master runs `roscore -p PORT` on a free port with its own ROS_HOME in a
+temporary directory; nothing touches ~/.ros or another master. Only the
+processes the rig started (their process groups) are ended.
+"""
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import xmlrpc.client
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.abspath(os.path.join(HERE, "..", ".."))
+GENERATED_MSGS = os.environ.get("VLINK_ROS_PY", os.path.join(ROOT, "target", "ros-py"))
+PYTHON = "/usr/bin/python3"   # Debian's: the one that sees rospy
+
+
+class RigError(RuntimeError):
+    pass
+
+
+def free_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Rig:
+    def __init__(self, fake_args=(), robot="j2n6s300", start_fake=True, timeout_s=30.0, log_dir=None):
+        self.fake_args = list(fake_args)
+        self.robot = robot
+        self.start_fake_on_enter = start_fake
+        self.timeout_s = timeout_s
+        self.log_dir = log_dir
+        self.tmp = None
+        self.master = None
+        self.fake = None
+        self.master_uri = None
+        self.env = None
+
+    # -- lifecycle ---------------------------------------------------------------
+    def __enter__(self):
+        try:
+            self.up()
+        except BaseException:
+            self.down()
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        self.down()
+        return False
+
+    def up(self):
+        if not os.path.isdir(os.path.join(GENERATED_MSGS, "kinova_msgs")):
+            raise RigError("generated messages missing in %s: run tests/ros/setup.sh first" % GENERATED_MSGS)
+        self.tmp = tempfile.mkdtemp(prefix="vlink-ros-rig-")
+        self.log_dir = self.log_dir or self.tmp
+        for attempt in range(5):
+            port = free_port()
+            self.master_uri = "http://127.0.0.1:%d" % port
+            self.env = dict(os.environ)
+            self.env.update({
+                "ROS_MASTER_URI": self.master_uri,
+                "ROS_HOME": self.tmp,
+                "ROS_LOG_DIR": os.path.join(self.tmp, "log"),
+                "ROS_HOSTNAME": "127.0.0.1",
+                "PYTHONPATH": os.pathsep.join(
+                    [GENERATED_MSGS, HERE] + [p for p in [os.environ.get("PYTHONPATH")] if p]),
+                "PYTHONUNBUFFERED": "1",
+            })
+            self.env.pop("ROS_IP", None)
+            log = open(os.path.join(self.log_dir, "roscore.log"), "ab")
+            self.master = subprocess.Popen(["roscore", "-p", str(port)], env=self.env, stdout=log,
+                                           stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                           start_new_session=True)
+            log.close()
+            if self._wait_for_master():
+                break
+            self._end(self.master)   # port taken meanwhile, or a slow start: try another port
+            self.master = None
+        else:
+            raise RigError("roscore did not answer; see %s/roscore.log" % self.log_dir)
+        if self.start_fake_on_enter:
+            self.start_fake()
+        return self
+
+    def down(self):
+        self.stop_fake()
+        if self.master is not None:
+            self._end(self.master)
+            self.master = None
+
+    # -- the fake ----------------------------------------------------------------
+    def start_fake(self, extra_args=None):
+        if self.fake is not None:
+            raise RigError("the fake is already running")
+        args = self.fake_args if extra_args is None else list(extra_args)
+        log = open(os.path.join(self.log_dir, "fake_jaco2.log"), "ab")
+        self.fake = subprocess.Popen([PYTHON, os.path.join(HERE, "fake_jaco2.py"), "--robot", self.robot] + args,
+                                     env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        log.close()
+        self._wait_for_fake(camera="--camera" in args)
+
+    def stop_fake(self, sig=signal.SIGTERM):
+        if self.fake is not None:
+            self._end(self.fake, sig)
+            self.fake = None
+
+    def restart_fake(self, sig=signal.SIGTERM, extra_args=None):
+        self.stop_fake(sig)
+        self.start_fake(extra_args)
+
+    # -- waiting ---------------------------------------------------------------------
+    def master_proxy(self):
+        return xmlrpc.client.ServerProxy(self.master_uri)
+
+    def _wait_for_master(self):
+        deadline = time.monotonic() + self.timeout_s
+        while time.monotonic() < deadline:
+            if self.master.poll() is not None:
+                return False
+            try:
+                code, _, _ = self.master_proxy().getSystemState("/rig")
+                # rosout registers itself: wait for it so that logging works from the start
+                if code == 1 and self._has_node("/rosout"):
+                    return True
+            except OSError:
+                pass
+            time.sleep(0.1)
+        return False
+
+    def _has_node(self, node):
+        code, _, state = self.master_proxy().getSystemState("/rig")
+        return code == 1 and any(node in nodes for _, nodes in state[0])
+
+    def _wait_for_fake(self, camera):
+        driver = "/%s_driver" % self.robot
+        needed_topics = [driver + "/out/joint_state", "/%s/follow_joint_trajectory/status" % self.robot,
+                         driver + "/fingers_action/finger_positions/status", "/fake_jaco2/true_joint_state"]
+        if camera:
+            needed_topics += ["/camera/image_raw", "/camera/camera_info"]
+        needed_services = [driver + "/in/stop", driver + "/in/start", driver + "/in/home_arm"]
+        deadline = time.monotonic() + self.timeout_s
+        missing = needed_topics + needed_services
+        while time.monotonic() < deadline:
+            if self.fake.poll() is not None:
+                raise RigError("fake_jaco2 exited with %s; see %s/fake_jaco2.log"
+                               % (self.fake.returncode, self.log_dir))
+            try:
+                code, _, state = self.master_proxy().getSystemState("/rig")
+                published = {topic for topic, _ in state[0]}
+                services = {service for service, _ in state[2]}
+                missing = [t for t in needed_topics if t not in published]
+                missing += [s for s in needed_services if s not in services]
+                if not missing:
+                    return
+            except OSError:
+                pass
+            time.sleep(0.1)
+        raise RigError("fake_jaco2 not ready after %.0f s, missing %s; see %s/fake_jaco2.log"
+                       % (self.timeout_s, missing, self.log_dir))
+
+    @staticmethod
+    def _end(process, sig=signal.SIGTERM):
+        """Ends a process the rig started, with its children (its own process group)."""
+        if process.poll() is None:
+            try:
+                os.killpg(process.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait(timeout=10)
+        # children left in the group (roscore's rosmaster, rosout) after the leader exited
+        try:
+            os.killpg(process.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def main(argv):
+    if "--" in argv:
+        split = argv.index("--")
+        argv, fake_args = argv[:split], argv[split + 1:]
+    else:
+        fake_args = []
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--up", action="store_true", help="start, print ROS_MASTER_URI, stay up until signalled")
+    mode.add_argument("--run", nargs=argparse.REMAINDER, metavar="CMD", help="run CMD inside the rig")
+    parser.add_argument("--no-fake", action="store_true", help="only the master")
+    parser.add_argument("--robot", default="j2n6s300")
+    options = parser.parse_args(argv[1:])
+
+    done = []
+
+    def on_signal(signum, _frame):
+        done.append(signum)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        with Rig(fake_args=fake_args, robot=options.robot, start_fake=not options.no_fake) as rig:
+            if options.up:
+                print("ROS_MASTER_URI=%s" % rig.master_uri, flush=True)
+                print("ROS_HOME=%s" % rig.tmp, flush=True)
+                print("# logs in %s; Ctrl-C or SIGTERM to stop" % rig.log_dir, file=sys.stderr, flush=True)
+                while True:
+                    time.sleep(3600)
+            else:
+                if not options.run:
+                    parser.error("--run needs a command")
+                return subprocess.call(options.run, env=rig.env)
+    except KeyboardInterrupt:
+        return 0
+    except RigError as error:
+        print("rig.py: %s" % error, file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
