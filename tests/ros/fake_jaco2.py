@@ -24,6 +24,7 @@ joints on /fake_jaco2/true_joint_state.
 Run with Debian's python: /usr/bin/python3 tests/ros/fake_jaco2.py --help
 """
 import argparse
+import collections
 import json
 import math
 import os
@@ -52,13 +53,15 @@ DEG = math.pi / 180.0
 class SimulatedArm:
     """Six actuators and three fingers integrated in continuous time.
 
-    Velocity commands (deg/s, as KinovaComm::setJointVelocities sends them) are
-    clamped to the Jaco2's maximum speeds and hold for VELOCITY_COMMAND_TIMEOUT_S:
-    the real arm needs them at 100 Hz and stops when they cease. `stopped` is
-    KinovaComm's software stop (in/stop): every motion command is ignored until
-    start. Thread-safe."""
+    Velocity commands (deg/s, as KinovaComm::setJointVelocities sends them) go to
+    a FIFO and each moves the arm for one 10 ms cycle of the arm's DSP, clamped to
+    the Jaco2's maximum speeds (kinova-ros README.md:217: the DSP loops every 10 ms,
+    faster publishing fills a buffer of 2000, slower publishing cannot reach the
+    requested speed). `stopped` is KinovaComm's software stop (in/stop): the FIFO
+    is erased and every motion command is ignored until start. Thread-safe."""
 
-    VELOCITY_COMMAND_TIMEOUT_S = 0.05     # assumption: the arm stops ~5 missed cycles after the last command
+    VELOCITY_CYCLE_S = 0.01               # README.md:217
+    VELOCITY_FIFO_SIZE = 2000             # README.md:217
     FINGER_SPEED_UNITS_S = 3400.0         # assumption: 0 -> 6800 (closed) in 2 s
     HOME_SPEED_DEG_S = (20.0, 20.0, 20.0, 30.0, 30.0, 30.0)   # assumption: moveHome's speed
     HOMED_TOLERANCE_DEG = 1.0
@@ -70,8 +73,9 @@ class SimulatedArm:
         self._t = clock()
         self._true_deg = np.array(start_deg, float)
         self._setpoint_deg = self._true_deg.copy()   # what getAngularCommand would give
-        self._command_deg_s = np.zeros(model.ARM_JOINTS)
-        self._command_until = 0.0
+        self._fifo = collections.deque()   # queued velocity commands, deg/s
+        self._cycle_deg_s = None           # the command being executed
+        self._cycle_end = 0.0
         self._homing = False
         self._fingers_units = np.zeros(model.FINGERS)
         self._finger_target_units = np.zeros(model.FINGERS)
@@ -99,8 +103,8 @@ class SimulatedArm:
             gap = self._home_targets_deg() - self._true_deg
             v = np.sign(gap) * np.array(self.HOME_SPEED_DEG_S)
             v[np.abs(gap) < 1e-9] = 0.0
-        elif now < self._command_until:
-            v = self._command_deg_s.copy()
+        elif self._cycle_deg_s is not None and now < self._cycle_end:
+            v = self._cycle_deg_s.copy()
         else:
             v = np.zeros(model.ARM_JOINTS)
         for j, (low, high) in enumerate(self._limits):
@@ -125,13 +129,22 @@ class SimulatedArm:
             if np.allclose(self._true_deg, targets, atol=1e-9):
                 self._homing = False
         elif not self._stopped:
-            active_until = min(now, self._command_until)
-            if active_until > t:
-                dt = active_until - t
-                self._setpoint_deg += self._command_deg_s * dt
-                self._true_deg += self._velocity_now_deg_s(t) * dt
+            cursor = t
+            while cursor < now:
+                if self._cycle_deg_s is None:
+                    if not self._fifo:
+                        break
+                    self._cycle_deg_s = self._fifo.popleft()
+                    self._cycle_end = cursor + self.VELOCITY_CYCLE_S
+                until = min(now, self._cycle_end)
+                dt = until - cursor
+                self._setpoint_deg += self._cycle_deg_s * dt
+                self._true_deg += self._velocity_now_deg_s(cursor) * dt
                 for j, (low, high) in enumerate(self._limits):
                     self._true_deg[j] = min(max(self._true_deg[j], low), high)
+                cursor = until
+                if cursor >= self._cycle_end:
+                    self._cycle_deg_s = None
         if not self._stopped:
             step = self.FINGER_SPEED_UNITS_S * (now - t)
             self._fingers_units += np.clip(self._finger_target_units - self._fingers_units, -step, step)
@@ -145,19 +158,23 @@ class SimulatedArm:
             self._advance(now)
             if self._stopped:
                 return False
+            if len(self._fifo) >= self.VELOCITY_FIFO_SIZE:
+                return False
             self._homing = False
-            self._command_deg_s = np.clip(np.asarray(velocity_deg_s, float)[:model.ARM_JOINTS],
-                                          -self._max_speed, self._max_speed)
-            self._command_until = now + self.VELOCITY_COMMAND_TIMEOUT_S
+            self._fifo.append(np.clip(np.asarray(velocity_deg_s, float)[:model.ARM_JOINTS],
+                                      -self._max_speed, self._max_speed))
             return True
+
+    def _erase_velocity_commands(self):
+        self._fifo.clear()
+        self._cycle_deg_s = None
 
     def stop(self):
         """KinovaComm::stopAPI: halts at once, erases what was queued."""
         with self._mutex:
             self._advance(self._clock())
             self._stopped = True
-            self._command_deg_s[:] = 0.0
-            self._command_until = 0.0
+            self._erase_velocity_commands()
             self._homing = False
             self._finger_target_units = self._fingers_units.copy()
             self._setpoint_deg = self._true_deg.copy()
@@ -210,8 +227,7 @@ class SimulatedArm:
                 angles[self._locked["index"]] = self._locked["at_deg"]
             self._true_deg = angles
             self._setpoint_deg = angles.copy()
-            self._command_deg_s[:] = 0.0
-            self._command_until = 0.0
+            self._erase_velocity_commands()
             self._homing = False
 
     def lock_joint(self, joint_number, at_deg, reading_deg=None):
@@ -274,22 +290,25 @@ class SimulatedArm:
 # ROS side
 # ---------------------------------------------------------------------------
 
-def run_periodic(name, rate_hz, step, is_shutdown):
-    """Calls step() at rate_hz on a daemon thread (drift-free; never bursts to catch up)."""
+def run_periodic(name, rate_hz, step, is_shutdown, catch_up_s=0.0):
+    """Calls step(tick_time) at rate_hz on a daemon thread, on a drift-free grid of
+    time.monotonic() tick times. A thread delayed by the machine (Python, a loaded
+    CPU) runs the missed ticks at once when catch_up_s > 0 (up to that much), as a
+    healthy real-time loop would have run them; otherwise it skips them."""
     period = 1.0 / rate_hz
 
     def loop():
-        next_t = time.monotonic()
+        tick = time.monotonic()
         while not is_shutdown():
             try:
-                step()
+                step(tick)
             except Exception:  # keep the node alive; say what broke
                 if not is_shutdown():
                     sys.stderr.write("fake_jaco2: %s failed:\n%s" % (name, traceback.format_exc()))
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:
-                next_t = time.monotonic()
+            tick += period
+            delay = tick - time.monotonic()
+            if delay < -max(period, catch_up_s):
+                tick = time.monotonic()
             elif delay > 0:
                 time.sleep(delay)
 
@@ -404,7 +423,7 @@ class FakeJaco2:
 
         down = rospy.is_shutdown
         run_periodic("status_timer", args.rate_hz, self.publish_status, down)
-        run_periodic("trajectory_replay", self.CONTROLLER_RATE_HZ, self.replay_step, down)
+        run_periodic("trajectory_replay", self.CONTROLLER_RATE_HZ, self.replay_step, down, catch_up_s=1.0)
         run_periodic("controller_state", self.CONTROLLER_STATE_RATE_HZ, self.publish_controller_state, down)
         run_periodic("true_state", args.true_rate_hz, self.publish_true_state, down)
         run_periodic("action_watchdog", 1.0 / self.WATCHDOG_PERIOD_S, self.watchdog, down)
@@ -421,7 +440,7 @@ class FakeJaco2:
                       robot, " with camera" if args.camera else "", args.rate_hz)
 
     # ------------------------------------------------------------------ driver
-    def publish_status(self):
+    def publish_status(self, _tick=None):
         """KinovaArm::statusTimer -> publishJointAngles, publishFingerPosition."""
         if self.silenced:
             return
@@ -561,14 +580,14 @@ class FakeJaco2:
         rospy.loginfo("Trajectory controller Receive trajectory with points number: %d",
                       len(trajectory.points))
 
-    def replay_step(self):
-        """JointTrajectoryController::pub_joint_vel at 100 Hz."""
+    def replay_step(self, tick):
+        """JointTrajectoryController::pub_joint_vel at 100 Hz (times from the tick grid)."""
         with self.replay_mutex:
             if not self.replay_running:
                 return
             if self.replay_index < len(self.replay_velocities_deg_s):
                 velocity = self.replay_velocities_deg_s[self.replay_index]
-                elapsed = time.monotonic() - self.replay_started
+                elapsed = tick - self.replay_started
                 if elapsed >= self.replay_points[self.replay_index].time_from_start.to_sec():
                     self.replay_index += 1
             else:
@@ -581,7 +600,7 @@ class FakeJaco2:
             msg = self.msgs["JointVelocity"](*([float(v) for v in velocity] + [0.0]))
             self.pub_velocity.publish(msg)
 
-    def publish_controller_state(self):
+    def publish_controller_state(self, _tick=None):
         """JointTrajectoryController::update_state at 10 Hz (desired = angular command,
         desired.velocities left at zero, as in the source)."""
         if self.silenced:
@@ -715,7 +734,7 @@ class FakeJaco2:
                     self.active_goal.set_aborted()
                     self.active_goal = None
 
-    def watchdog(self):
+    def watchdog(self, _tick=None):
         """JointTrajectoryActionController::watchdog (1 Hz)."""
         rospy = self.rospy
         with self.server_lock:
@@ -734,7 +753,7 @@ class FakeJaco2:
             self.active_goal = None
 
     # ---------------------------------------------------------- trainer channel
-    def publish_true_state(self):
+    def publish_true_state(self, _tick=None):
         truth = self.arm.truth()
         msg = self.msgs["JointState"]()
         msg.header.stamp = self.rospy.Time.now()
@@ -808,7 +827,7 @@ class FakeJaco2:
         info.R = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
         info.P = [float(v) for v in np.hstack([nominal_k, np.zeros((3, 1))]).ravel()]
 
-        def frame():
+        def frame(_tick):
             angles_deg = self.arm.truth()["angles_deg"]   # the TRUE joints, never the encoders
             stamp = rospy.Time.now()
             pixels = renderer.render(angles_deg)

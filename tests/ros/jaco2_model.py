@@ -234,6 +234,7 @@ class Renderer:
 
     def __init__(self, scene, seed=0):
         import cv2  # only the camera needs OpenCV
+        cv2.setNumThreads(1)   # frames are small; a thread pool only competes with the node's loops
         self.cv2 = cv2
         self.scene = scene
         self.rng = np.random.default_rng(seed)
