@@ -444,11 +444,12 @@ class FakeJaco2:
         """KinovaArm::statusTimer -> publishJointAngles, publishFingerPosition."""
         if self.silenced:
             return
+        stamp = self.rospy.Time.now()
         reading = self.arm.read()
         angles = reading["angles_deg"]
         fingers = reading["fingers_units"]
         msg = self.msgs["JointState"]()
-        msg.header.stamp = self.rospy.Time.now()
+        msg.header.stamp = stamp
         msg.name = self.arm_joint_names + self.finger_names + self.finger_tip_names
         finger_rad = [float(u) * model.FINGER_DEG_PER_UNIT * DEG for u in fingers]
         tips = [0.0] * len(self.finger_tip_names)
@@ -605,9 +606,10 @@ class FakeJaco2:
         desired.velocities left at zero, as in the source)."""
         if self.silenced:
             return
+        stamp = self.rospy.Time.now()
         reading = self.arm.read()
         msg = self.msgs["Feedback"]()
-        msg.header.stamp = self.rospy.Time.now()
+        msg.header.stamp = stamp
         msg.header.frame_id = "root"
         msg.joint_names = list(self.arm_joint_names)
         desired = [float(a) * DEG for a in reading["setpoint_deg"]]
@@ -754,9 +756,9 @@ class FakeJaco2:
 
     # ---------------------------------------------------------- trainer channel
     def publish_true_state(self, _tick=None):
-        truth = self.arm.truth()
         msg = self.msgs["JointState"]()
         msg.header.stamp = self.rospy.Time.now()
+        truth = self.arm.truth()
         msg.name = self.arm_joint_names + self.finger_names
         msg.position = ([float(a) * DEG for a in truth["angles_deg"]]
                         + [float(u) * model.FINGER_DEG_PER_UNIT * DEG for u in truth["fingers_units"]])
@@ -828,8 +830,8 @@ class FakeJaco2:
         info.P = [float(v) for v in np.hstack([nominal_k, np.zeros((3, 1))]).ravel()]
 
         def frame(_tick):
+            stamp = rospy.Time.now()   # before reading the joints: a frame shows joints at or after its stamp
             angles_deg = self.arm.truth()["angles_deg"]   # the TRUE joints, never the encoders
-            stamp = rospy.Time.now()
             pixels = renderer.render(angles_deg)
             image = Image()
             image.header.stamp = stamp

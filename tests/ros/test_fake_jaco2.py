@@ -92,6 +92,21 @@ class Recorder:
         with self.lock:
             return self.items[-1][1] if self.items else None
 
+    def fresh(self, predicate=lambda m: True, timeout=3.0):
+        """The first message STAMPED after this call (header.stamp > ROS time now) for
+        which predicate holds, or None. Receipt order across topics is not send order;
+        stamps tell what was measured after an acknowledged command."""
+        since = rospy.Time.now()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                items = list(self.items)
+            for _, m in items:
+                if m.header.stamp > since and predicate(m):
+                    return m
+            time.sleep(0.01)
+        return None
+
     def wait(self, predicate=lambda m: True, timeout=3.0, after=None):
         deadline = time.monotonic() + timeout
         after = time.monotonic() if after is None else after
@@ -168,8 +183,9 @@ class Client:
         return rospy.ServiceProxy(DRIVER + "/" + name, msg[srv_type])()
 
     # -- state --------------------------------------------------------------------
-    def true_deg(self, after=None):
-        m = self.truth.wait(timeout=2.0, after=after) if after is not None else self.truth.latest()
+    def true_deg(self, fresh=False):
+        """TRUE arm angles, deg: the latest, or (fresh) the first measured after this call."""
+        m = self.truth.fresh(timeout=2.0) if fresh else self.truth.latest()
         return np.array(m.position[:6]) / DEG
 
     def true_samples(self, t0, t1=None):
@@ -181,13 +197,31 @@ class Client:
                             np.array(m.velocity[:6]) / DEG))
         return out
 
-    def wait_still(self, timeout=3.0):
+    def wait_still(self, timeout=3.0, samples=5):
+        """True once `samples` consecutive TRUE states, stamped after this call, show
+        the arm standing still."""
+        since = rospy.Time.now()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            m = self.truth.wait(timeout=1.0, after=time.monotonic())
-            if m is not None and np.all(np.abs(m.velocity[:6]) < 1e-9):
+            fresh = [m for _, m in self.truth.since(time.monotonic() - 1.0) if m.header.stamp > since]
+            tail = fresh[-samples:]
+            if len(tail) == samples and all(np.all(np.abs(m.velocity[:6]) < 1e-9) for m in tail) \
+                    and np.ptp([m.position[:6] for m in tail], axis=0).max() < 1e-12:
                 return True
+            time.sleep(0.02)
         return False
+
+    def wait_true(self, predicate, timeout=3.0):
+        """The first TRUE angles (deg) stamped after this call for which predicate holds, or None."""
+        since = rospy.Time.now()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for _, m in self.truth.since(time.monotonic() - 0.5):
+                q = np.array(m.position[:6]) / DEG
+                if m.header.stamp > since and predicate(q):
+                    return q
+            time.sleep(0.02)
+        return None
 
     def reset(self):
         """A known state: no goal, arm started, nothing locked or silenced, at home."""
@@ -303,7 +337,7 @@ class FakeJaco2Test(unittest.TestCase):
         target[3] = -200.0
         c.control_ok(set_joints_deg=list(target))
         t0 = time.monotonic()
-        m = c.joint_state.wait(after=t0 + 0.05)
+        m = c.joint_state.fresh()
         self.assertAlmostEqual(m.position[0], 400.0 * DEG, delta=0.001)
         self.assertAlmostEqual(m.position[3], -200.0 * DEG, delta=0.001)
         refused = c.control(set_joints_deg=[275.0, 20.0, 57.0, 240.0, 82.0, 75.0])   # joint 2 below 47
@@ -343,7 +377,7 @@ class FakeJaco2Test(unittest.TestCase):
         moving = stamps[np.abs(np.array([v for _, _, v in samples])).max(axis=1) > 0]
         self.assertAlmostEqual(moving[-1] - moving[0], 1.8, delta=0.1)
         # trajectory_controller/state: actual = the encoders, in radians, 6 arm joints
-        s = c.controller_state.wait(after=time.monotonic())
+        s = c.controller_state.fresh()
         self.assertEqual(list(s.joint_names), ARM_JOINTS)
         np.testing.assert_allclose(np.array(s.actual.positions) / DEG, final, atol=0.06)
 
@@ -500,7 +534,7 @@ class FakeJaco2Test(unittest.TestCase):
         c = self.c
         ack = c.control_ok(lock={"joint": 3, "at_deg": 50.0, "reading_deg": 123.0})
         self.assertEqual(ack["reading_deg"], 123.0)
-        start_truth = c.true_deg(after=time.monotonic())
+        start_truth = c.true_deg(fresh=True)
         self.assertAlmostEqual(start_truth[2], 50.0, places=9)
         encoder_start = start_truth.copy()
         encoder_start[2] = 123.0
@@ -514,16 +548,16 @@ class FakeJaco2Test(unittest.TestCase):
         readings = np.array([m.position[2] for _, m in c.joint_state.since(t0)]) / DEG
         self.assertGreater(len(readings), 8)
         np.testing.assert_allclose(readings, 123.0, atol=1e-9)    # dead encoder: constant, no noise
-        s = c.controller_state.wait(after=time.monotonic())
+        s = c.controller_state.fresh()
         self.assertAlmostEqual(s.actual.positions[2] / DEG, 123.0, places=6)
         # the dead reading is random when not given, and never the true angle
         ack = c.control_ok(lock={"joint": 3, "at_deg": 50.0})
         self.assertGreaterEqual(abs(ack["reading_deg"] - 50.0), 5.0)
         self.assertTrue(19.0 <= ack["reading_deg"] <= 341.0)
-        m = c.joint_state.wait(after=time.monotonic())
+        m = c.joint_state.fresh()
         self.assertAlmostEqual(m.position[2] / DEG, ack["reading_deg"], places=6)
         c.control_ok(unlock=True)
-        m = c.joint_state.wait(after=time.monotonic() + 0.05)
+        m = c.joint_state.fresh()
         self.assertAlmostEqual(m.position[2] / DEG, 50.0, delta=0.06)
 
     # ---------------------------------------------------------------- silence
@@ -545,7 +579,7 @@ class FakeJaco2Test(unittest.TestCase):
         self.assertStatus(c.trajectory, self.S.ABORTED)
         self.assertTrue(4.8 < waited < 7.2, "aborted %.2f s after the state fell silent" % waited)
         c.control_ok(silence=False)
-        self.assertIsNotNone(c.joint_state.wait(after=time.monotonic(), timeout=1.0))
+        self.assertIsNotNone(c.joint_state.fresh(timeout=1.0))
 
     # ---------------------------------------------------------- trainer goals
     def test_reject_next_goal_and_abort_active(self):
@@ -594,7 +628,7 @@ class FakeJaco2Test(unittest.TestCase):
         self.assertGreater(took, 1.2, "fingers closed in %.2f s" % took)
         r = c.fingers.get_result().fingers
         np.testing.assert_allclose([r.finger1, r.finger2, r.finger3], [6000, 6000, 5000], atol=64)
-        m = c.joint_state.wait(after=time.monotonic() + 0.2)
+        m = c.joint_state.fresh()
         fingers_rad = np.array(m.position[6:9])
         np.testing.assert_allclose(fingers_rad, np.array([6000, 6000, 5000]) * 80.0 / 6800.0 * DEG, atol=0.02)
         np.testing.assert_allclose(m.position[9:12], 0.0)   # finger tips: always 0
@@ -608,8 +642,8 @@ class FakeJaco2Test(unittest.TestCase):
         answer = c.call("in/home_arm", "HomeArm")
         self.assertEqual(answer.homearm_result, "KINOVA ARM HAS BEEN RETURNED HOME")
         self.assertGreaterEqual(time.monotonic() - t0, 1.0)   # homeArm sleeps 1 s before moveHome
-        self.assertTrue(c.wait_still(timeout=4.0))
-        np.testing.assert_allclose(c.true_deg(), HOME, atol=1e-6)
+        self.assertIsNotNone(c.wait_true(lambda q: np.abs(q - HOME).max() < 1e-6, timeout=4.0), "not home")
+        self.assertTrue(c.wait_still())
         samples = c.true_samples(t0)
         speeds = np.abs(np.array([v for _, _, v in samples])).max(axis=0)
         self.assertTrue(np.all(speeds <= np.array(model.VELOCITY_LIMITS_DEG_S)), speeds)
@@ -621,8 +655,9 @@ class FakeJaco2Test(unittest.TestCase):
         np.testing.assert_allclose(c.true_deg(), away, atol=1e-9)
 
     # ------------------------------------------------------------------ camera
-    def frame_after(self, t):
-        m = self.c.images.wait(after=t + 0.05, timeout=3.0)
+    def fresh_frame(self):
+        """A frame rendered from joints read after this call."""
+        m = self.c.images.fresh(timeout=3.0)
         self.assertIsNotNone(m, "no camera frame")
         return np.frombuffer(m.data, np.uint8).reshape(m.height, m.width)
 
@@ -676,24 +711,22 @@ class FakeJaco2Test(unittest.TestCase):
         for name, q in (("home", HOME), ("above A", above_a), ("A", at_a), ("above B", above_b), ("B", at_b)):
             with self.subTest(pose=name):
                 c.control_ok(set_joints_deg=[float(v) for v in q])
-                t = time.monotonic()
-                truth = c.true_deg(after=t)
+                truth = c.true_deg(fresh=True)
                 view = scene.tag_view(truth)
                 self.assertTrue(view["visible"], "%s: the model says the tag is not in view" % name)
-                self.assertTagAt(self.frame_after(t), view["corners_px"])
+                self.assertTagAt(self.fresh_frame(), view["corners_px"])
 
     def test_camera_renders_the_true_joints_not_the_encoders(self):
         c = self.c
         scene = model.Scene()
         # joint 3 seized at 50 deg while its encoder still says home's 57.41
         c.control_ok(lock={"joint": 3, "at_deg": 50.0, "reading_deg": float(HOME[2])})
-        t = time.monotonic()
-        truth = c.true_deg(after=t)
-        encoders = np.array(c.joint_state.wait(after=t).position[:6]) / DEG
+        truth = c.true_deg(fresh=True)
+        encoders = np.array(c.joint_state.fresh().position[:6]) / DEG
         self.assertAlmostEqual(encoders[2], HOME[2], places=6)
         true_view, encoder_view = scene.tag_view(truth), scene.tag_view(encoders)
         self.assertGreater(np.abs(true_view["corners_px"] - encoder_view["corners_px"]).max(), 10.0)
-        self.assertTagAt(self.frame_after(t), true_view["corners_px"])
+        self.assertTagAt(self.fresh_frame(), true_view["corners_px"])
 
     def test_no_tag_when_it_faces_away(self):
         c = self.c
@@ -702,7 +735,7 @@ class FakeJaco2Test(unittest.TestCase):
         away[5] += 180.0   # turn the hand: the plate now faces away from the camera
         self.assertFalse(scene.tag_view(away)["facing"])
         c.control_ok(set_joints_deg=list(away))
-        self.assertEqual(self.detect(self.frame_after(time.monotonic())), {})
+        self.assertEqual(self.detect(self.fresh_frame()), {})
 
 
 class ZRestartTest(unittest.TestCase):
@@ -724,7 +757,7 @@ class ZRestartTest(unittest.TestCase):
                 time.sleep(0.05)
         time.sleep(0.5)   # and for it to connect to our goal/cancel publishers
         t0 = time.monotonic()
-        self.assertIsNotNone(c.joint_state.wait(after=t0, timeout=5.0), "no joint state after restart")
+        self.assertIsNotNone(c.joint_state.fresh(timeout=5.0), "no joint state after restart")
         c.reset()
         start = c.true_deg()
         c.trajectory.send_goal(Client.goal(start, [start + [20.0, 0, 0, 0, 0, 0]], [2.0]))
