@@ -25,9 +25,11 @@ Run with Debian's python: /usr/bin/python3 tests/ros/fake_jaco2.py --help
 """
 import argparse
 import collections
+import faulthandler
 import json
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -42,6 +44,8 @@ sys.path.insert(0, os.path.abspath(GENERATED_MSGS))
 import numpy as np  # noqa: E402
 
 import jaco2_model as model  # noqa: E402
+
+faulthandler.register(signal.SIGUSR1)   # `kill -USR1 <pid>` prints every thread's stack
 
 DEG = math.pi / 180.0
 
@@ -317,6 +321,23 @@ def run_periodic(name, rate_hz, step, is_shutdown, catch_up_s=0.0):
     return thread
 
 
+READY_PARAM = "/fake_jaco2/ready_pid"
+EXIT_GRACE_S = 3.0
+
+
+def install_signal_handlers(rospy):
+    """SIGTERM/SIGINT end the node. rospy's own handler shuts down from inside the
+    signal, which deadlocks when the main thread is in the middle of a call to the
+    master; here the shutdown runs on its own thread, and the process exits
+    EXIT_GRACE_S later whatever happens."""
+    def on_signal(signum, _frame):
+        threading.Thread(target=rospy.signal_shutdown, args=("signal %d" % signum,), daemon=True).start()
+        threading.Timer(EXIT_GRACE_S, os._exit, args=(128 + signum,)).start()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+
 def sets_equal(a, b):
     """joint_trajectory_action_server.cpp's setsEqual: same size, each name exactly once in the other."""
     return len(a) == len(b) and all(b.count(x) == 1 for x in a) and all(a.count(x) == 1 for x in b)
@@ -361,7 +382,8 @@ class FakeJaco2:
         self.silenced = False
         self.reject_next_goal = None
 
-        rospy.init_node("%s_driver" % robot, anonymous=False, disable_signals=False)
+        rospy.init_node("%s_driver" % robot, anonymous=False, disable_signals=True)
+        install_signal_handlers(rospy)
         for name, value in (("robot_type", robot), ("robot_name", robot),
                             ("status_interval_seconds", 1.0 / args.rate_hz)):
             rospy.set_param(driver + "/" + name, value)
@@ -371,7 +393,9 @@ class FakeJaco2:
         self.pub_joint_angles = rospy.Publisher(driver + "/out/joint_angles", JointAngles, queue_size=2)
         self.pub_joint_command = rospy.Publisher(driver + "/out/joint_command", JointAngles, queue_size=2)
         self.pub_finger_position = rospy.Publisher(driver + "/out/finger_position", FingerPosition, queue_size=2)
-        rospy.Subscriber(driver + "/in/joint_velocity", JointVelocity, self.on_joint_velocity, queue_size=1)
+        # kinova subscribes with a queue of 1; this Python node can stall for longer than its C++
+        # spinner, so it keeps a few more rather than lose distance (each command is 10 ms of motion)
+        rospy.Subscriber(driver + "/in/joint_velocity", JointVelocity, self.on_joint_velocity, queue_size=20)
         rospy.Service(driver + "/in/stop", Stop, self.on_stop)
         rospy.Service(driver + "/in/start", Start, self.on_start)
         rospy.Service(driver + "/in/home_arm", HomeArm, self.on_home_arm)
@@ -421,7 +445,7 @@ class FakeJaco2:
         self.pub_control_ack = rospy.Publisher("/fake_jaco2/control_ack", String, queue_size=20)
         rospy.Subscriber("/fake_jaco2/control", String, self.on_control, queue_size=20)
 
-        down = rospy.is_shutdown
+        down = rospy.core.is_shutdown_requested
         run_periodic("status_timer", args.rate_hz, self.publish_status, down)
         run_periodic("trajectory_replay", self.CONTROLLER_RATE_HZ, self.replay_step, down, catch_up_s=1.0)
         run_periodic("controller_state", self.CONTROLLER_STATE_RATE_HZ, self.publish_controller_state, down)
@@ -436,6 +460,7 @@ class FakeJaco2:
             time.sleep(0.02)
         self.fingers_server.start()
         self.trajectory_server.start()
+        rospy.set_param(READY_PARAM, os.getpid())   # rig.py waits for this
         rospy.loginfo("fake_jaco2 ready: %s driver%s, joint states at %.1f Hz",
                       robot, " with camera" if args.camera else "", args.rate_hz)
 
@@ -469,7 +494,10 @@ class FakeJaco2:
         return msg
 
     def on_joint_velocity(self, msg):
-        """KinovaArm::jointVelocityCallback: deg/s, ignored while stopped."""
+        """KinovaArm::jointVelocityCallback: deg/s, ignored while stopped. The replay's own
+        commands (published for observers) were already handed to the arm in-process."""
+        if msg._connection_header.get("callerid") == self.rospy.get_name():
+            return
         self.arm.command_velocity([msg.joint1, msg.joint2, msg.joint3, msg.joint4, msg.joint5, msg.joint6])
 
     def on_stop(self, _request):
@@ -598,6 +626,9 @@ class FakeJaco2:
                 self.replay_index = 0
                 self.replay_running = False
         if velocity is not None:
+            # the controller publishes on <driver>/in/joint_velocity, which the driver's own
+            # subscriber feeds to the arm: here handed over in-process, and published for observers
+            self.arm.command_velocity(velocity)
             msg = self.msgs["JointVelocity"](*([float(v) for v in velocity] + [0.0]))
             self.pub_velocity.publish(msg)
 
@@ -845,7 +876,7 @@ class FakeJaco2:
             pub_image.publish(image)
             pub_info.publish(info)
 
-        run_periodic("camera", self.args.camera_rate_hz, frame, rospy.is_shutdown)
+        run_periodic("camera", self.args.camera_rate_hz, frame, rospy.core.is_shutdown_requested)
 
 
 def parse_vector(text, length):
@@ -889,7 +920,12 @@ def main(argv):
     args = parse_args(argv)
     FakeJaco2(args)
     import rospy
-    rospy.spin()
+    while not rospy.core.is_shutdown_requested():   # a signal, or the master replaced us
+        time.sleep(0.1)
+    deadline = time.monotonic() + EXIT_GRACE_S
+    while not rospy.core.is_shutdown() and time.monotonic() < deadline:   # unregistering
+        time.sleep(0.05)
+    os._exit(0)   # do not wait for library threads
 
 
 if __name__ == "__main__":

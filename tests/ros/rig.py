@@ -124,9 +124,12 @@ class Rig:
         self._wait_for_fake(camera="--camera" in args)
 
     def stop_fake(self, sig=signal.SIGTERM):
-        if self.fake is not None:
-            self._end(self.fake, sig)
-            self.fake = None
+        """Ends the fake with `sig` (SIGKILL after 10 s). Returns its exit status, or None."""
+        if self.fake is None:
+            return None
+        status = self._end(self.fake, sig)
+        self.fake = None
+        return status
 
     def restart_fake(self, sig=signal.SIGTERM, extra_args=None):
         self.stop_fake(sig)
@@ -174,6 +177,10 @@ class Rig:
                 services = {service for service, _ in state[2]}
                 missing = [t for t in needed_topics if t not in published]
                 missing += [s for s in needed_services if s not in services]
+                # the fake sets its pid there once it is fully up (after all registrations)
+                code, _, ready_pid = self.master_proxy().getParam("/rig", "/fake_jaco2/ready_pid")
+                if code != 1 or ready_pid != self.fake.pid:
+                    missing.append("/fake_jaco2/ready_pid = %d" % self.fake.pid)
                 if not missing:
                     return
             except OSError:
@@ -200,6 +207,7 @@ class Rig:
             os.killpg(process.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+        return process.returncode
 
 
 def main(argv):

@@ -745,6 +745,10 @@ class ZRestartTest(unittest.TestCase):
     def test_killed_fake_restarts_and_stop_aborts_goals_when_asked(self):
         c = Client.instance
         from actionlib_msgs.msg import GoalStatus as S
+        t0 = time.monotonic()
+        self.assertEqual(RIG.stop_fake(signal.SIGTERM), 0)
+        self.assertLess(time.monotonic() - t0, 3.0, "SIGTERM took %.1f s" % (time.monotonic() - t0))
+        RIG.start_fake(["--camera"])
         RIG.restart_fake(signal.SIGKILL, extra_args=["--stop-aborts-goals", "--seed", "8"])
         t_restart = rospy.Time.now()
         c.connect()
