@@ -370,9 +370,8 @@ class FakeJaco2:
             raise SystemExit("fake_jaco2: only 6-joint, 3-finger robots (like j2n6s300) are simulated, not %r" % robot)
         self.robot = robot
         driver = "/%s_driver" % robot
-        seeds = np.random.SeedSequence(args.seed).spawn(3)
+        seeds = np.random.SeedSequence(args.seed).spawn(2)   # arm, camera
         self.arm = SimulatedArm(args.start_deg, args.noise_deg, np.random.default_rng(seeds[0]))
-        self.status_rng = np.random.default_rng(seeds[1])
 
         # Names as kinova_arm.cpp builds them: tf_prefix_ = robot name + "_".
         self.arm_joint_names = ["%s_joint_%d" % (robot, i + 1) for i in range(model.ARM_JOINTS)]
@@ -388,7 +387,7 @@ class FakeJaco2:
                             ("status_interval_seconds", 1.0 / args.rate_hz)):
             rospy.set_param(driver + "/" + name, value)
 
-        # kinova_arm.cpp: publishers (queue 2), subscriber in/joint_velocity (queue 1), services.
+        # kinova_arm.cpp: publishers (queue 2), subscriber in/joint_velocity, services.
         self.pub_joint_state = rospy.Publisher(driver + "/out/joint_state", JointState, queue_size=2)
         self.pub_joint_angles = rospy.Publisher(driver + "/out/joint_angles", JointAngles, queue_size=2)
         self.pub_joint_command = rospy.Publisher(driver + "/out/joint_command", JointAngles, queue_size=2)
@@ -452,7 +451,7 @@ class FakeJaco2:
         run_periodic("true_state", args.true_rate_hz, self.publish_true_state, down)
         run_periodic("action_watchdog", 1.0 / self.WATCHDOG_PERIOD_S, self.watchdog, down)
         if args.camera:
-            self.start_camera(seeds[2])
+            self.start_camera(seeds[1])
 
         # As the real action server: start once the controller state has been heard.
         deadline = time.monotonic() + 10.0

@@ -60,7 +60,7 @@ def setUpModule():
     from kinova_msgs.msg import (FingerPosition, JointAngles, JointVelocity, SetFingersPositionAction,
                                  SetFingersPositionGoal)
     from kinova_msgs.srv import HomeArm, Start, Stop
-    msg.update(locals())
+    msg.update(locals())   # the message classes above, by name (imported once rospy can be found)
     rospy.init_node("test_fake_jaco2", anonymous=True, disable_signals=True)
     Client.instance = Client()
 
@@ -269,9 +269,6 @@ class Client:
         return goal
 
 
-GoalStatus = None
-
-
 def status_name(code):
     from actionlib_msgs.msg import GoalStatus as S
     return {getattr(S, n): n for n in dir(S) if n.isupper() and isinstance(getattr(S, n), int)}.get(code, code)
@@ -358,7 +355,7 @@ class FakeJaco2Test(unittest.TestCase):
         w2 = start + [25.0, -5.0, 20.0, 35.0, -5.0, 10.0]
         times = [1.0, 1.8]
         t0 = time.monotonic()
-        state, result = self.run_goal(Client.goal(start, [w1, w2], times))
+        self.run_goal(Client.goal(start, [w1, w2], times))
         self.assertStatus(c.trajectory, self.S.SUCCEEDED)
         samples = c.true_samples(t0)
         final = c.true_deg()
@@ -413,7 +410,7 @@ class FakeJaco2Test(unittest.TestCase):
                     ["joint_%d" % i for i in range(1, 7)]]           # no robot prefix
         for names in bad_sets:
             goal = Client.goal(start, [start + 5.0], [0.5], names=names)
-            state, result = self.run_goal(goal, timeout=3.0)
+            self.run_goal(goal, timeout=3.0)
             self.assertStatus(c.trajectory, self.S.REJECTED)
             # kinova-ros rejects with neither a result nor a text
             self.assertEqual(c.trajectory.get_goal_status_text(), "")
@@ -439,7 +436,7 @@ class FakeJaco2Test(unittest.TestCase):
         goal = Client.goal(start, [start + 5.0], [0.5])
         for p in goal.trajectory.points:
             p.velocities = []
-        state, result = self.run_goal(goal, timeout=3.0)
+        _, result = self.run_goal(goal, timeout=3.0)
         self.assertStatus(c.trajectory, self.S.ABORTED)
         self.assertIn("velocities", result.error_string)
 
@@ -586,7 +583,7 @@ class FakeJaco2Test(unittest.TestCase):
         c = self.c
         start = c.true_deg()
         c.control_ok(reject_next_goal="planner says no")
-        state, result = self.run_goal(Client.goal(start, [start + 5.0], [0.5]), timeout=3.0)
+        _, result = self.run_goal(Client.goal(start, [start + 5.0], [0.5]), timeout=3.0)
         self.assertStatus(c.trajectory, self.S.REJECTED)
         self.assertEqual(result.error_string, "planner says no")
         self.assertEqual(c.trajectory.get_goal_status_text(), "planner says no")
@@ -736,6 +733,41 @@ class FakeJaco2Test(unittest.TestCase):
         self.assertFalse(scene.tag_view(away)["facing"])
         c.control_ok(set_joints_deg=list(away))
         self.assertEqual(self.detect(self.fresh_frame()), {})
+
+
+class ModelTest(unittest.TestCase):
+    """The fake's kinematics and camera world (no ROS)."""
+
+    def test_forward_kinematics_matches_kinovas_home(self):
+        tool = model.base_from_tool(model.HOME_DEG)
+        # jaco2.md's check values for Kinova's home (tool frame in the base frame)
+        np.testing.assert_allclose(tool[:3, 3], [0.2128, -0.2567, 0.5069], atol=0.001)
+        np.testing.assert_allclose(tool[:3, :3], [[0.4357, -0.0529, 0.8985],
+                                                  [0.8792, -0.1889, -0.4375],
+                                                  [0.1928, 0.9806, -0.0358]], atol=0.001)
+
+    def test_tool_down_poses_reach_a_and_b(self):
+        above_a = model.solve_tool_down((0.16, -0.25, 0.12), model.HOME_DEG)
+        for target in ((0.16, -0.25, 0.02), (-0.16, -0.25, 0.02)):
+            q = model.solve_tool_down(target, above_a)
+            tool = model.base_from_tool(q)
+            np.testing.assert_allclose(tool[:3, 3], target, atol=1e-6)
+            np.testing.assert_allclose(tool[:3, 2], [0, 0, -1], atol=1e-6)
+
+    def test_tag_in_view_along_the_task_path(self):
+        """Home -> above A -> A -> above A -> above B -> B, straight in joint space."""
+        scene = model.Scene()
+        above_a = model.solve_tool_down((0.16, -0.25, 0.12), model.HOME_DEG)
+        at_a = model.solve_tool_down((0.16, -0.25, 0.02), above_a)
+        above_b = model.solve_tool_down((-0.16, -0.25, 0.12), above_a)
+        at_b = model.solve_tool_down((-0.16, -0.25, 0.02), above_b)
+        legs = [HOME, above_a, at_a, above_a, above_b, at_b]
+        for q0, q1 in zip(legs[:-1], legs[1:]):
+            for s in np.linspace(0.0, 1.0, 21):
+                view = scene.tag_view(q0 + s * (q1 - q0))
+                self.assertTrue(view["visible"])
+                self.assertLess(view["view_angle_deg"], 60.0)
+                self.assertTrue(0.45 < view["distance_m"] < 0.75, view["distance_m"])
 
 
 class ZRestartTest(unittest.TestCase):
