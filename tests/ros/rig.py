@@ -20,7 +20,9 @@ temporary directory; nothing touches ~/.ros or another master. Only the
 processes the rig started (their process groups) are ended.
 """
 import argparse
+import atexit
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -46,12 +48,14 @@ def free_port():
 
 
 class Rig:
-    def __init__(self, fake_args=(), robot="j2n6s300", start_fake=True, timeout_s=30.0, log_dir=None):
+    def __init__(self, fake_args=(), robot="j2n6s300", start_fake=True, timeout_s=30.0,
+                 keep_logs=bool(os.environ.get("VLINK_ROS_RIG_KEEP_LOGS"))):
         self.fake_args = list(fake_args)
         self.robot = robot
         self.start_fake_on_enter = start_fake
         self.timeout_s = timeout_s
-        self.log_dir = log_dir
+        self.keep_logs = keep_logs   # else the temporary ROS_HOME (with the logs) goes at down()
+        self.log_dir = None
         self.tmp = None
         self.master = None
         self.fake = None
@@ -75,7 +79,8 @@ class Rig:
         if not os.path.isdir(os.path.join(GENERATED_MSGS, "kinova_msgs")):
             raise RigError("generated messages missing in %s: run tests/ros/setup.sh first" % GENERATED_MSGS)
         self.tmp = tempfile.mkdtemp(prefix="vlink-ros-rig-")
-        self.log_dir = self.log_dir or self.tmp
+        self.log_dir = self.tmp
+        atexit.register(self.down)   # also when a test run is interrupted
         for attempt in range(5):
             port = free_port()
             self.master_uri = "http://127.0.0.1:%d" % port
@@ -100,7 +105,7 @@ class Rig:
             self._end(self.master)   # port taken meanwhile, or a slow start: try another port
             self.master = None
         else:
-            raise RigError("roscore did not answer; see %s/roscore.log" % self.log_dir)
+            raise RigError("roscore did not answer; roscore.log ends:\n%s" % self.log_tail("roscore.log"))
         if self.start_fake_on_enter:
             self.start_fake()
         return self
@@ -110,6 +115,16 @@ class Rig:
         if self.master is not None:
             self._end(self.master)
             self.master = None
+        if self.tmp is not None and not self.keep_logs:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            self.tmp = None
+
+    def log_tail(self, name, lines=15):
+        try:
+            with open(os.path.join(self.log_dir, name), errors="replace") as f:
+                return "".join(f.readlines()[-lines:])
+        except OSError:
+            return "(no %s)" % name
 
     # -- the fake ----------------------------------------------------------------
     def start_fake(self, extra_args=None):
@@ -169,8 +184,8 @@ class Rig:
         missing = needed_topics + needed_services
         while time.monotonic() < deadline:
             if self.fake.poll() is not None:
-                raise RigError("fake_jaco2 exited with %s; see %s/fake_jaco2.log"
-                               % (self.fake.returncode, self.log_dir))
+                raise RigError("fake_jaco2 exited with %s; fake_jaco2.log ends:\n%s"
+                               % (self.fake.returncode, self.log_tail("fake_jaco2.log")))
             try:
                 code, _, state = self.master_proxy().getSystemState("/rig")
                 published = {topic for topic, _ in state[0]}
@@ -186,8 +201,8 @@ class Rig:
             except OSError:
                 pass
             time.sleep(0.1)
-        raise RigError("fake_jaco2 not ready after %.0f s, missing %s; see %s/fake_jaco2.log"
-                       % (self.timeout_s, missing, self.log_dir))
+        raise RigError("fake_jaco2 not ready after %.0f s, missing %s; fake_jaco2.log ends:\n%s"
+                       % (self.timeout_s, missing, self.log_tail("fake_jaco2.log")))
 
     @staticmethod
     def _end(process, sig=signal.SIGTERM):
@@ -236,7 +251,8 @@ def main(argv):
             if options.up:
                 print("ROS_MASTER_URI=%s" % rig.master_uri, flush=True)
                 print("ROS_HOME=%s" % rig.tmp, flush=True)
-                print("# logs in %s; Ctrl-C or SIGTERM to stop" % rig.log_dir, file=sys.stderr, flush=True)
+                print("# logs in %s (removed at exit unless VLINK_ROS_RIG_KEEP_LOGS=1); Ctrl-C or "
+                      "SIGTERM to stop" % rig.log_dir, file=sys.stderr, flush=True)
                 while True:
                     time.sleep(3600)
             else:

@@ -47,7 +47,11 @@ msg = {}
 def setUpModule():
     global RIG, rospy, actionlib
     RIG = rig_module.Rig(fake_args=["--camera", "--seed", "7"])
-    RIG.up()
+    try:
+        RIG.up()
+    except BaseException:
+        RIG.down()   # tearDownModule does not run when setUpModule fails
+        raise
     os.environ.update({k: RIG.env[k] for k in ("ROS_MASTER_URI", "ROS_HOME", "ROS_LOG_DIR", "ROS_HOSTNAME")})
     import rospy as _rospy
     import actionlib as _actionlib
