@@ -49,7 +49,7 @@ pub(super) async fn call(
         res.headers().contains_key("x-request-id"),
         "{path}: no request id in the answer"
     );
-    let bytes = axum::body::to_bytes(res.into_body(), 1 << 20)
+    let bytes = axum::body::to_bytes(res.into_body(), 1 << 24)
         .await
         .expect("body");
     (
