@@ -256,6 +256,7 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
         robot.clone(),
         &cell::CellConfig {
             arm: config.arm,
+            ros1: config.ros1.clone(),
             camera: config.camera.clone(),
             time_scale: config.time_scale,
             real: cell::RealCamera {

@@ -244,9 +244,13 @@ pub(crate) struct ServeArgs {
     /// Robot URDF (env VLINK_URDF; default the built-in Jaco2).
     #[arg(long)]
     pub(crate) urdf: Option<PathBuf>,
-    /// The arm's driver (env VLINK_ARM; TOML `[arm] kind`): sim (default).
+    /// The arm's driver (env VLINK_ARM; TOML `[arm] kind`): sim (default) or ros1.
     #[arg(long)]
     pub(crate) arm: Option<String>,
+    /// With --arm ros1: the ROS master (TOML `[arm] master_uri`; default ROS_MASTER_URI, else
+    /// http://127.0.0.1:11311).
+    #[arg(long)]
+    pub(crate) ros_master_uri: Option<String>,
     /// Camera source (env VLINK_CAMERA): sim, device:N, video:FILE or folder:DIR.
     #[arg(long)]
     pub(crate) camera: Option<String>,

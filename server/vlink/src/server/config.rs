@@ -12,8 +12,11 @@ pub struct ServeConfig {
     pub data_dir: PathBuf,
     /// A URDF for the arm (default: the built-in Jaco2).
     pub urdf: Option<PathBuf>,
-    /// The arm's driver (`--arm`, `VLINK_ARM`, `[arm] kind`): "sim" (default).
+    /// The arm's driver (`--arm`, `VLINK_ARM`, `[arm] kind`): "sim" (default) or "ros1".
     pub arm: super::cell::ArmKind,
+    /// How to reach a ROS 1 arm (`[arm]`; the master also from `--ros-master-uri` or
+    /// `ROS_MASTER_URI`).
+    pub ros1: super::cell::Ros1Settings,
     /// "sim" (default), "device:N" (V4L2 /dev/videoN), "video:FILE" or "folder:DIR" (replayed
     /// in a loop).
     pub camera: String,
@@ -65,11 +68,19 @@ struct FileConfig {
     max_connections_per_client: Option<f64>,
 }
 
-/// The TOML file's `[arm]` table.
+/// The TOML file's `[arm]` table: the kind, and for `ros1` how to reach it.
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ArmSection {
     kind: Option<String>,
+    master_uri: Option<String>,
+    robot: Option<String>,
+    joint_state_topic: Option<String>,
+    trajectory_action: Option<String>,
+    joint_names: Option<Vec<String>>,
+    stop_service: Option<String>,
+    start_service: Option<String>,
+    max_deviation_deg: Option<f64>,
 }
 
 /// What the command line gave.
@@ -79,6 +90,7 @@ pub struct ServeFlags {
     pub data_dir: Option<PathBuf>,
     pub urdf: Option<PathBuf>,
     pub arm: Option<String>,
+    pub ros_master_uri: Option<String>,
     pub camera: Option<String>,
     pub time_scale: Option<f64>,
     pub web_dir: Option<PathBuf>,
@@ -149,11 +161,34 @@ impl ServeConfig {
             .clone()
             .or_else(|| env("VLINK_URDF").map(PathBuf::from))
             .or(file.urdf);
+        let section = file.arm.unwrap_or_default();
+        let mut ros1 = super::cell::Ros1Settings::default();
+        if let Some(m) = flags.ros_master_uri.clone().or(section.master_uri.clone()) {
+            ros1.master_uri = m;
+        }
+        if !(ros1.master_uri.starts_with("http://") && ros1.master_uri.len() > 7) {
+            return Err(format!(
+                "the ROS master '{}' is not a URI such as http://127.0.0.1:11311",
+                ros1.master_uri
+            ));
+        }
+        if let Some(r) = section.robot.clone() {
+            ros1.robot = r;
+        }
+        ros1.joint_state_topic = section.joint_state_topic.clone();
+        ros1.trajectory_action = section.trajectory_action.clone();
+        ros1.joint_names = section.joint_names.clone();
+        ros1.stop_service = section.stop_service.clone();
+        ros1.start_service = section.start_service.clone();
+        if let Some(d) = section.max_deviation_deg {
+            ros1.max_deviation_deg = d;
+        }
+        ros1.link_config()?;
         let arm = flags
             .arm
             .clone()
             .or_else(|| env("VLINK_ARM"))
-            .or(file.arm.and_then(|a| a.kind))
+            .or(section.kind.clone())
             .map(|a| super::cell::ArmKind::parse(&a).map_err(|e| format!("--arm: {e}")))
             .transpose()?
             .unwrap_or_default();
@@ -269,6 +304,7 @@ impl ServeConfig {
             data_dir,
             urdf,
             arm,
+            ros1,
             camera,
             time_scale,
             allowed_origins: file.allowed_origins.unwrap_or_default(),
@@ -288,9 +324,15 @@ fn default_web_dir() -> PathBuf {
 
 /// Checks a camera source: sim, device:N, video:FILE or folder:DIR.
 pub fn check_camera(camera: &str) -> Result<(), String> {
-    let bad = || format!("camera '{camera}': give sim, device:N, video:FILE or folder:DIR");
+    let bad = || {
+        format!("camera '{camera}': give sim, device:N, video:FILE, folder:DIR or ros:NAMESPACE")
+    };
     match camera.split_once(':') {
         None if camera == "sim" => Ok(()),
+        Some(("ros", ns)) if ns.starts_with('/') && ns.len() > 1 => Ok(()),
+        Some(("ros", ns)) => Err(format!(
+            "camera '{camera}': a ROS camera's namespace starts with / (ros:/camera reads /camera/image_raw and /camera/camera_info), not '{ns}'"
+        )),
         Some(("device", n)) => n.parse::<u16>().map(|_| ()).map_err(|_| bad()),
         Some(("video", f)) if std::path::Path::new(f).is_file() => Ok(()),
         Some(("video", f)) => Err(format!("camera '{camera}': no file {f}")),

@@ -126,9 +126,16 @@ pub trait Arm: Send + Sync {
     fn events(&self) -> broadcast::Receiver<CellEvent>;
     /// Whether its driver answers (the simulated arm's always does).
     fn link(&self) -> watch::Receiver<Link>;
-    /// Runs a trajectory (`qs[i]` in rad at `times[i]` s from its start) as plan `plan_id`; its
+    /// Runs a trajectory (`qs[i]` in rad at `times[i]` s from its start) as plan `plan_id`,
+    /// planned in link epoch `link_epoch` (refused when the link has been lost since); its
     /// progress is in [`Arm::state`], its end an event.
-    fn execute(&self, plan_id: &str, times: Vec<f64>, qs: Vec<Joints>) -> Result<(), RigError>;
+    fn execute(
+        &self,
+        plan_id: &str,
+        link_epoch: u64,
+        times: Vec<f64>,
+        qs: Vec<Joints>,
+    ) -> Result<(), RigError>;
     /// Stops now and holds (the e-stop). Never refused.
     fn stop(&self);
     /// Accepts commands again after a stop; nothing moves.

@@ -115,6 +115,7 @@ pub async fn plan_calibration_run(
         &state.config.tool_from_tag_nominal,
     );
     let robot = state.robot.clone();
+    let link_epoch = state.cell.arm.link().borrow().epoch;
     let opts = RunOptions::default();
     let plan_opts = PlanOptions {
         speed_scale: RUN_SPEED_SCALE,
@@ -182,6 +183,7 @@ pub async fn plan_calibration_run(
             qs,
             target_m: end,
             epoch,
+            link_epoch,
             status: PlanStatus::Previewed,
         })
     })?;

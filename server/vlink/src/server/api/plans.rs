@@ -157,6 +157,7 @@ pub async fn create_plan(
         inputs
     };
     let robot = state.robot.clone();
+    let link_epoch = state.cell.arm.link().borrow().epoch;
     let start = believed_joints(&state, joint, angle);
     let locks =
         Locks::one(&robot, joint.get(), angle).map_err(|e| AppError::conflict(e.to_string()))?;
@@ -204,6 +205,7 @@ pub async fn create_plan(
         Ok::<_, AppError>(PlanRecord {
             id: id.to_string(),
             kind: PlanKind::Task,
+            link_epoch,
             hash: hash.clone(),
             json: json.clone(),
             ok,
@@ -363,6 +365,13 @@ pub async fn execute(
     let mut w = state.lock_workflow()?;
     let (p, lock) = w.ready_to_execute(&id)?;
     refuse_unless_arm_ready(&state, "executing")?;
+    let link_epoch = state.cell.arm.link().borrow().epoch;
+    if p.link_epoch != link_epoch {
+        return Err(AppError::conflict(format!(
+            "{id} was planned before the arm's driver was lost and found again (link {} then, {link_epoch} now): plan and approve it again",
+            p.link_epoch
+        )));
+    }
     // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.
     let now = match lock {
         Some((joint, angle)) => believed_joints(&state, joint, angle),
@@ -413,7 +422,11 @@ pub async fn execute(
             .map_err(AppError::from)
     })?;
     state.cell.camera.observations().clear();
-    if let Err(e) = state.cell.arm.execute(&id, p.times.clone(), qs) {
+    if let Err(e) = state
+        .cell
+        .arm
+        .execute(&id, p.link_epoch, p.times.clone(), qs)
+    {
         // The arm did not take it: nothing moves, and the plan is recorded stopped.
         drop(w);
         stopped_by_the_arm(&state, &id, &e.to_string());

@@ -40,6 +40,28 @@ pub enum Supply {
     },
     /// A real source: "device:N", "video:FILE" or "folder:DIR".
     Source { spec: String, real: RealCamera },
+    /// A ROS camera's image topic (decoded to grey) and its camera_info, which gives the
+    /// intrinsics when it comes (else `real`'s).
+    Topic {
+        frames: watch::Receiver<Option<Arc<vlink_ros1::GrayFrame>>>,
+        info: watch::Receiver<Option<vlink_ros1::CameraIntrinsics>>,
+        real: RealCamera,
+    },
+}
+
+/// A camera_info's intrinsics (plumb_bob's k1, k2, p1, p2, k3; another model: none).
+fn from_camera_info(c: &vlink_ros1::CameraIntrinsics) -> Option<Intrinsics> {
+    let d = |i: usize| c.distortion.get(i).copied().unwrap_or(0.0);
+    let plumb = c.distortion_model.is_empty() || c.distortion_model == "plumb_bob";
+    (plumb && c.k_px[0] > 0.0 && c.k_px[4] > 0.0).then(|| Intrinsics {
+        width: c.width_px,
+        height: c.height_px,
+        fx: c.k_px[0],
+        fy: c.k_px[4],
+        cx: c.k_px[2],
+        cy: c.k_px[5],
+        dist: [d(0), d(1), d(2), d(3), d(4)],
+    })
 }
 
 /// The camera thread as a [`Camera`].
@@ -47,7 +69,8 @@ pub struct ThreadCamera {
     name: String,
     frames: broadcast::Sender<CameraFrame>,
     observations: Observations,
-    intrinsics: Option<Intrinsics>,
+    /// What it knows of its intrinsics (a ROS camera's arrive with its camera_info).
+    intrinsics: Arc<std::sync::Mutex<Option<Intrinsics>>>,
     tag: TagSpec,
     simulated: bool,
     /// Simulation only (a trainer's exercise): the simulated camera's lens is covered, so its
@@ -66,7 +89,7 @@ impl Camera for ThreadCamera {
         &self.observations
     }
     fn intrinsics(&self) -> Option<Intrinsics> {
-        self.intrinsics
+        self.intrinsics.lock().ok().and_then(|k| *k)
     }
     fn tag(&self) -> TagSpec {
         self.tag.clone()
@@ -112,7 +135,7 @@ pub fn spawn(
             },
             true,
         ),
-        Supply::Source { real, .. } => (
+        Supply::Source { real, .. } | Supply::Topic { real, .. } => (
             real.intrinsics,
             TagSpec {
                 family: "tag36h11".into(),
@@ -122,6 +145,8 @@ pub fn spawn(
             false,
         ),
     };
+    let intrinsics = Arc::new(std::sync::Mutex::new(intrinsics));
+    let known = intrinsics.clone();
     let camera = ThreadCamera {
         name,
         frames: camera_tx.clone(),
@@ -140,14 +165,21 @@ pub fn spawn(
                 arm_state,
                 prediction_rx,
                 stop,
-                camera_tx,
-                observations,
-                lens_covered,
+                (camera_tx, observations, lens_covered, known),
             )
         })
         .map_err(|e| e.to_string())?;
     Ok((camera, thread))
 }
+
+/// Where the camera thread's work goes: the stream, the observations, the lens cover it reads,
+/// the intrinsics it learns.
+type Outlets = (
+    broadcast::Sender<CameraFrame>,
+    Observations,
+    Arc<AtomicBool>,
+    Arc<std::sync::Mutex<Option<Intrinsics>>>,
+);
 
 #[allow(clippy::too_many_arguments)]
 fn run(
@@ -156,9 +188,7 @@ fn run(
     state_for_cam: watch::Receiver<JointState>,
     prediction_rx: watch::Receiver<Option<Prediction>>,
     cam_stop: Arc<AtomicBool>,
-    cam_tx: broadcast::Sender<CameraFrame>,
-    cam_obs: Observations,
-    cam_covered: Arc<AtomicBool>,
+    (cam_tx, cam_obs, cam_covered, known): Outlets,
 ) {
     let Ok(det) = TagDetector::spawn(&DetectorConfig::default()) else {
         tracing::error!("the camera's tag detector did not start");
@@ -193,12 +223,13 @@ fn run(
             sim.config.tag_size_m,
             None,
         )),
-        Supply::Source { .. } => None,
+        Supply::Source { .. } | Supply::Topic { .. } => None,
     };
     let mut source = match &supply {
         Supply::Source { spec, .. } => open(spec),
-        Supply::Rendered { .. } => None,
+        Supply::Rendered { .. } | Supply::Topic { .. } => None,
     };
+    let mut last_frame_seq = 0u64;
     let mut size_warned = false;
     loop {
         if cam_stop.load(Ordering::Acquire) {
@@ -229,16 +260,44 @@ fn run(
                     obs.detection.iter().cloned().collect();
                 (image, obs, shown, Some(k), sim.config.tag_size_m)
             }
-            Supply::Source { spec, real } => {
-                let image = match source.as_mut().map(|s| s.next_frame()) {
-                    Some(Ok(Some(i))) => i,
-                    _ => {
-                        // Ended or failed: start the replay over, after a pause.
-                        std::thread::sleep(Duration::from_millis(100));
-                        source = open(spec);
-                        continue;
+            Supply::Source { .. } | Supply::Topic { .. } => {
+                let (image, real) = match &supply {
+                    Supply::Topic { frames, info, real } => {
+                        // The next frame the topic brings (a new one, not the one seen).
+                        let frame = frames.borrow().clone();
+                        let Some(frame) = frame.filter(|f| f.seq != last_frame_seq) else {
+                            std::thread::sleep(Duration::from_millis(5));
+                            continue;
+                        };
+                        last_frame_seq = frame.seq;
+                        let mut real = *real;
+                        if let Some(k) = info.borrow().as_ref().and_then(from_camera_info) {
+                            real.intrinsics = Some(k);
+                            if let Ok(mut kn) = known.lock() {
+                                *kn = Some(k);
+                            }
+                        }
+                        let image = vlink_vision::image::GrayImage {
+                            width: frame.width_px as usize,
+                            height: frame.height_px as usize,
+                            data: frame.pixels.clone(),
+                        };
+                        (image, real)
                     }
+                    Supply::Source { spec, real } => {
+                        match source.as_mut().map(|s| s.next_frame()) {
+                            Some(Ok(Some(i))) => (i, *real),
+                            _ => {
+                                // Ended or failed: start the replay over, after a pause.
+                                std::thread::sleep(Duration::from_millis(100));
+                                source = open(spec);
+                                continue;
+                            }
+                        }
+                    }
+                    Supply::Rendered { .. } => continue,
                 };
+                let real = &real;
                 let shown = det.detect(&image).unwrap_or_default();
                 let detection = shown
                     .iter()
@@ -309,6 +368,10 @@ fn run(
             frame_sim_t.store(t_sim.to_bits(), Ordering::Release);
         }
         seq += 1;
+        // A topic paces itself (its frames come when they come); the others at 30 per second.
+        if matches!(supply, Supply::Topic { .. }) {
+            continue;
+        }
         if let Some(rest) = period.checked_sub(start.elapsed()) {
             std::thread::sleep(rest);
         }

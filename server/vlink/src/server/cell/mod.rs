@@ -4,6 +4,8 @@
 //! [`ArmKind`].
 
 mod camera;
+mod monitor;
+mod ros1;
 mod sim;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -15,6 +17,7 @@ use vlink_vision::sim::SimCell;
 use super::rig::{Arm, Camera};
 pub use super::rig::{CellEvent, Fault, RecentFrame};
 pub use camera::RealCamera;
+pub use ros1::Ros1Settings;
 
 /// Which arm the cell drives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
@@ -23,13 +26,16 @@ pub enum ArmKind {
     /// The simulated Jaco2 (no hardware).
     #[default]
     Sim,
+    /// A real arm through its ROS 1 driver (kinova-ros; any FollowJointTrajectory arm).
+    Ros1,
 }
 
 impl ArmKind {
     pub fn parse(s: &str) -> Result<Self, String> {
         match s {
             "sim" => Ok(Self::Sim),
-            other => Err(format!("arm '{other}' is not one of: sim")),
+            "ros1" => Ok(Self::Ros1),
+            other => Err(format!("arm '{other}' is not one of: sim, ros1")),
         }
     }
 }
@@ -44,6 +50,8 @@ pub struct CellConfig {
     pub time_scale: f64,
     /// A real camera source's intrinsics and tag.
     pub real: RealCamera,
+    /// How to reach a ROS 1 arm.
+    pub ros1: Ros1Settings,
 }
 
 /// What the pipeline believes, for the overlay's predicted tag: the calibration, and the locked
@@ -90,6 +98,45 @@ impl CellHandle {
 /// Starts the cell the configuration names.
 pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
     match config.arm {
+        ArmKind::Sim if config.camera.starts_with("ros:") => {
+            Err("a ROS camera (--camera ros:...) goes with a ROS arm (--arm ros1)".into())
+        }
         ArmKind::Sim => sim::start(robot, config),
+        ArmKind::Ros1 => {
+            if config.camera == "sim" {
+                return Err("--arm ros1 needs a real camera (--camera device:N, ros:NAMESPACE, ...): the simulated camera renders the simulated arm".into());
+            }
+            let stop = Arc::new(AtomicBool::new(false));
+            let namespace = config.camera.strip_prefix("ros:");
+            let (arm, topics, arm_thread) = ros1::start(&config.ros1, namespace, stop.clone())?;
+            let (prediction_tx, prediction_rx) = watch::channel::<Option<Prediction>>(None);
+            let supply = match topics {
+                Some((frames, info)) => camera::Supply::Topic {
+                    frames,
+                    info,
+                    real: config.real,
+                },
+                None => camera::Supply::Source {
+                    spec: config.camera.clone(),
+                    real: config.real,
+                },
+            };
+            let (camera, camera_thread) = camera::spawn(
+                config.camera.clone(),
+                supply,
+                robot,
+                arm.state(),
+                prediction_rx,
+                stop.clone(),
+            )?;
+            Ok(CellHandle {
+                arm: Arc::new(arm),
+                camera: Arc::new(camera),
+                offline_calibration: None,
+                prediction: prediction_tx,
+                stop,
+                threads: Mutex::new(vec![arm_thread, camera_thread]),
+            })
+        }
     }
 }

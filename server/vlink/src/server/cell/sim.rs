@@ -72,7 +72,13 @@ impl Arm for SimArm {
     fn link(&self) -> watch::Receiver<Link> {
         self.link.subscribe()
     }
-    fn execute(&self, plan_id: &str, times: Vec<f64>, qs: Vec<Joints>) -> Result<(), RigError> {
+    fn execute(
+        &self,
+        plan_id: &str,
+        _link_epoch: u64,
+        times: Vec<f64>,
+        qs: Vec<Joints>,
+    ) -> Result<(), RigError> {
         self.send(Command::Execute {
             plan_id: plan_id.to_string(),
             times,

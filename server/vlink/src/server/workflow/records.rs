@@ -172,6 +172,8 @@ pub struct PlanRecord {
     pub target_m: [f64; 3],
     /// The workflow epoch it was planned in.
     pub epoch: u64,
+    /// The arm's link epoch it was planned in: a plan from before a lost link never runs.
+    pub link_epoch: u64,
     pub status: PlanStatus,
 }
 

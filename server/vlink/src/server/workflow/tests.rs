@@ -43,6 +43,7 @@ fn plan(ok: bool) -> PlanRecord {
     PlanRecord {
         id: String::new(),
         kind: PlanKind::Task,
+        link_epoch: 1,
         hash: "h".into(),
         json: serde_json::Value::Null,
         ok,

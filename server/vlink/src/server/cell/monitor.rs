@@ -1,0 +1,245 @@
+//! The execution watch of a real arm: each joint state the driver sends is compared with the
+//! plan's timed waypoints. A joint too far from where the plan has it, or joint states that stop
+//! coming, stop the arm (the driver's own controller tracks the plan open-loop: it does not).
+//!
+//! A driver lags its reference, so a reading is compared with the plan over a window of time
+//! around its own: the smallest distance, joint by joint, from the plan's positions between
+//! `lag_secs` before and `lead_secs` after the reading's time.
+
+use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
+
+/// What the watch allows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tolerance {
+    /// The largest distance of a joint from the plan, rad.
+    pub deviation_rad: f64,
+    /// How far behind the plan a reading may be, s.
+    pub lag_secs: f64,
+    /// And ahead of it, s.
+    pub lead_secs: f64,
+    /// Joint states may stop coming for at most this long, s (three of the driver's periods).
+    pub silence_secs: f64,
+}
+
+impl Default for Tolerance {
+    fn default() -> Self {
+        Self {
+            deviation_rad: 2f64.to_radians(),
+            lag_secs: 0.5,
+            lead_secs: 0.2,
+            silence_secs: 0.3,
+        }
+    }
+}
+
+/// Why the watch stopped a plan.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Breach {
+    /// Joint `joint` (0-based) was `deviation_rad` from the plan at `t_secs` of it.
+    Deviation {
+        joint: usize,
+        deviation_rad: f64,
+        t_secs: f64,
+    },
+    /// No joint state for `for_secs`.
+    Silence { for_secs: f64 },
+}
+
+impl std::fmt::Display for Breach {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Breach::Deviation {
+                joint,
+                deviation_rad,
+                t_secs,
+            } => write!(
+                f,
+                "joint {} was {:.1} deg from the plan at {:.1} s (more than the {:.1} deg allowed): the arm was stopped",
+                joint + 1,
+                deviation_rad.to_degrees(),
+                t_secs,
+                Tolerance::default().deviation_rad.to_degrees()
+            ),
+            Breach::Silence { for_secs } => write!(
+                f,
+                "no joint state from the driver for {for_secs:.2} s: the arm was stopped"
+            ),
+        }
+    }
+}
+
+/// The plan's position at time `t` (s from its start), interpolated; clamped to its ends.
+pub fn reference_at(times: &[f64], qs: &[Joints], t: f64) -> Option<Joints> {
+    let (first, last) = (qs.first()?, qs.last()?);
+    let k = times.partition_point(|&x| x <= t);
+    Some(if k == 0 {
+        *first
+    } else if k >= qs.len() {
+        *last
+    } else {
+        let f = (t - times[k - 1]) / (times[k] - times[k - 1]).max(1e-9);
+        std::array::from_fn(|i| qs[k - 1][i] + f * (qs[k][i] - qs[k - 1][i]))
+    })
+}
+
+/// The largest joint's distance from the plan, over the window around `t`, of `reading` (rad,
+/// continuous joints on the nearest turn): `(joint, distance)`.
+pub fn deviation(
+    times: &[f64],
+    qs: &[Joints],
+    t: f64,
+    reading: &Joints,
+    tol: &Tolerance,
+) -> (usize, f64) {
+    let mut best = [f64::INFINITY; N_JOINTS];
+    // The window's waypoints and its two ends.
+    let (lo, hi) = (t - tol.lag_secs, t + tol.lead_secs);
+    let mut probe = |q: Joints| {
+        for i in 0..N_JOINTS {
+            let d = (nearest_turn(reading[i], q[i]) - q[i]).abs();
+            best[i] = best[i].min(d);
+        }
+    };
+    for end in [lo, hi] {
+        if let Some(q) = reference_at(times, qs, end) {
+            probe(q);
+        }
+    }
+    for (tk, q) in times.iter().zip(qs) {
+        if (lo..=hi).contains(tk) {
+            probe(*q);
+        }
+    }
+    // Between waypoints the path is straight: the distance to each segment within the window
+    // is at most the distance to its ends, which are probed; dense plans (5 mm steps) make that
+    // bound tight.
+    (0..N_JOINTS)
+        .map(|i| (i, best[i]))
+        .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a })
+}
+
+/// The watch of one execution.
+#[derive(Debug, Clone)]
+pub struct Watch {
+    times: Vec<f64>,
+    qs: Vec<Joints>,
+    tol: Tolerance,
+}
+
+impl Watch {
+    pub fn new(times: Vec<f64>, qs: Vec<Joints>, tol: Tolerance) -> Self {
+        Self { times, qs, tol }
+    }
+
+    pub fn duration_secs(&self) -> f64 {
+        self.times.last().copied().unwrap_or(0.0)
+    }
+
+    /// The plan's position at `t`.
+    pub fn reference(&self, t: f64) -> Option<Joints> {
+        reference_at(&self.times, &self.qs, t)
+    }
+
+    /// A reading at `t` s of the plan: a breach, or none.
+    pub fn reading(&self, t: f64, reading: &Joints) -> Option<Breach> {
+        let (joint, d) = deviation(&self.times, &self.qs, t, reading, &self.tol);
+        (d > self.tol.deviation_rad || d.is_nan()).then_some(Breach::Deviation {
+            joint,
+            deviation_rad: d,
+            t_secs: t,
+        })
+    }
+
+    /// `since_secs` without a joint state: a breach, or none.
+    pub fn silence(&self, since_secs: f64) -> Option<Breach> {
+        (since_secs > self.tol.silence_secs).then_some(Breach::Silence {
+            for_secs: since_secs,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Joint 3 from 0 to 1 rad over 10 s, the others still.
+    fn watch() -> Watch {
+        let times: Vec<f64> = (0..=100).map(|k| k as f64 * 0.1).collect();
+        let qs: Vec<Joints> = times
+            .iter()
+            .map(|t| {
+                let mut q = [0.5; N_JOINTS];
+                q[2] = t / 10.0;
+                q
+            })
+            .collect();
+        Watch::new(times, qs, Tolerance::default())
+    }
+
+    #[test]
+    fn a_reading_on_the_plan_or_lagging_it_a_little_passes() {
+        let w = watch();
+        let mut q = [0.5; N_JOINTS];
+        q[2] = 0.5;
+        assert_eq!(w.reading(5.0, &q), None);
+        // 0.4 s behind: within the lag window.
+        q[2] = 0.46;
+        assert_eq!(w.reading(5.0, &q), None);
+        // Continuous joints: a reading a turn away is the same angle.
+        q[0] = 0.5 + std::f64::consts::TAU;
+        assert_eq!(w.reading(5.0, &q), None);
+    }
+
+    #[test]
+    fn a_joint_that_does_not_follow_is_a_breach_naming_it() {
+        let w = watch();
+        // Joint 3 locked at 0.2 while the plan is at 0.5 at 5 s: 0.2 rad behind its window's
+        // earliest point (0.45).
+        let mut q = [0.5; N_JOINTS];
+        q[2] = 0.2;
+        match w.reading(5.0, &q) {
+            Some(Breach::Deviation {
+                joint,
+                deviation_rad,
+                ..
+            }) => {
+                assert_eq!(joint, 2);
+                assert!((deviation_rad - 0.25).abs() < 1e-9, "{deviation_rad}");
+            }
+            other => panic!("{other:?}"),
+        }
+        // A joint that should stand still and moves.
+        let mut q = [0.5; N_JOINTS];
+        q[2] = 0.5;
+        q[4] = 0.5 + 3f64.to_radians();
+        assert!(matches!(
+            w.reading(5.0, &q),
+            Some(Breach::Deviation { joint: 4, .. })
+        ));
+        // A reading that is not a number is a breach.
+        q[4] = f64::NAN;
+        assert!(w.reading(5.0, &q).is_some());
+        assert!(w
+            .reading(5.0, &q)
+            .map(|b| b.to_string())
+            .unwrap_or_default()
+            .contains("joint"));
+    }
+
+    #[test]
+    fn silence_longer_than_three_periods_is_a_breach() {
+        let w = watch();
+        assert_eq!(w.silence(0.25), None);
+        let b = w.silence(0.35).expect("a breach");
+        assert!(b.to_string().contains("no joint state"), "{b}");
+    }
+
+    #[test]
+    fn the_reference_interpolates_and_clamps() {
+        let w = watch();
+        assert!((w.reference(2.55).expect("q")[2] - 0.255).abs() < 1e-12);
+        assert_eq!(w.reference(-1.0).expect("q")[2], 0.0);
+        assert!((w.reference(99.0).expect("q")[2] - 1.0).abs() < 1e-12);
+        assert_eq!(reference_at(&[], &[], 1.0), None);
+    }
+}
