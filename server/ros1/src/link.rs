@@ -713,3 +713,72 @@ async fn warm_stop_client(inner: Weak<LinkInner>) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kinova_names_follow_kinova_ros() {
+        let c = LinkConfig::jaco2("http://127.0.0.1:11311");
+        assert_eq!(c.joint_state_topic, "/j2n6s300_driver/out/joint_state");
+        assert_eq!(c.trajectory_action, "/j2n6s300/follow_joint_trajectory");
+        assert_eq!(
+            c.finger_action.as_deref(),
+            Some("/j2n6s300_driver/fingers_action/finger_positions")
+        );
+        assert_eq!(c.stop_service.as_deref(), Some("/j2n6s300_driver/in/stop"));
+        assert_eq!(
+            c.start_service.as_deref(),
+            Some("/j2n6s300_driver/in/start")
+        );
+        assert_eq!(c.arm_joints.len(), 6);
+        assert_eq!(c.arm_joints[5], "j2n6s300_joint_6");
+        assert_eq!(c.finger_joints[2], "j2n6s300_joint_finger_3");
+        assert_eq!(c.stale_after(), Duration::from_millis(300));
+        assert_eq!(c.velocity_convention, VelocityConvention::SegmentVelocity);
+        assert!(c.validate().is_ok());
+
+        let c = LinkConfig::kinova("http://h:11311", "j2s7s300");
+        assert_eq!(c.arm_joints.len(), 7);
+        let c = LinkConfig::kinova("http://h:11311", "m1n4s200");
+        assert_eq!((c.arm_joints.len(), c.finger_joints.len()), (4, 2));
+        let c = LinkConfig::kinova("http://h:11311", "left_arm");
+        assert_eq!((c.arm_joints.len(), c.finger_joints.len()), (6, 3));
+        assert_eq!(c.arm_joints[0], "left_arm_joint_1");
+    }
+
+    #[test]
+    fn a_generic_arm_has_no_kinova_extras() {
+        let c = LinkConfig::follow_joint_trajectory_arm(
+            "http://127.0.0.1:11311",
+            "/joint_states",
+            "/scaled_pos_joint_traj_controller/follow_joint_trajectory",
+            &["shoulder_pan_joint", "shoulder_lift_joint"],
+        );
+        assert_eq!(c.finger_action, None);
+        assert_eq!(c.stop_service, None);
+        assert!(c.finger_joints.is_empty());
+        assert_eq!(c.velocity_convention, VelocityConvention::Waypoint);
+        assert!(c.validate().is_ok());
+    }
+
+    #[test]
+    fn invalid_configurations_are_named() {
+        let mut c = LinkConfig::jaco2("http://127.0.0.1:11311");
+        c.stop_service = Some("/j2n6s300_driver/in/st op".into());
+        assert_eq!(
+            c.validate().unwrap_err().to_string(),
+            "invalid configuration: stop_service \"/j2n6s300_driver/in/st op\" is not a valid ROS name"
+        );
+        let mut c = LinkConfig::jaco2("http://127.0.0.1:11311");
+        c.arm_joints.clear();
+        assert!(c.validate().is_err());
+        let mut c = LinkConfig::jaco2("http://127.0.0.1:11311");
+        c.goal_time_tolerance_s = f64::NAN;
+        assert!(c.validate().is_err());
+        let mut c = LinkConfig::jaco2("http://127.0.0.1:11311");
+        c.stale_after_periods = 0;
+        assert!(c.validate().is_err());
+    }
+}

@@ -641,3 +641,78 @@ async fn camera_images_are_decoded_to_grey() {
         assert_eq!(c.data, b"\xff\xd8\xff\xe0fake-jpeg-body\xff\xd9".to_vec());
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn another_arm_is_a_matter_of_configuration() {
+    let master = Roscore::start();
+    let _peer = Peer::start(&master, &[]);
+    // An arm whose action server is not there (a UR's name), without fingers or stop service.
+    let joints: Vec<String> = (1..=6).map(|i| format!("j2n6s300_joint_{i}")).collect();
+    let names: Vec<&str> = joints.iter().map(String::as_str).collect();
+    let mut cfg = LinkConfig::follow_joint_trajectory_arm(
+        &master.uri(),
+        "/j2n6s300_driver/out/joint_state",
+        "/scaled_pos_joint_traj_controller/follow_joint_trajectory",
+        &names,
+    );
+    cfg.node_name = "vlink_ur".into();
+    let link = KinovaLink::connect(cfg).await.unwrap();
+    let epoch = connected(&link).await.epoch;
+    let (times, q) = move_joint1(&link, 0.1, 0.3).await;
+    let t0 = Instant::now();
+    match link.execute(epoch, &times, &q, None).await {
+        Err(LinkError::ActionServerUnavailable { action, detail }) => {
+            assert_eq!(
+                action,
+                "/scaled_pos_joint_traj_controller/follow_joint_trajectory"
+            );
+            assert_eq!(
+                detail,
+                "no message on /scaled_pos_joint_traj_controller/follow_joint_trajectory/status within 2s"
+            );
+        }
+        other => panic!(
+            "expected ActionServerUnavailable, got {:?}",
+            other.map(|g| g.state())
+        ),
+    }
+    assert!(t0.elapsed() >= Duration::from_secs(2));
+    assert!(matches!(
+        link.grip(epoch, 10.0).await,
+        Err(LinkError::NotConfigured(_))
+    ));
+    let r = link.stop().await;
+    assert!(r.service.is_none() && r.finger_cancel.is_none());
+    assert!(
+        r.cancel.is_ok(),
+        "the cancel is published even with no server listening"
+    );
+
+    // Joint names the driver does not publish: never connected, and the reason says why.
+    let mut cfg = LinkConfig::follow_joint_trajectory_arm(
+        &master.uri(),
+        "/j2n6s300_driver/out/joint_state",
+        "/scaled_pos_joint_traj_controller/follow_joint_trajectory",
+        &["shoulder_pan_joint"],
+    );
+    cfg.node_name = "vlink_wrong".into();
+    let link = KinovaLink::connect(cfg).await.unwrap();
+    let mut rx = link.connection();
+    let c = wait_state(
+        &mut rx,
+        "refusing the joint state",
+        WAIT,
+        |c| matches!(&c.state, LinkState::Disconnected { reason } if reason.contains("refused")),
+    )
+    .await;
+    match &c.state {
+        LinkState::Disconnected { reason } => assert!(
+            reason.starts_with(
+                "no joint state on /j2n6s300_driver/out/joint_state yet; the last message was \
+                 refused: joint state lacks joint \"shoulder_pan_joint\""
+            ),
+            "{reason}"
+        ),
+        other => panic!("{other:?}"),
+    }
+}
