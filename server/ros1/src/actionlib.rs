@@ -65,6 +65,10 @@ pub struct ActionSettings {
     pub resend_interval: Duration,
     /// Give a goal up as Lost when the server has not listed it after this long.
     pub ack_deadline: Duration,
+    /// After subscribing, how long to wait before the first goal even once the status is heard:
+    /// the result and feedback connections are made in parallel with the status one, and a
+    /// result sent before ours is up is lost (the state then ends without it, on the status).
+    pub settle: Duration,
     /// How long a terminal status waits for its result message.
     pub result_grace: Duration,
 }
@@ -76,6 +80,7 @@ impl Default for ActionSettings {
             status_silence: Duration::from_secs(2),
             resend_interval: Duration::from_millis(250),
             ack_deadline: Duration::from_secs(3),
+            settle: Duration::from_millis(300),
             result_grace: Duration::from_millis(500),
         }
     }
@@ -113,6 +118,7 @@ struct Inner<A: ActionSpec> {
     settings: ActionSettings,
     pubs: Mutex<Option<Pubs<A>>>,
     last_status_at: Mutex<Option<Instant>>,
+    wired_at: Mutex<Option<Instant>>,
     goals: Mutex<HashMap<String, Tracker<A>>>,
     counter: AtomicU64,
     status_heard: Notify,
@@ -145,6 +151,7 @@ impl<A: ActionSpec> ActionClient<A> {
             settings,
             pubs: Mutex::new(None),
             last_status_at: Mutex::new(None),
+            wired_at: Mutex::new(None),
             goals: Mutex::new(HashMap::new()),
             counter: AtomicU64::new(0),
             status_heard: Notify::new(),
@@ -188,6 +195,7 @@ impl<A: ActionSpec> ActionClient<A> {
         });
         // Status heard through the previous node says nothing about this one's connections.
         *lock(&self.inner.last_status_at) = None;
+        *lock(&self.inner.wired_at) = Some(Instant::now());
 
         let i = self.inner.clone();
         let t_status = tokio::spawn(async move {
@@ -324,8 +332,9 @@ impl<A: ActionSpec> Inner<A> {
         loop {
             let heard = self.status_heard.notified();
             let last = *lock(&self.last_status_at);
+            let settled = lock(&self.wired_at).is_some_and(|t| t.elapsed() >= self.settings.settle);
             if let Some(t) = last {
-                if t.elapsed() < self.settings.status_silence {
+                if t.elapsed() < self.settings.status_silence && settled {
                     return Ok(());
                 }
             }
@@ -347,7 +356,12 @@ impl<A: ActionSpec> Inner<A> {
                     detail,
                 });
             }
-            let _ = tokio::time::timeout(deadline - now, heard).await;
+            let nap = if last.is_some() {
+                Duration::from_millis(10)
+            } else {
+                deadline - now
+            };
+            let _ = tokio::time::timeout(nap.min(deadline - now), heard).await;
         }
     }
 

@@ -178,6 +178,9 @@ def main():
                      lambda m: log("cancel_received", id=m.id))
 
     def step(_event):
+        # actionlib calls goal_cb and cancel_cb holding its server lock, and they take `lock`:
+        # so actionlib is never called here while `lock` is held (lock-order inversion).
+        act = None
         with lock:
             a = state["active"]
             if a is None or state["stopped"]:
@@ -188,38 +191,46 @@ def main():
                 r = FJTResult()
                 r.error_code = -4  # PATH_TOLERANCE_VIOLATED
                 r.error_string = a["abort_text"]
-                a["gh"].set_aborted(result=r, text="path tolerance violated")
-                log("goal_aborted", id=a["gh"].get_goal_id().id)
+                act = ("abort", a["gh"], r)
                 state["active"] = None
-                return
-            idx = [a["names"].index(n) for n in arm]
-            times = [pt.time_from_start.to_sec() for pt in a["points"]]
-            targets = [[pt.positions[i] for i in idx] for pt in a["points"]]
-            if t >= times[-1]:
-                state["q"] = list(targets[-1])
-                state["v"] = [0.0] * 6
-                r = FJTResult()
-                r.error_code = 0
-                a["gh"].set_succeeded(result=r, text="trajectory done")
-                log("goal_succeeded", id=a["gh"].get_goal_id().id)
-                state["active"] = None
-                return
-            prev_t, prev_q = 0.0, a["q0"]
-            for k in range(len(times)):
-                if t < times[k]:
-                    s = (t - prev_t) / (times[k] - prev_t) if times[k] > prev_t else 1.0
-                    state["q"] = [pq + s * (tq - pq) for pq, tq in zip(prev_q, targets[k])]
-                    state["v"] = [(tq - pq) / (times[k] - prev_t) if times[k] > prev_t else 0.0
-                                  for pq, tq in zip(prev_q, targets[k])]
-                    break
-                prev_t, prev_q = times[k], targets[k]
-            fb = FJTFeedback()
-            fb.header.stamp = rospy.Time.from_sec(time.time())
-            fb.joint_names = list(arm)
-            fb.actual.positions = list(state["q"])
-            fb.desired.positions = list(state["q"])
-            fb.error.positions = [0.0] * 6
-            a["gh"].publish_feedback(fb)
+            else:
+                idx = [a["names"].index(n) for n in arm]
+                times = [pt.time_from_start.to_sec() for pt in a["points"]]
+                targets = [[pt.positions[i] for i in idx] for pt in a["points"]]
+                if t >= times[-1]:
+                    state["q"] = list(targets[-1])
+                    state["v"] = [0.0] * 6
+                    r = FJTResult()
+                    r.error_code = 0
+                    act = ("succeed", a["gh"], r)
+                    state["active"] = None
+                else:
+                    prev_t, prev_q = 0.0, a["q0"]
+                    for k in range(len(times)):
+                        if t < times[k]:
+                            dt = times[k] - prev_t
+                            s = (t - prev_t) / dt if dt > 0 else 1.0
+                            state["q"] = [pq + s * (tq - pq) for pq, tq in zip(prev_q, targets[k])]
+                            state["v"] = [(tq - pq) / dt if dt > 0 else 0.0
+                                          for pq, tq in zip(prev_q, targets[k])]
+                            break
+                        prev_t, prev_q = times[k], targets[k]
+                    fb = FJTFeedback()
+                    fb.header.stamp = rospy.Time.from_sec(time.time())
+                    fb.joint_names = list(arm)
+                    fb.actual.positions = list(state["q"])
+                    fb.desired.positions = list(state["q"])
+                    fb.error.positions = [0.0] * 6
+                    act = ("feedback", a["gh"], fb)
+        kind, gh, m = act
+        if kind == "abort":
+            gh.set_aborted(result=m, text="path tolerance violated")
+            log("goal_aborted", id=gh.get_goal_id().id)
+        elif kind == "succeed":
+            gh.set_succeeded(result=m, text="trajectory done")
+            log("goal_succeeded", id=gh.get_goal_id().id)
+        else:
+            gh.publish_feedback(m)
 
     # --- fingers -------------------------------------------------------------------------
     def fingers_cb(goal):
