@@ -699,15 +699,18 @@ async fn warm_stop_client(inner: Weak<LinkInner>) {
         if !inner.session.status().borrow().is_connected() {
             continue;
         }
-        let mut cached = inner.stop_client.lock().await;
-        if cached.is_some() {
+        if inner.stop_client.lock().await.is_some() {
             continue;
         }
-        if let Some(node) = inner.session.node() {
-            let t = inner.shared.config.call_timeout;
-            if let Ok(Ok(c)) =
-                tokio::time::timeout(t, node.service_client::<kinova_msgs::Stop>(&name)).await
-            {
+        // Looked up without holding the cache, so that a stop() meanwhile is not kept waiting.
+        let Some(node) = inner.session.node() else {
+            continue;
+        };
+        let t = inner.shared.config.call_timeout;
+        let lookup = node.service_client::<kinova_msgs::Stop>(&name);
+        if let Ok(Ok(c)) = tokio::time::timeout(t, lookup).await {
+            let mut cached = inner.stop_client.lock().await;
+            if cached.is_none() {
                 *cached = Some(c);
             }
         }
