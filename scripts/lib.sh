@@ -13,7 +13,8 @@ if [ "$(id -u)" -eq 0 ]; then SUDO=""; else SUDO="sudo"; fi
 # Debian packages the build needs.
 # OpenCV 4.6 for PnP and hand-eye (its Rust bindings are generated with libclang at build
 # time); the AprilTag C sources come vendored with the apriltag crate.
-APT_PACKAGES=(build-essential pkg-config ca-certificates curl libopencv-dev clang libclang-dev)
+# libssl-dev: the ROS 1 client's HTTP library links OpenSSL (it speaks only plain http).
+APT_PACKAGES=(build-essential pkg-config ca-certificates curl libopencv-dev clang libclang-dev libssl-dev)
 
 apt_updated=0
 apt_install() {
@@ -155,6 +156,13 @@ ensure_schemathesis() {
   "$py" -m venv "$venv"
   "$venv/bin/pip" install --quiet --disable-pip-version-check "schemathesis==$SCHEMATHESIS_VERSION"
   [ -x "$SCHEMATHESIS" ] || { say "schemathesis did not install"; exit 1; }
+}
+
+# Debian's ROS 1 (a real roscore, rospy, actionlib) for the ROS tests, and the rig's generated
+# message classes (tests/ros/setup.sh: idempotent).
+ensure_ros() {
+  dpkg -s python3-genmsg >/dev/null 2>&1 || apt_install python3-genmsg
+  bash tests/ros/setup.sh
 }
 
 setup() {

@@ -9,6 +9,8 @@ cargo fmt --all -- --check
 say "cargo clippy (warnings are errors)"
 cargo clippy --release --locked --workspace --all-targets -- -D warnings
 ensure_chromium
+say "ROS 1 rig (tests/ros/setup.sh)"
+ensure_ros
 say "cargo test"
 log="$(mktemp)"
 weblog="$(mktemp)"
@@ -20,6 +22,12 @@ status="${PIPESTATUS[0]}"
 say "browser tests (node --test tests/web, Chromium headless)"
 node --test --test-reporter=spec --test-concurrency=1 tests/web/*.test.mjs 2>&1 | tee "$weblog"
 webstatus="${PIPESTATUS[0]}"
+# The ROS 1 cell: the fake Jaco2 driver's own tests, then vlink against it (real roscore).
+say "ROS 1 tests (tests/ros, real roscore, the fake Jaco2 driver, the real binary)"
+rosl="$(mktemp)"
+trap 'rm -f "$log" "$weblog" "$rosl"' EXIT
+VLINK_BIN="$PWD/target/release/vlink" bash tests/ros/run_tests.sh 2>&1 | tee "$rosl"
+rosstatus="${PIPESTATUS[0]}"
 # The API fuzzer against the same binary: one test, passed or failed.
 say "API fuzzing (scripts/api-fuzz.sh: schemathesis against the real binary)"
 bash scripts/api-fuzz.sh target/release/vlink

@@ -46,6 +46,7 @@ pub fn app(state: Arc<AppState>) -> Router {
             post(api::stage_fault).delete(api::clear_fault),
         )
         .route("/api/fault/confirm", post(api::confirm_joint))
+        .route("/api/fault/report", post(api::faults::report_fault))
         .route("/api/sim/reset", post(api::reset_sim))
         .route("/api/sim/camera", post(api::sim_camera));
     let calibration = Router::new()

@@ -21,6 +21,7 @@ use utoipa::OpenApi;
         super::api::clear_fault,
         super::api::confirm_joint,
         super::api::hand_eye,
+        super::api::faults::report_fault,
         super::api::calibration_run::plan_calibration_run,
         super::api::run_recovery,
         super::api::get_recovery,

@@ -129,10 +129,12 @@ pub trait Arm: Send + Sync {
     /// Runs a trajectory (`qs[i]` in rad at `times[i]` s from its start) as plan `plan_id`,
     /// planned in link epoch `link_epoch` (refused when the link has been lost since); its
     /// progress is in [`Arm::state`], its end an event.
+    /// `dead_joint`: the locked joint whose encoder is dead (not watched).
     fn execute(
         &self,
         plan_id: &str,
         link_epoch: u64,
+        dead_joint: Option<JointNo>,
         times: Vec<f64>,
         qs: Vec<Joints>,
     ) -> Result<(), RigError>;

@@ -24,8 +24,11 @@ use vlink_vision::pipeline::Observed;
 
 /// The speed scale a run moves at (of every joint's velocity and acceleration limit).
 pub const RUN_SPEED_SCALE: f64 = 0.25;
-/// A sample's frames: the encoders within this of the pose (rad), every joint.
-const AT_POSE_RAD: f64 = 0.25 * std::f64::consts::PI / 180.0;
+/// A sample's frames: the encoders within this of the pose (rad), every joint (a real driver
+/// ends its moves a few tenths of a degree off; the sample uses the encoders, not the pose).
+const NEAR_POSE_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
+/// And within this of the hold's median reading (rad): the arm still.
+const STILL_RAD: f64 = 0.05 * std::f64::consts::PI / 180.0;
 /// Frames at a pose skipped while the arm settles.
 const SETTLING_FRAMES: usize = 3;
 /// Frames averaged into a pose's sample.
@@ -61,10 +64,57 @@ struct RunRequest {
     speed_scale: f64,
 }
 
+/// What a calibration run may be asked (every field optional): its number of poses (10 to 60,
+/// default 25), its hold at each (0.2 to 10 s, default 1.5), its speed (0.05 to 1 of the limits,
+/// default 0.25).
+#[derive(Debug, Default, serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RunBody {
+    poses: Option<usize>,
+    hold_secs: Option<f64>,
+    speed_scale: Option<f64>,
+}
+
+/// An empty body asks for the defaults; another is checked field by field.
+fn run_body(body: &[u8]) -> Result<RunBody, AppError> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(RunBody::default());
+    }
+    let b: RunBody = serde_json::from_slice(body).map_err(|e| {
+        AppError::bad_request("invalid_body", format!("the calibration run's body: {e}"))
+    })?;
+    if let Some(n) = b.poses {
+        if !(vlink_engine::calibration_run::MIN_POSES..=60).contains(&n) {
+            return Err(AppError::bad_request(
+                "out_of_range",
+                format!("poses {n} must be in [{MIN_POSES}, 60]"),
+            ));
+        }
+    }
+    if let Some(h) = b.hold_secs {
+        if !(h.is_finite() && (0.2..=10.0).contains(&h)) {
+            return Err(AppError::bad_request(
+                "out_of_range",
+                format!("hold_secs {h} must be in [0.2, 10]"),
+            ));
+        }
+    }
+    if let Some(v) = b.speed_scale {
+        if !(v.is_finite() && (0.05..=1.0).contains(&v)) {
+            return Err(AppError::bad_request(
+                "out_of_range",
+                format!("speed_scale {v} must be in [0.05, 1]"),
+            ));
+        }
+    }
+    Ok(b)
+}
+
 #[utoipa::path(
     post,
     path = "/api/calibration/run",
     tag = "calibration",
+    request_body(content = Option<RunBody>, description = "optional: poses, hold_secs, speed_scale"),
     summary = "Technician: plan the hand-eye calibration run of the healthy arm (poses chosen from what the camera sees now), previewed like any plan: approve it by its hash, execute it, and the calibration is stored when it passes its gates",
     responses((status = 201, description = "the previewed run: its id and content hash", body = super::answers::PlanAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = [])),
@@ -72,8 +122,10 @@ struct RunRequest {
 pub async fn plan_calibration_run(
     State(state): S,
     who: Auth,
+    body: axum::body::Bytes,
 ) -> Result<(StatusCode, Json<PlanAnswer>), AppError> {
     who.require(&[Role::Technician], "a calibration run")?;
+    let asked = run_body(&body)?;
     let epoch = {
         let w = state.lock_workflow()?;
         let epoch = w.calibration_run_epoch()?;
@@ -108,17 +160,26 @@ pub async fn plan_calibration_run(
         .borrow()
         .q_measured_deg
         .map(f64::to_radians);
-    let rough = rough_hand_eye(
-        &state.robot,
-        &view.q_reading,
-        &camera_from_tag,
-        &state.config.tool_from_tag_nominal,
-    );
+    // A failed run's placement if there is one, else one view's with the nominal mount.
+    let rough = state.lock_workflow()?.rough_hand_eye().unwrap_or_else(|| {
+        rough_hand_eye(
+            &state.robot,
+            &view.q_reading,
+            &camera_from_tag,
+            &state.config.tool_from_tag_nominal,
+        )
+    });
     let robot = state.robot.clone();
     let link_epoch = state.cell.arm.link().borrow().epoch;
-    let opts = RunOptions::default();
+    let defaults = RunOptions::default();
+    let opts = RunOptions {
+        poses: asked.poses.unwrap_or(defaults.poses),
+        hold_secs: asked.hold_secs.unwrap_or(defaults.hold_secs),
+        ..defaults
+    };
+    let speed_scale = asked.speed_scale.unwrap_or(RUN_SPEED_SCALE);
     let plan_opts = PlanOptions {
-        speed_scale: RUN_SPEED_SCALE,
+        speed_scale,
         ..PlanOptions::default()
     };
     let size = tag.size_m;
@@ -145,7 +206,7 @@ pub async fn plan_calibration_run(
             task: "calibration_run",
             poses: run.poses.len(),
             hold_secs: opts.hold_secs,
-            speed_scale: RUN_SPEED_SCALE,
+            speed_scale,
         },
     };
     let json = serde_json::to_value(&out)?;
@@ -201,8 +262,9 @@ pub async fn plan_calibration_run(
     ))
 }
 
-/// One sample per pose held: the frames whose encoder readings are on the pose (after the
-/// first few, while the arm settles), their tag corners averaged, with the middle frame's pose.
+/// One sample per pose held: the frames whose encoder readings are near the pose (2 deg) and
+/// still (within 0.05 deg of where the arm held), after the first few while it settles, their
+/// tag corners and readings averaged, with the middle frame's pose.
 /// Poses where the camera did not see the tag give none.
 pub fn samples_at_holds(
     observed: &[Observed],
@@ -214,11 +276,31 @@ pub fn samples_at_holds(
         let Some(pose) = poses.get(h.pose) else {
             continue;
         };
-        let at: Vec<&Observed> = observed
+        let near: Vec<&Observed> = observed
             .iter()
             .filter(|o| {
+                (0..N_JOINTS).all(|i| {
+                    (nearest_turn(o.q_reading[i], pose[i]) - pose[i]).abs() < NEAR_POSE_RAD
+                })
+            })
+            .collect();
+        if near.is_empty() {
+            continue;
+        }
+        // Where the arm held: the median reading of the frames near the pose.
+        let held: Joints = std::array::from_fn(|i| {
+            let mut v: Vec<f64> = near
+                .iter()
+                .map(|o| nearest_turn(o.q_reading[i], pose[i]))
+                .collect();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        });
+        let at: Vec<&Observed> = near
+            .into_iter()
+            .filter(|o| {
                 (0..N_JOINTS)
-                    .all(|i| (nearest_turn(o.q_reading[i], pose[i]) - pose[i]).abs() < AT_POSE_RAD)
+                    .all(|i| (nearest_turn(o.q_reading[i], held[i]) - held[i]).abs() < STILL_RAD)
             })
             .skip(SETTLING_FRAMES)
             .filter(|o| o.detection.is_some() && o.pose.is_some())
@@ -269,29 +351,45 @@ pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
     let k = state.cell.camera.intrinsics();
     let size = state.cell.camera.tag().size_m;
     let robot = state.robot.clone();
-    let outcome = tokio::task::spawn_blocking(move || -> Result<_, String> {
-        let k = k.ok_or("the camera knows no intrinsics")?;
+    #[allow(clippy::type_complexity)]
+    let outcome = tokio::task::spawn_blocking(move || -> Result<_, (String, Option<vlink_engine::handeye::HandEye>)> {
+        let k = k.ok_or(("the camera knows no intrinsics".to_string(), None))?;
         let samples = samples_at_holds(&observed, &poses, &holds);
+        let seen = observed.iter().filter(|o| o.detection.is_some()).count();
+        tracing::info!(frames = observed.len(), with_tag = seen, samples = samples.len(), poses = poses.len(), "calibration run: samples");
         if samples.len() < MIN_POSES {
-            return Err(format!(
-                "the camera saw the tag at rest at {} of the {} poses ({MIN_POSES} are needed): nothing was stored",
-                samples.len(),
-                poses.len()
+            // Too few to store, enough to guess the placement better for the next run.
+            let rough = (samples.len() >= 4)
+                .then(|| vlink_vision::handeye::calibrate(&robot, &samples, &k, size, None, &[]).ok())
+                .flatten()
+                .map(|c| c.hand_eye);
+            return Err((
+                format!(
+                    "the camera saw the tag at rest at {} of the {} poses ({MIN_POSES} are needed): nothing was stored{}",
+                    samples.len(),
+                    poses.len(),
+                    if rough.is_some() { "; the next run chooses its poses from what these showed" } else { "" }
+                ),
+                rough,
             ));
         }
         let prior = vlink_vision::pipeline::default_prior(&k);
         let cal = vlink_vision::handeye::calibrate(&robot, &samples, &k, size, Some(&prior), &[])
-            .map_err(|e| format!("the calibration failed: {e}"))?;
+            .map_err(|e| (format!("the calibration failed: {e}"), None))?;
         if cal.residuals.rms_px.is_nan() || cal.residuals.rms_px > MAX_RMS_PX {
-            return Err(format!(
-                "the calibration's reprojection error is {:.2} px RMS (at most {MAX_RMS_PX} px is stored): nothing was stored",
-                cal.residuals.rms_px
+            return Err((
+                format!(
+                    "the calibration's reprojection error is {:.2} px RMS (at most {MAX_RMS_PX} px is stored): nothing was stored",
+                    cal.residuals.rms_px
+                ),
+                Some(cal.hand_eye),
             ));
         }
         Ok((cal, samples.len()))
     })
     .await
-    .unwrap_or_else(|e| Err(format!("the calibration failed: {e}")));
+    .unwrap_or_else(|e| Err((format!("the calibration failed: {e}"), None)));
+    let mut rough = None;
     let (outcome, file) = match outcome {
         Ok((cal, n)) => {
             let file = vlink_vision::bundle::HandEyeFile::new(
@@ -310,11 +408,17 @@ pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
             tracing::info!(plan = %id, samples = n, rms_px = cal.residuals.rms_px, method = %cal.chosen, "calibration run: calibrated");
             (Ok(rec), Some((file, n)))
         }
-        Err(reason) => (Err(reason), None),
+        Err((reason, r)) => {
+            rough = r;
+            (Err(reason), None)
+        }
     };
     let Ok(mut w) = state.workflow.lock() else {
         return;
     };
+    if let Some(he) = rough {
+        w.keep_rough_hand_eye(he);
+    }
     let r = w.calibration_run_finished(&id, outcome, |o| -> Result<(), AppError> {
         match (o, &file) {
             (Ok(c), Some((file, n))) => {

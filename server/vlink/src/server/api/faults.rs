@@ -230,6 +230,34 @@ pub async fn confirm_joint(
     }))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/fault/report",
+    tag = "faults",
+    summary = "Technician: report a joint as faulty (a real arm's controller stopped the line with a joint fault): -> fault_suspected",
+    request_body = JointBody,
+    responses((status = 200, description = "suspected", body = super::answers::PhaseAnswer), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody), (status = "5XX", description = "internal error: {error, detail}", body = crate::server::error::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn report_fault(
+    State(state): S,
+    who: Auth,
+    ApiJson(b): ApiJson<JointBody>,
+) -> Result<Json<PhaseAnswer>, AppError> {
+    who.require(&[Role::Technician], "reporting a faulty joint")?;
+    let j = check_joint(b.joint)?;
+    {
+        let mut w = state.lock_workflow()?;
+        w.report_fault(j, || {
+            audit(&state, &who, "fault_reported", &format!("joint {j}"), None)
+        })?;
+    }
+    Ok(Json(PhaseAnswer {
+        joint: Some(j),
+        ..PhaseAnswer::new(Phase::FaultSuspected)
+    }))
+}
+
 /// Refuses (409) what only a simulated arm can do.
 fn refuse_unless_simulated(
     state: &crate::server::state::AppState,

@@ -422,10 +422,11 @@ pub async fn execute(
             .map_err(AppError::from)
     })?;
     state.cell.camera.observations().clear();
-    if let Err(e) = state
-        .cell
-        .arm
-        .execute(&id, p.link_epoch, p.times.clone(), qs)
+    if let Err(e) =
+        state
+            .cell
+            .arm
+            .execute(&id, p.link_epoch, lock.map(|(j, _)| j), p.times.clone(), qs)
     {
         // The arm did not take it: nothing moves, and the plan is recorded stopped.
         drop(w);

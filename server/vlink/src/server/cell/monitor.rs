@@ -124,11 +124,24 @@ pub struct Watch {
     times: Vec<f64>,
     qs: Vec<Joints>,
     tol: Tolerance,
+    /// A joint not watched (0-based): the locked one, whose encoder is dead.
+    ignored: Option<usize>,
 }
 
 impl Watch {
     pub fn new(times: Vec<f64>, qs: Vec<Joints>, tol: Tolerance) -> Self {
-        Self { times, qs, tol }
+        Self {
+            times,
+            qs,
+            tol,
+            ignored: None,
+        }
+    }
+
+    /// The same watch, not watching joint `joint` (0-based).
+    pub fn ignoring(mut self, joint: Option<usize>) -> Self {
+        self.ignored = joint;
+        self
     }
 
     pub fn duration_secs(&self) -> f64 {
@@ -142,7 +155,11 @@ impl Watch {
 
     /// A reading at `t` s of the plan: a breach, or none.
     pub fn reading(&self, t: f64, reading: &Joints) -> Option<Breach> {
-        let (joint, d) = deviation(&self.times, &self.qs, t, reading, &self.tol);
+        let mut reading = *reading;
+        if let (Some(j), Some(q)) = (self.ignored, self.reference(t)) {
+            reading[j] = q[j];
+        }
+        let (joint, d) = deviation(&self.times, &self.qs, t, &reading, &self.tol);
         (d > self.tol.deviation_rad || d.is_nan()).then_some(Breach::Deviation {
             joint,
             deviation_rad: d,
@@ -216,6 +233,12 @@ mod tests {
             w.reading(5.0, &q),
             Some(Breach::Deviation { joint: 4, .. })
         ));
+        // The dead joint is not watched.
+        let mut dead = [0.5; N_JOINTS];
+        dead[2] = 0.5;
+        dead[1] = 2.0;
+        assert!(w.reading(5.0, &dead).is_some());
+        assert_eq!(w.clone().ignoring(Some(1)).reading(5.0, &dead), None);
         // A reading that is not a number is a breach.
         q[4] = f64::NAN;
         assert!(w.reading(5.0, &q).is_some());

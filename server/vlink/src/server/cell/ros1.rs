@@ -99,6 +99,7 @@ enum Command {
     Execute {
         plan_id: String,
         link_epoch: u64,
+        dead_joint: Option<JointNo>,
         times: Vec<f64>,
         qs: Vec<Joints>,
     },
@@ -138,6 +139,7 @@ impl Arm for Ros1Arm {
         &self,
         plan_id: &str,
         link_epoch: u64,
+        dead_joint: Option<JointNo>,
         times: Vec<f64>,
         qs: Vec<Joints>,
     ) -> Result<(), RigError> {
@@ -145,6 +147,7 @@ impl Arm for Ros1Arm {
             .send(Command::Execute {
                 plan_id: plan_id.to_string(),
                 link_epoch,
+                dead_joint,
                 times,
                 qs,
             })
@@ -393,7 +396,7 @@ async fn drive(
                         let _ = reply.send(r);
                         publish(&running, estopped, suspected, None);
                     }
-                    Command::Execute { plan_id, link_epoch, times, qs } => {
+                    Command::Execute { plan_id, link_epoch, dead_joint, times, qs } => {
                         if running.is_some() {
                             let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: "another plan is running".into() });
                             continue;
@@ -401,7 +404,7 @@ async fn drive(
                         let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
                         match link.execute(link_epoch, &times, &positions, None).await {
                             Ok(goal) => {
-                                running = Some(Running { plan_id, watch: Watch::new(times, qs, tolerance), goal, started: Instant::now() });
+                                running = Some(Running { plan_id, watch: Watch::new(times, qs, tolerance).ignoring(dead_joint.map(JointNo::index)), goal, started: Instant::now() });
                                 suspected = None;
                             }
                             Err(e) => {

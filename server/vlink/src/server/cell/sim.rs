@@ -76,6 +76,7 @@ impl Arm for SimArm {
         &self,
         plan_id: &str,
         _link_epoch: u64,
+        _dead_joint: Option<crate::server::joint::JointNo>,
         times: Vec<f64>,
         qs: Vec<Joints>,
     ) -> Result<(), RigError> {

@@ -51,6 +51,9 @@ pub struct Workflow {
     next_plan: u64,
     verification: Option<serde_json::Value>,
     abort_reason: Option<String>,
+    /// A rough camera placement from a calibration run that did not pass its gates: the next
+    /// run chooses its poses with it (better than one view's guess with the nominal mount).
+    rough_hand_eye: Option<vlink_engine::handeye::HandEye>,
 }
 
 impl Default for Workflow {
@@ -73,7 +76,18 @@ impl Workflow {
             next_plan: 1,
             verification: None,
             abort_reason: None,
+            rough_hand_eye: None,
         }
+    }
+
+    /// The rough placement a failed calibration run left (see the field).
+    pub fn rough_hand_eye(&self) -> Option<vlink_engine::handeye::HandEye> {
+        self.rough_hand_eye
+    }
+
+    /// Keeps a failed run's rough placement for the next run (a stored calibration drops it).
+    pub fn keep_rough_hand_eye(&mut self, he: vlink_engine::handeye::HandEye) {
+        self.rough_hand_eye = Some(he);
     }
 
     /// The workflow a server starts with: normal, its plan ids going on after `last_plan_number`
@@ -256,6 +270,26 @@ impl Workflow {
         } else {
             false
         }
+    }
+
+    /// A technician reports joint `joint` faulty (a real arm's own controller found it): at rest,
+    /// -> fault suspected, as when the cell suspects it.
+    pub fn report_fault<E: From<Refused>>(
+        &mut self,
+        joint: JointNo,
+        record: impl FnOnce() -> Result<(), E>,
+    ) -> Result<(), E> {
+        self.expect(AT_REST, "reporting a faulty joint")?;
+        record()?;
+        self.phase = Phase::FaultSuspected;
+        self.suspected_joint = Some(joint);
+        self.confirmed_joint = None;
+        self.recovery = None;
+        self.current_plan = None;
+        self.abort_reason = None;
+        self.verification = None;
+        self.bump();
+        Ok(())
     }
 
     /// The cell stopped plan `id` before its end. Returns whether this aborted it (not when the
@@ -458,6 +492,7 @@ impl Workflow {
         match outcome {
             Ok(c) => {
                 self.calibration = Some(c);
+                self.rough_hand_eye = None;
                 self.phase = Phase::Normal;
                 self.abort_reason = None;
                 self.set_status(id, PlanStatus::Verified);
