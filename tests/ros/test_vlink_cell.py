@@ -234,11 +234,11 @@ class VlinkOnARosCell(unittest.TestCase):
         v = VLINK
         # The first run chooses its poses from one view and the nominal tag mount, which this
         # cell's tag does not follow exactly: a run that sees too few poses stores nothing but
-        # leaves a better guess, and the next run is planned from it. At most three runs.
+        # leaves a better guess, and the next run is planned from it. At most four runs.
         reasons = []
-        for attempt in range(3):
+        for attempt in range(4):
             v.wait(lambda d: d["camera"]["frames_without_tag"] == 0, 20, "the camera sees the tag")
-            s, run = v.tech("POST", "/api/calibration/run", {"poses": 12, "speed_scale": 0.6, "hold_secs": 1.0})
+            s, run = v.tech("POST", "/api/calibration/run", {"poses": 16, "speed_scale": 0.4, "hold_secs": 1.0})
             self.assertEqual(s, 201, run)
             self.assertTrue(run["ok"], run["plans"]["adapted"]["report"])
             before = TRUTH.latest()
@@ -285,7 +285,7 @@ class VlinkOnARosCell(unittest.TestCase):
         approve_and_execute(plan)
         doc = v.phase(["verified", "aborted"], timeout=180)
         self.assertEqual(doc["workflow"]["phase"], "verified",
-                         (doc["workflow"]["abort_reason"], doc["workflow"]["verification"]))
+                         (doc["workflow"]["abort_reason"], doc["workflow"]["verification"], v.log_tail()))
         # Joint 3 never moved.
         self.assertLess(abs(TRUTH.latest()[2] - 50.0), 0.05)
 

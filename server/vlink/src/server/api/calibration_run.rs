@@ -335,6 +335,7 @@ pub fn samples_at_holds(
 /// The run `id` ended at its start: the calibration from the frames at its holds, stored only
 /// when it passes its gates (enough poses, a small reprojection error); otherwise the run ends
 /// aborted with the reason.
+#[allow(clippy::result_large_err)]
 pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
     let inputs = state
         .workflow
@@ -351,7 +352,7 @@ pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
     let k = state.cell.camera.intrinsics();
     let size = state.cell.camera.tag().size_m;
     let robot = state.robot.clone();
-    #[allow(clippy::type_complexity)]
+    #[allow(clippy::type_complexity, clippy::result_large_err)]
     let outcome = tokio::task::spawn_blocking(move || -> Result<_, (String, Option<vlink_engine::handeye::HandEye>)> {
         let k = k.ok_or(("the camera knows no intrinsics".to_string(), None))?;
         let samples = samples_at_holds(&observed, &poses, &holds);
@@ -359,7 +360,7 @@ pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
         tracing::info!(frames = observed.len(), with_tag = seen, samples = samples.len(), poses = poses.len(), "calibration run: samples");
         if samples.len() < MIN_POSES {
             // Too few to store, enough to guess the placement better for the next run.
-            let rough = (samples.len() >= 4)
+            let rough = (samples.len() >= 3)
                 .then(|| vlink_vision::handeye::calibrate(&robot, &samples, &k, size, None, &[]).ok())
                 .flatten()
                 .map(|c| c.hand_eye);

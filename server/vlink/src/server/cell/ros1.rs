@@ -95,6 +95,9 @@ impl Ros1Settings {
     }
 }
 
+/// How long a trajectory sent to the driver holds still at its end, s.
+const FINAL_HOLD_SECS: f64 = 1.0;
+
 enum Command {
     Execute {
         plan_id: String,
@@ -400,6 +403,15 @@ async fn drive(
                         if running.is_some() {
                             let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: "another plan is running".into() });
                             continue;
+                        }
+                        // A final hold: kinova-ros replays velocities open-loop from a queue, so
+                        // the arm is still moving at the last point's time; its server aborts a
+                        // goal whose joints move at the end. Holding still for a moment ends it
+                        // at rest (kinova_joint_trajectory_controller.cpp, tests/ros's fake).
+                        let (mut times, mut qs) = (times, qs);
+                        if let (Some(&t), Some(&q)) = (times.last(), qs.last()) {
+                            times.push(t + FINAL_HOLD_SECS);
+                            qs.push(q);
                         }
                         let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
                         match link.execute(link_epoch, &times, &positions, None).await {

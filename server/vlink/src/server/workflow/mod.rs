@@ -651,6 +651,9 @@ impl Workflow {
         let (p, _) = self.ready_to_execute(id)?;
         record(&p)?;
         self.phase = Phase::Executing;
+        // A new run: the last one's end is no longer the news.
+        self.abort_reason = None;
+        self.verification = None;
         self.set_status(id, PlanStatus::Executing);
         Ok(p)
     }

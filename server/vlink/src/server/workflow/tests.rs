@@ -222,6 +222,7 @@ fn the_estop_aborts_an_approved_or_executing_plan_once() {
     assert_eq!(w.finish(&id, &Verdict::failed("late")), None);
     assert_eq!(w.abort_reason(), Some("e-stop by t"));
     // Released: nothing moves, the state stays; a second e-stop aborts nothing.
+    // (A later run that the arm stops says its own reason, not the e-stop's: see below.)
     w.release(ok).unwrap();
     assert_eq!(w.phase(), Phase::Aborted);
     assert_eq!(w.estop("again"), None);
@@ -247,6 +248,22 @@ fn a_lost_driver_aborts_the_approved_plan_and_its_approval_does_not_survive() {
     assert!(w.approve(&id, "h", |_| ok()).is_err());
     // A new plan from the current state can be made (the angle stays accepted).
     assert!(w.planning_inputs().is_ok());
+}
+
+#[test]
+fn a_run_after_an_abort_says_its_own_reason() {
+    let (mut w, id) = previewed(true);
+    w.approve(&id, "h", |_| ok()).unwrap();
+    w.begin_execution(&id, |_| ok()).unwrap();
+    w.estop("e-stop by t");
+    w.release(ok).unwrap();
+    let epoch = w.planning_inputs().unwrap().epoch;
+    let id2 = w.preview(epoch, |_| Ok::<_, Refused>(plan(true))).unwrap();
+    w.approve(&id2, "h", |_| ok()).unwrap();
+    w.begin_execution(&id2, |_| ok()).unwrap();
+    assert_eq!(w.abort_reason(), None);
+    assert!(w.execution_stopped(&id2, "the driver rejected the goal"));
+    assert_eq!(w.abort_reason(), Some("the driver rejected the goal"));
 }
 
 #[test]
