@@ -40,10 +40,16 @@ awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += 
      END { printf "cargo: %d passed, %d failed\n", p, f }' "$log" >&2
 awk 'NF == 3 && $2 == "pass" { p += $3 } NF == 3 && $2 == "fail" { f += $3 }
      END { printf "browser: %d passed, %d failed\n", p, f }' "$weblog" >&2
+# unittest: "Ran N tests", then "OK" or "FAILED (failures=F, errors=E)".
+ros_counts() { awk '/^Ran [0-9]+ test/ { n += $2 } /^FAILED/ { if (match($0, /failures=[0-9]+/)) f += substr($0, RSTART + 9, RLENGTH - 9); if (match($0, /errors=[0-9]+/)) f += substr($0, RSTART + 7, RLENGTH - 7) }
+     END { if (n == 0 && f == 0) f = 1; printf "%d %d\n", n - f, f }' "$rosl"; }
+read -r ros_p ros_f < <(ros_counts)
+printf 'ros: %d passed, %d failed\n' "$ros_p" "$ros_f" >&2
 printf 'api fuzzing: %d passed, %d failed\n' "$fuzz_p" "$fuzz_f" >&2
-awk -v out="$weblog" -v fp="$fuzz_p" -v ff="$fuzz_f" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
+awk -v out="$weblog" -v fp="$fuzz_p" -v ff="$fuzz_f" -v rp="$ros_p" -v rf="$ros_f" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
      END { while ((getline line < out) > 0) { n = split(line, w, " "); if (n == 3 && w[2] == "pass") p += w[3]; if (n == 3 && w[2] == "fail") f += w[3] }
-           printf "tests: %d passed, %d failed\n", p + fp, f + ff }' "$log"
+           printf "tests: %d passed, %d failed\n", p + fp + rp, f + ff + rf }' "$log"
 if [ "$status" -ne 0 ]; then exit "$status"; fi
 if [ "$webstatus" -ne 0 ]; then exit "$webstatus"; fi
+if [ "$rosstatus" -ne 0 ]; then exit "$rosstatus"; fi
 exit "$fuzzstatus"
