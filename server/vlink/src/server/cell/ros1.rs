@@ -288,7 +288,19 @@ struct Running {
     watch: Watch,
     goal: TrajectoryGoal,
     started: Instant,
+    /// The plan's last waypoint, and the dead joint (0-based), for the end's touch-up.
+    end: Joints,
+    dead: Option<usize>,
+    link_epoch: u64,
+    touch_ups: u32,
 }
+
+/// A goal that ends farther than this from the plan's last waypoint (any healthy joint, rad) is
+/// followed by a short touch-up goal to it: kinova-ros replays velocities open-loop, and lands a
+/// few tenths of a degree off.
+const TOUCH_UP_RAD: f64 = 0.05 * std::f64::consts::PI / 180.0;
+/// At most this many touch-ups per plan.
+const MAX_TOUCH_UPS: u32 = 2;
 
 #[allow(clippy::too_many_arguments)]
 async fn drive(
@@ -416,7 +428,8 @@ async fn drive(
                         let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
                         match link.execute(link_epoch, &times, &positions, None).await {
                             Ok(goal) => {
-                                running = Some(Running { plan_id, watch: Watch::new(times, qs, tolerance).ignoring(dead_joint.map(JointNo::index)), goal, started: Instant::now() });
+                                let end = qs.last().copied().unwrap_or([0.0; N_JOINTS]);
+                                running = Some(Running { plan_id, watch: Watch::new(times, qs, tolerance).ignoring(dead_joint.map(JointNo::index)), goal, started: Instant::now(), end, dead: dead_joint.map(JointNo::index), link_epoch, touch_ups: 0 });
                                 suspected = None;
                             }
                             Err(e) => {
@@ -484,8 +497,41 @@ async fn drive(
                 let outcome = running.as_ref().and_then(|r| ending(r, last_sample_at));
                 match outcome {
                     Some(End::Done) => {
-                        if let Some(r) = running.take() {
-                            let _ = events.send(CellEvent::ExecutionDone(r.plan_id));
+                        // Where the arm is, against the plan's end: a touch-up when it is off.
+                        let here = joints.borrow().as_ref().filter(|s| s.positions_rad.len() == N_JOINTS).map(|s| -> Joints { std::array::from_fn(|i| s.positions_rad[i]) });
+                        let touch_up = match (&running, here) {
+                            (Some(r), Some(here)) if r.touch_ups < MAX_TOUCH_UPS => {
+                                let off = (0..N_JOINTS).filter(|&i| Some(i) != r.dead).map(|i| (here[i] - r.end[i]).abs()).fold(0.0f64, f64::max);
+                                (off > TOUCH_UP_RAD).then_some((here, off))
+                            }
+                            _ => None,
+                        };
+                        match (touch_up, running.take()) {
+                            (Some((here, off)), Some(mut r)) => {
+                                // Straight to the end in 1 s (at most 2 deg: the watch's own bound), then a hold.
+                                let mut target = r.end;
+                                if let Some(d) = r.dead { target[d] = here[d]; }
+                                let times = vec![0.0, 1.0, 1.0 + FINAL_HOLD_SECS];
+                                let qs = vec![here, target, target];
+                                let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
+                                tracing::info!(plan = %r.plan_id, off_deg = off.to_degrees(), "the arm ended off the plan's end: a touch-up");
+                                match link.execute(r.link_epoch, &times, &positions, None).await {
+                                    Ok(goal) => {
+                                        r.goal = goal;
+                                        r.watch = Watch::new(times, qs, tolerance).ignoring(r.dead);
+                                        r.started = Instant::now();
+                                        r.touch_ups += 1;
+                                        running = Some(r);
+                                    }
+                                    Err(e) => {
+                                        let _ = events.send(CellEvent::ExecutionStopped { plan_id: r.plan_id, reason: format!("the driver did not take the end's touch-up: {e}") });
+                                    }
+                                }
+                            }
+                            (_, Some(r)) => {
+                                let _ = events.send(CellEvent::ExecutionDone(r.plan_id));
+                            }
+                            (_, None) => {}
                         }
                     }
                     Some(End::Stopped { reason, stop }) => {
