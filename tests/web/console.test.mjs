@@ -384,11 +384,18 @@ test('the audit log shows who did what', async () => {
 test('the page says when the link drops and comes back by itself (server killed and restarted)', async () => {
   await tech.click('[data-tab=workflow]');
   const before = await tech.evaluate(() => window.vlink.stats.stateMessages);
+  // Every text the banner shows, kept as it changes (a quick restart can be over before a
+  // reading of the banner after it).
+  await tech.evaluate(() => {
+    window.bannerTexts = [];
+    const banner = document.querySelector('#banner');
+    new MutationObserver(() => window.bannerTexts.push(banner.textContent))
+      .observe(banner, { childList: true, characterData: true, subtree: true, attributes: true });
+  });
   await server.restart();
-  // Either the drop was seen (banner up) or the page is already back: both must end live.
-  await tech.waitForFunction(() => !document.querySelector('#banner').hidden || document.querySelector('#link').dataset.up === 'false', null, { timeout: 10000 })
+  await tech.waitForFunction(() => window.bannerTexts.some((t) => /reconnecting by itself/.test(t)), null, { timeout: 10000 })
     .catch(() => {});
-  const sawDrop = await tech.evaluate(() => document.querySelector('#banner').textContent);
+  const sawDrop = await tech.evaluate(() => window.bannerTexts.join(' | '));
   assert.match(sawDrop, /reconnecting by itself/);
   await tech.waitForFunction(() => document.querySelector('#link').dataset.up === 'true' && document.querySelector('#banner').hidden, null, { timeout: 20000 });
   const drawn = await tech.evaluate(() => window.vlink.camera.stats.drawn);
