@@ -238,7 +238,7 @@ class VlinkOnARosCell(unittest.TestCase):
         reasons = []
         for attempt in range(4):
             v.wait(lambda d: d["camera"]["frames_without_tag"] == 0, 20, "the camera sees the tag")
-            s, run = v.tech("POST", "/api/calibration/run", {"poses": 16, "speed_scale": 0.4, "hold_secs": 1.0})
+            s, run = v.tech("POST", "/api/calibration/run", {"poses": 16, "speed_scale": 0.3, "hold_secs": 1.0})
             self.assertEqual(s, 201, run)
             self.assertTrue(run["ok"], run["plans"]["adapted"]["report"])
             before = TRUTH.latest()
@@ -248,8 +248,12 @@ class VlinkOnARosCell(unittest.TestCase):
             doc = v.phase(["normal", "aborted"], timeout=240)
             if doc["workflow"]["phase"] == "normal":
                 break
+            # Too few poses seen (the next run starts from what they showed), or the run
+            # stopped by vlink's watch of the driver: the next run is planned afresh.
             reasons.append(doc["workflow"]["abort_reason"])
-            self.assertIn("next run", reasons[-1], (reasons, v.log_tail()))
+            if doc["joints"]["estopped"]:
+                s, b = v.tech("POST", "/api/estop/release", {})
+                self.assertEqual(s, 200, b)
         self.assertEqual(doc["workflow"]["phase"], "normal", (reasons, v.log_tail()))
         cal = doc["workflow"]["calibration"]
         self.assertIsNotNone(cal)

@@ -25,7 +25,10 @@ impl Default for Tolerance {
     fn default() -> Self {
         Self {
             deviation_rad: 2f64.to_radians(),
-            lag_secs: 0.5,
+            // A driver that replays a plan open-loop from a queue falls behind it in time (a
+            // loaded driver PC more so): what is watched is the distance from the path, with
+            // the plan up to 2 s ahead of the arm.
+            lag_secs: 2.0,
             lead_secs: 0.2,
             silence_secs: 0.3,
         }
@@ -210,8 +213,8 @@ mod tests {
     #[test]
     fn a_joint_that_does_not_follow_is_a_breach_naming_it() {
         let w = watch();
-        // Joint 3 locked at 0.2 while the plan is at 0.5 at 5 s: 0.2 rad behind its window's
-        // earliest point (0.45).
+        // Joint 3 locked at 0.2 while the plan is at 0.5 at 5 s: 0.1 rad behind its window's
+        // earliest point (0.3, 2 s earlier).
         let mut q = [0.5; N_JOINTS];
         q[2] = 0.2;
         match w.reading(5.0, &q) {
@@ -221,7 +224,7 @@ mod tests {
                 ..
             }) => {
                 assert_eq!(joint, 2);
-                assert!((deviation_rad - 0.25).abs() < 1e-9, "{deviation_rad}");
+                assert!((deviation_rad - 0.1).abs() < 1e-9, "{deviation_rad}");
             }
             other => panic!("{other:?}"),
         }
