@@ -96,6 +96,10 @@ struct Tracker<A: ActionSpec> {
     sends: u32,
     seen: bool,
     terminal_status: Option<(Instant, StatusCode, String)>,
+    /// A cancel was sent for it (its own, or a cancel-all): it is never sent again, and while
+    /// the server does not report it terminal its cancel is repeated (a goal that reached the
+    /// server after a cancel-all would otherwise run).
+    cancelled: bool,
 }
 
 struct Pubs<A: ActionSpec> {
@@ -122,6 +126,9 @@ struct Inner<A: ActionSpec> {
     goals: Mutex<HashMap<String, Tracker<A>>>,
     counter: AtomicU64,
     status_heard: Notify,
+    /// Set by a cancel-all (a stop): no goal is sent until [`ActionClient::accept_goals`], so a
+    /// goal that was waiting for the server when the stop came is never sent after it.
+    refusing: std::sync::atomic::AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -155,6 +162,7 @@ impl<A: ActionSpec> ActionClient<A> {
             goals: Mutex::new(HashMap::new()),
             counter: AtomicU64::new(0),
             status_heard: Notify::new(),
+            refusing: std::sync::atomic::AtomicBool::new(false),
         });
         let timer = tokio::spawn(timer_loop(Arc::downgrade(&inner)));
         Self { inner, timer }
@@ -239,6 +247,11 @@ impl<A: ActionSpec> ActionClient<A> {
     ) -> Result<GoalHandle<A::Result, A::Feedback>, LinkError> {
         let inner = &self.inner;
         inner.wait_server().await?;
+        // Checked after the wait and before the goal is tracked or sent: a stop during the wait
+        // wins.
+        if inner.refusing.load(Ordering::SeqCst) {
+            return Err(LinkError::Stopped);
+        }
         let pubs = inner.pubs()?;
         let now = SystemTime::now();
         let stamp = ros_time(now);
@@ -272,6 +285,7 @@ impl<A: ActionSpec> ActionClient<A> {
                 sends: 1,
                 seen: false,
                 terminal_status: None,
+                cancelled: false,
             },
         );
         if let Err(e) = pubs.goal.publish(&message).await {
@@ -294,9 +308,16 @@ impl<A: ActionSpec> ActionClient<A> {
         self.inner.publish_cancel(id).await
     }
 
-    /// Cancels every goal on the server, any client's (empty id, zero stamp).
+    /// Cancels every goal on the server, any client's (empty id, zero stamp), and refuses new
+    /// goals until [`Self::accept_goals`].
     pub async fn cancel_all(&self) -> Result<(), LinkError> {
+        self.inner.refusing.store(true, Ordering::SeqCst);
         self.inner.publish_cancel("").await
+    }
+
+    /// Takes goals again after a [`Self::cancel_all`].
+    pub fn accept_goals(&self) {
+        self.inner.refusing.store(false, Ordering::SeqCst);
     }
 
     /// The ids of the goals this client still tracks (not yet terminal), oldest first.
@@ -366,6 +387,14 @@ impl<A: ActionSpec> Inner<A> {
     }
 
     async fn publish_cancel(&self, id: &str) -> Result<(), LinkError> {
+        {
+            let mut goals = lock(&self.goals);
+            for (gid, t) in goals.iter_mut() {
+                if id.is_empty() || gid == id {
+                    t.cancelled = true;
+                }
+            }
+        }
         let pubs = self.pubs()?;
         let msg = actionlib_msgs::GoalID {
             stamp: Default::default(),
@@ -462,7 +491,8 @@ impl<A: ActionSpec> Inner<A> {
         let Some(t) = goals.get_mut(&status.goal_id.id) else {
             return;
         };
-        t.seen = true;
+        // Only a status listing makes a goal `seen`: feedback comes on another connection, and
+        // a status array sent before the listing may still arrive after it.
         t.tx.send_if_modified(|state| match state {
             GoalState::Sent | GoalState::Pending | GoalState::Active { .. } => {
                 *state = GoalState::Active {
@@ -483,9 +513,15 @@ impl<A: ActionSpec> Inner<A> {
     async fn tick(&self) {
         let now = Instant::now();
         let s = &self.settings;
-        let silent = lock(&self.last_status_at).is_none_or(|t| now - t > s.status_silence);
+        // Silent: no status for `status_silence`, counted from the wiring when none came yet on
+        // this connection (a rebuilt node has not heard one; that is not yet silence).
+        let silent = match *lock(&self.last_status_at) {
+            Some(t) => now - t > s.status_silence,
+            None => lock(&self.wired_at).is_none_or(|w| now - w > s.status_silence),
+        };
         let mut resend = Vec::new();
         let mut give_up = Vec::new();
+        let mut recancel = Vec::new();
         {
             let mut goals = lock(&self.goals);
             let mut finished = Vec::new();
@@ -496,6 +532,33 @@ impl<A: ActionSpec> Inner<A> {
                             t.tx.send_replace(state);
                         }
                         finished.push(id.clone());
+                    }
+                } else if t.cancelled {
+                    // Not terminal yet: cancel it again now and then, never resend it; past the
+                    // deadline without a word, or its server silent, it is lost (and cancelled
+                    // once more).
+                    if t.seen && silent {
+                        t.tx.send_replace(GoalState::Lost {
+                            reason: format!(
+                                "no status from {} for more than {:?} after goal {id} was \
+                                 cancelled: its outcome is unknown",
+                                self.action, s.status_silence
+                            ),
+                        });
+                        finished.push(id.clone());
+                    } else if !t.seen && now - t.sent_at >= s.ack_deadline {
+                        t.tx.send_replace(GoalState::Lost {
+                            reason: format!(
+                                "{} never listed goal {id} in its status within {:?}; it was \
+                                 cancelled",
+                                self.action, s.ack_deadline
+                            ),
+                        });
+                        finished.push(id.clone());
+                        give_up.push(id.clone());
+                    } else if now - t.last_sent_at >= s.resend_interval {
+                        t.last_sent_at = now;
+                        recancel.push(id.clone());
                     }
                 } else if !t.seen {
                     if now - t.sent_at >= s.ack_deadline {
@@ -530,7 +593,7 @@ impl<A: ActionSpec> Inner<A> {
                 goals.remove(&id);
             }
         }
-        if resend.is_empty() && give_up.is_empty() {
+        if resend.is_empty() && give_up.is_empty() && recancel.is_empty() {
             return;
         }
         let Ok(pubs) = self.pubs() else { return };
@@ -539,7 +602,7 @@ impl<A: ActionSpec> Inner<A> {
                 tracing::warn!(action = %self.action, "resending a goal: {e}");
             }
         }
-        for id in give_up {
+        for id in give_up.into_iter().chain(recancel) {
             if let Err(e) = self.publish_cancel(&id).await {
                 tracing::warn!(action = %self.action, "cancelling lost goal {id}: {e}");
             }

@@ -65,6 +65,8 @@ pub enum ImageError {
         width_px: u32,
         bytes_per_pixel: u32,
     },
+    #[error("image of {width_px} x {height_px} px has no pixels")]
+    Empty { width_px: u32, height_px: u32 },
     #[error("image data has {got} B, {height_px} rows of step {step} B need {need} B")]
     Data {
         got: usize,
@@ -90,19 +92,27 @@ pub fn to_gray(img: &sensor_msgs::Image) -> Result<(u32, u32, Vec<u8>), ImageErr
         other => return Err(ImageError::UnsupportedEncoding(other.to_owned())),
     };
     let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
-    if step < w * bytes_per_pixel {
+    // No pixels: nothing to decode (and no loop over rows of nothing, however many).
+    if w == 0 || h == 0 {
+        return Err(ImageError::Empty {
+            width_px: img.width,
+            height_px: img.height,
+        });
+    }
+    let row_bytes = w.saturating_mul(bytes_per_pixel);
+    if step < row_bytes {
         return Err(ImageError::Step {
             step: img.step,
             width_px: img.width,
             bytes_per_pixel: bytes_per_pixel as u32,
         });
     }
-    // The last row needs only its pixels, not a whole step.
-    let need = if h == 0 {
-        0
-    } else {
-        step * (h - 1) + w * bytes_per_pixel
-    };
+    // The last row needs only its pixels, not a whole step (sizes that overflow need more data
+    // than any message has).
+    let need = step
+        .checked_mul(h - 1)
+        .and_then(|n| n.checked_add(row_bytes))
+        .unwrap_or(usize::MAX);
     if img.data.len() < need {
         return Err(ImageError::Data {
             got: img.data.len(),
@@ -113,7 +123,7 @@ pub fn to_gray(img: &sensor_msgs::Image) -> Result<(u32, u32, Vec<u8>), ImageErr
     }
     let mut out = Vec::with_capacity(w * h);
     for y in 0..h {
-        let row = &img.data[y * step..y * step + w * bytes_per_pixel];
+        let row = &img.data[y * step..y * step + row_bytes];
         match img.encoding.as_str() {
             "mono8" | "8UC1" => out.extend_from_slice(row),
             "mono16" | "16UC1" => {
@@ -264,5 +274,17 @@ mod tests {
             e.to_string(),
             "image data has 10 B, 3 rows of step 4 B need 12 B"
         );
+    }
+
+    #[test]
+    fn hostile_sizes_are_refused_at_once() {
+        // No pixels but four billion rows: refused before any row is looked at.
+        let started = std::time::Instant::now();
+        let e = to_gray(&image("mono8", 0, u32::MAX, 0, vec![])).unwrap_err();
+        assert!(e.to_string().contains("has no pixels"), "{e}");
+        // Sizes whose data size overflows need more than any message has.
+        let e = to_gray(&image("rgb8", 1, u32::MAX, u32::MAX, vec![0; 16])).unwrap_err();
+        assert!(e.to_string().contains("need"), "{e}");
+        assert!(started.elapsed() < std::time::Duration::from_millis(50));
     }
 }

@@ -48,16 +48,17 @@ pub enum JointStateProblem {
     NotFinite { joint: String, value: f64 },
 }
 
-/// The values of `wanted` joints in `values` (indexed like `names`), if every one is there.
-fn by_name(names: &[String], values: &[f64], wanted: &[String]) -> Option<Vec<f64>> {
-    if values.len() < names.len() || wanted.is_empty() {
-        return None;
-    }
-    wanted
+/// The values at `index` (each wanted joint's place in the message) of `values`, if every one
+/// is there and finite.
+fn at(values: &[f64], index: &[usize]) -> Option<Vec<f64>> {
+    index
         .iter()
-        .map(|w| names.iter().position(|n| n == w).map(|i| values[i]))
+        .map(|&i| values.get(i).copied().filter(|v| v.is_finite()))
         .collect()
 }
+
+/// Names listed in a refusal at most (a hostile message may carry any number).
+const NAMES_SHOWN: usize = 12;
 
 /// Picks the arm joints (all required) and the fingers (optional) out of `msg` by name.
 pub fn pick(
@@ -74,12 +75,15 @@ pub fn pick(
             positions: msg.position.len(),
         });
     }
+    // Each wanted joint's place in the message, found once (the first of a repeated name).
+    let place = |joint: &String| msg.name.iter().position(|n| n == joint);
+    let mut arm = Vec::with_capacity(arm_joints.len());
     let mut positions_rad = Vec::with_capacity(arm_joints.len());
     for joint in arm_joints {
-        let Some(i) = msg.name.iter().position(|n| n == joint) else {
+        let Some(i) = place(joint) else {
             return Err(JointStateProblem::MissingJoint {
                 missing: joint.clone(),
-                present: msg.name.clone(),
+                present: msg.name.iter().take(NAMES_SHOWN).cloned().collect(),
             });
         };
         let value = msg.position[i];
@@ -89,8 +93,12 @@ pub fn pick(
                 value,
             });
         }
+        arm.push(i);
         positions_rad.push(value);
     }
+    let fingers: Option<Vec<usize>> = (!finger_joints.is_empty())
+        .then(|| finger_joints.iter().map(place).collect())
+        .flatten();
     Ok(JointSample {
         seq,
         epoch,
@@ -98,9 +106,9 @@ pub fn pick(
         stamp: system_time(&msg.header.stamp),
         received_at,
         positions_rad,
-        velocities_rad_s: by_name(&msg.name, &msg.velocity, arm_joints),
-        efforts_nm: by_name(&msg.name, &msg.effort, arm_joints),
-        fingers_rad: by_name(&msg.name, &msg.position, finger_joints),
+        velocities_rad_s: at(&msg.velocity, &arm),
+        efforts_nm: at(&msg.effort, &arm),
+        fingers_rad: fingers.and_then(|f| at(&msg.position, &f)),
     })
 }
 
@@ -177,5 +185,36 @@ mod tests {
             pick(&msg, &names(&["a"]), &[], 1, 1, Instant::now()),
             Err(JointStateProblem::NotFinite { .. })
         ));
+    }
+
+    #[test]
+    fn hostile_values_and_names_do_not_pass_as_readings() {
+        // Velocities with a NaN, efforts too short, a joint named twice, a flood of names.
+        let mut name = names(&["a", "b", "a"]);
+        name.extend((0..10_000).map(|i| format!("junk{i}")));
+        let mut position = vec![1.0, 2.0, 9.0];
+        position.resize(name.len(), 0.0);
+        let msg = sensor_msgs::JointState {
+            name,
+            position,
+            velocity: vec![0.1, f64::NAN, 0.0],
+            effort: vec![1.0],
+            ..Default::default()
+        };
+        let s = pick(&msg, &names(&["a", "b"]), &[], 1, 1, Instant::now()).expect("a sample");
+        // The first of a repeated name; no velocity or effort that is not a number or missing.
+        assert_eq!(s.positions_rad, vec![1.0, 2.0]);
+        assert_eq!(s.velocities_rad_s, None);
+        assert_eq!(s.efforts_nm, None);
+        assert_eq!(s.fingers_rad, None);
+        // A refusal names a few of the names, not ten thousand.
+        let e = pick(&msg, &names(&["c"]), &[], 1, 1, Instant::now()).expect_err("refused");
+        match &e {
+            JointStateProblem::MissingJoint { present, .. } => {
+                assert_eq!(present.len(), NAMES_SHOWN)
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(e.to_string().len() < 400, "{e}");
     }
 }

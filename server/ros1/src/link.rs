@@ -382,6 +382,9 @@ struct LinkInner {
     shared: Arc<SharedCell>,
     session: Session,
     stopped: AtomicBool,
+    /// Counts the calls to `stop()`: a `start()` releases the latch only when no stop came
+    /// while its service call was under way.
+    stops: AtomicU64,
     active_goal: Mutex<Option<String>>,
     stop_client: tokio::sync::Mutex<Option<ServiceClient<kinova_msgs::Stop>>>,
     start_client: tokio::sync::Mutex<Option<ServiceClient<kinova_msgs::Start>>>,
@@ -438,6 +441,7 @@ impl KinovaLink {
             shared,
             session,
             stopped: AtomicBool::new(false),
+            stops: AtomicU64::new(0),
             active_goal: Mutex::new(None),
             stop_client: tokio::sync::Mutex::new(None),
             start_client: tokio::sync::Mutex::new(None),
@@ -542,6 +546,7 @@ impl KinovaLink {
             goal_tolerance: Vec::new(),
             goal_time_tolerance: ros_duration(c.goal_time_tolerance_s),
         };
+        // A stop during the wait for the server is refused by the action client itself.
         let handle = self.inner.shared.trajectory.send_goal(goal).await?;
         *lock(&self.inner.active_goal) = Some(handle.id().to_owned());
         Ok(handle)
@@ -567,6 +572,7 @@ impl KinovaLink {
     pub async fn stop(&self) -> StopReport {
         let called_at = Instant::now();
         self.inner.stopped.store(true, Ordering::SeqCst);
+        self.inner.stops.fetch_add(1, Ordering::SeqCst);
         let service = self.inner.shared.config.stop_service.clone().map(|name| {
             let (tx, rx) = oneshot::channel();
             let inner = self.inner.clone();
@@ -602,6 +608,7 @@ impl KinovaLink {
     /// Calls the start service (kinova-ros: re-enables motion after a stop) and, if it answers,
     /// releases the stop latch. Without a start service it only releases the latch.
     pub async fn start(&self) -> Result<String, LinkError> {
+        let stops = self.inner.stops.load(Ordering::SeqCst);
         let text = match &self.inner.shared.config.start_service {
             Some(name) => {
                 call(
@@ -615,7 +622,17 @@ impl KinovaLink {
             }
             None => "no start service configured: the local stop latch is released".to_owned(),
         };
+        if self.inner.stops.load(Ordering::SeqCst) != stops {
+            // A stop came while the driver was being started: which of the two it did last is
+            // not known, so it is stopped again and the latch stays.
+            let _ = self.stop().await;
+            return Err(LinkError::Stopped);
+        }
         self.inner.stopped.store(false, Ordering::SeqCst);
+        self.inner.shared.trajectory.accept_goals();
+        if let Some(f) = &self.inner.shared.fingers {
+            f.accept_goals();
+        }
         Ok(text)
     }
 
@@ -659,6 +676,7 @@ async fn call<T: RosServiceType>(
     let mut cached = cache.lock().await;
     let mut last = String::new();
     for _ in 0..2 {
+        let from_cache = cached.is_some();
         let client = match cached.take() {
             Some(c) => c,
             None => {
@@ -679,8 +697,11 @@ async fn call<T: RosServiceType>(
                 *cached = Some(client);
                 return Ok(response);
             }
-            // A persistent connection to a server that restarted fails: look it up again.
-            Ok(Err(e)) => last = e.to_string(),
+            // A persistent connection to a server that restarted fails: look it up again. A
+            // client just looked up that fails reached the service, which may have run: no
+            // second call.
+            Ok(Err(e)) if from_cache => last = e.to_string(),
+            Ok(Err(e)) => return Err(err(e.to_string())),
             // It may have run: do not call again.
             Err(_) => return Err(err(format!("no answer within {timeout:?}"))),
         }

@@ -303,6 +303,14 @@ async fn supervise<W: Wiring>(
 
         if verdict == Verdict::Forgotten {
             if let Some(g) = &gen {
+                // Said before the re-registration's calls (seconds against a slow master): the
+                // link is not connected while they run, and comes back under a new epoch.
+                publish(&tx, &s, &*wiring, LinkState::Disconnected {
+                    reason: format!(
+                        "the ROS master at {} restarted and no longer knows node {}: registering again",
+                        s.master_uri, s.node_name
+                    ),
+                });
                 match reregister(g, &s).await {
                     Ok(()) => {
                         tracing::info!(node = %s.node_name, "re-registered with a restarted ROS master");
@@ -331,6 +339,16 @@ async fn supervise<W: Wiring>(
                 h.abort();
             }
             verdict = Verdict::Unknown;
+            if tx.borrow().state == LinkState::Connected {
+                publish(
+                    &tx,
+                    &s,
+                    &*wiring,
+                    LinkState::Disconnected {
+                        reason: format!("the ROS node {} is being set up again", s.node_name),
+                    },
+                );
+            }
             match build(&s, &*wiring).await {
                 Ok(g) => {
                     set_slot(Some(g.node.clone()));
@@ -383,24 +401,34 @@ async fn supervise<W: Wiring>(
                 Err(reason) => LinkState::Disconnected { reason },
             },
         };
-        let mut new_epoch = None;
-        tx.send_if_modified(|c| {
-            if c.state == state {
-                return false;
-            }
-            if state == LinkState::Connected {
-                c.epoch += 1;
-                new_epoch = Some(c.epoch);
-            }
-            if let LinkState::Disconnected { reason } = &state {
-                tracing::warn!(node = %s.node_name, "ROS link disconnected: {reason}");
-            }
-            c.state = state;
-            true
-        });
-        if let Some(epoch) = new_epoch {
-            tracing::info!(node = %s.node_name, epoch, "ROS link connected");
-            wiring.connected(epoch);
+        publish(&tx, &s, &*wiring, state);
+    }
+}
+
+/// Publishes the link's `state` when it changed; a connection starts a new epoch.
+fn publish<W: Wiring + ?Sized>(
+    tx: &watch::Sender<Connection>,
+    s: &SessionSettings,
+    wiring: &W,
+    state: LinkState,
+) {
+    let mut new_epoch = None;
+    tx.send_if_modified(|c| {
+        if c.state == state {
+            return false;
         }
+        if state == LinkState::Connected {
+            c.epoch += 1;
+            new_epoch = Some(c.epoch);
+        }
+        if let LinkState::Disconnected { reason } = &state {
+            tracing::warn!(node = %s.node_name, "ROS link disconnected: {reason}");
+        }
+        c.state = state;
+        true
+    });
+    if let Some(epoch) = new_epoch {
+        tracing::info!(node = %s.node_name, epoch, "ROS link connected");
+        wiring.connected(epoch);
     }
 }
