@@ -3,87 +3,86 @@
 //! camera's frames at the holds, and measured against the simulator's true camera and tag (the
 //! test reads the truth; the server never does).
 
-use super::routes_tests::{call, server};
+use super::routes_tests::{call, server, Server};
 use axum::http::{Method, StatusCode};
-use serde_json::json;
+use serde_json::{json, Value};
+use std::time::{Duration, Instant};
+
+/// `POST path` as `user`.
+async fn post(s: &Server, path: &str, user: &str, body: Option<Value>) -> (StatusCode, Value) {
+    call(&s.state, Method::POST, path, Some(&s.tokens[user]), body).await
+}
+
+/// `GET path` as the technician.
+async fn get(s: &Server, path: &str) -> Value {
+    call(&s.state, Method::GET, path, Some(&s.tokens["tech"]), None)
+        .await
+        .1
+}
+
+/// The state document once `done` holds of it, polled; fails after `secs` with `what`.
+async fn wait_for(s: &Server, secs: f64, what: &str, done: impl Fn(&Value) -> bool) -> Value {
+    let started = Instant::now();
+    loop {
+        let doc = get(s, "/api/state").await;
+        if done(&doc) {
+            return doc;
+        }
+        assert!(
+            started.elapsed().as_secs_f64() < secs,
+            "{what}: not within {secs} s: {doc}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Whether the camera sees the tag now (or has lost it for a while).
+fn sees_tag(doc: &Value) -> bool {
+    doc["camera"]["frames_without_tag"] == 0
+}
+
+/// Approves plan `run` by its hash and executes it; its duration, s.
+async fn approve_and_execute(s: &Server, run: &Value) -> f64 {
+    let id = run["id"].as_str().expect("id");
+    let (st, b) = post(
+        s,
+        &format!("/api/plans/{id}/approve"),
+        "tech",
+        Some(json!({ "hash": run["hash"] })),
+    )
+    .await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    let (st, b) = post(s, &format!("/api/plans/{id}/execute"), "tech", None).await;
+    assert_eq!(st, StatusCode::OK, "{b}");
+    b["duration_secs"].as_f64().expect("duration")
+}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     let s = server().await;
-    let tech = s.tokens["tech"].as_str();
-    // The camera needs a moment to see the tag.
-    tokio::time::sleep(std::time::Duration::from_millis(800)).await;
-    let (st, run) = call(
-        &s.state,
-        Method::POST,
-        "/api/calibration/run",
-        Some(tech),
-        None,
-    )
-    .await;
+    wait_for(&s, 10.0, "the camera sees the tag", sees_tag).await;
+    let (st, run) = post(&s, "/api/calibration/run", "tech", None).await;
     assert_eq!(st, StatusCode::CREATED, "{run}");
     assert_eq!(run["plans"]["kind"], "calibration");
     assert_eq!(run["ok"], true, "{}", run["plans"]["adapted"]["report"]);
     let poses = run["plans"]["poses_deg"].as_array().expect("poses").len();
     assert!(poses >= 10, "{poses} poses");
     let id = run["id"].as_str().expect("id").to_string();
-    let hash = run["hash"].as_str().expect("hash").to_string();
     // Nothing moves before the approval.
-    let (st, b) = call(
-        &s.state,
-        Method::POST,
-        &format!("/api/plans/{id}/execute"),
-        Some(tech),
-        None,
-    )
-    .await;
+    let (st, b) = post(&s, &format!("/api/plans/{id}/execute"), "tech", None).await;
     assert_eq!(st, StatusCode::CONFLICT, "{b}");
-    let (st, b) = call(
-        &s.state,
-        Method::POST,
-        &format!("/api/plans/{id}/approve"),
-        Some(tech),
-        Some(json!({ "hash": hash })),
-    )
-    .await;
-    assert_eq!(st, StatusCode::OK, "{b}");
-    let (st, b) = call(
-        &s.state,
-        Method::POST,
-        &format!("/api/plans/{id}/execute"),
-        Some(tech),
-        None,
-    )
-    .await;
-    assert_eq!(st, StatusCode::OK, "{b}");
-    let duration = b["duration_secs"].as_f64().expect("duration");
+    let duration = approve_and_execute(&s, &run).await;
     // Until the run has ended and the calibration is stored (or the run aborted).
-    let started = std::time::Instant::now();
-    let doc = loop {
-        let (_, doc) = call(&s.state, Method::GET, "/api/state", Some(tech), None).await;
-        let phase = doc["workflow"]["phase"].as_str().unwrap_or("").to_string();
-        if phase == "normal" || phase == "aborted" {
-            break doc;
-        }
-        assert!(
-            started.elapsed().as_secs_f64() < 30.0 + duration,
-            "the run did not end: {doc}"
-        );
-        tokio::time::sleep(std::time::Duration::from_millis(250)).await;
-    };
+    let doc = wait_for(&s, 30.0 + duration, "the run's end", |d| {
+        d["workflow"]["phase"] == "normal" || d["workflow"]["phase"] == "aborted"
+    })
+    .await;
     assert_eq!(
         doc["workflow"]["phase"], "normal",
         "{}",
         doc["workflow"]["abort_reason"]
     );
-    let (_, plan) = call(
-        &s.state,
-        Method::GET,
-        &format!("/api/plans/{id}"),
-        Some(tech),
-        None,
-    )
-    .await;
+    let plan = get(&s, &format!("/api/plans/{id}")).await;
     assert_eq!(plan["status"], "verified", "{plan}");
     // Against the truth.
     let truth = s
@@ -120,22 +119,20 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_calibration_run_is_refused_blind_or_broken_and_an_estop_stores_nothing() {
     let s = server().await;
-    let tech = s.tokens["tech"].as_str();
-    let train = s.tokens["train"].as_str();
-    let post = |path: String, token: &str, body: Option<serde_json::Value>| {
-        let (state, token) = (s.state.clone(), token.to_string());
-        async move { call(&state, Method::POST, &path, Some(&token), body).await }
-    };
     // The camera covered: no view of the tag, no run.
     let (st, b) = post(
-        "/api/sim/camera".into(),
-        train,
+        &s,
+        "/api/sim/camera",
+        "train",
         Some(json!({"covered": true})),
     )
     .await;
     assert_eq!(st, StatusCode::OK, "{b}");
-    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
-    let (st, b) = post("/api/calibration/run".into(), tech, None).await;
+    wait_for(&s, 10.0, "the covered camera loses the tag", |d| {
+        d["camera"]["frames_without_tag"].as_u64().unwrap_or(0) > 30
+    })
+    .await;
+    let (st, b) = post(&s, "/api/calibration/run", "tech", None).await;
     assert_eq!(st, StatusCode::CONFLICT, "{b}");
     assert!(
         b["detail"]
@@ -144,62 +141,69 @@ async fn a_calibration_run_is_refused_blind_or_broken_and_an_estop_stores_nothin
             .contains("does not see tag"),
         "{b}"
     );
+    // Absurd settings are named, before any work.
+    for (body, needle) in [
+        (json!({"poses": 3}), "poses"),
+        (json!({"hold_secs": 1e9}), "hold_secs"),
+        (json!({"speed_scale": -1}), "speed_scale"),
+        (json!({"poses": "many"}), "body"),
+        (json!({"rate": 1}), "body"),
+    ] {
+        let (st, b) = post(&s, "/api/calibration/run", "tech", Some(body.clone())).await;
+        assert_eq!(st, StatusCode::BAD_REQUEST, "{body}: {b}");
+        assert!(
+            b["detail"].as_str().unwrap_or("").contains(needle),
+            "{body}: {b}"
+        );
+    }
     let (st, b) = post(
-        "/api/sim/camera".into(),
-        train,
+        &s,
+        "/api/sim/camera",
+        "train",
         Some(json!({"covered": false})),
     )
     .await;
     assert_eq!(st, StatusCode::OK, "{b}");
-    tokio::time::sleep(std::time::Duration::from_millis(800)).await;
+    wait_for(&s, 10.0, "the camera sees the tag again", sees_tag).await;
     // An e-stop during the run: aborted, nothing stored.
-    let (st, run) = post("/api/calibration/run".into(), tech, None).await;
+    let (st, run) = post(&s, "/api/calibration/run", "tech", None).await;
     assert_eq!(st, StatusCode::CREATED, "{run}");
     let id = run["id"].as_str().expect("id").to_string();
-    let (st, b) = post(
-        format!("/api/plans/{id}/approve"),
-        tech,
-        Some(json!({"hash": run["hash"]})),
-    )
+    approve_and_execute(&s, &run).await;
+    wait_for(&s, 10.0, "the run under way", |d| {
+        d["joints"]["executing"]["fraction"].as_f64().unwrap_or(0.0) > 0.0
+    })
     .await;
+    let (st, b) = post(&s, "/api/estop", "tech", Some(json!({}))).await;
     assert_eq!(st, StatusCode::OK, "{b}");
-    let (st, b) = post(format!("/api/plans/{id}/execute"), tech, None).await;
-    assert_eq!(st, StatusCode::OK, "{b}");
-    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
-    let (st, b) = post("/api/estop".into(), tech, Some(json!({}))).await;
-    assert_eq!(st, StatusCode::OK, "{b}");
-    let (_, doc) = call(&s.state, Method::GET, "/api/state", Some(tech), None).await;
+    let doc = get(&s, "/api/state").await;
     assert_eq!(doc["workflow"]["phase"], "aborted", "{doc}");
     assert!(doc["workflow"]["calibration"].is_null(), "{doc}");
-    let (_, plan) = call(
-        &s.state,
-        Method::GET,
-        &format!("/api/plans/{id}"),
-        Some(tech),
-        None,
-    )
-    .await;
+    let plan = get(&s, &format!("/api/plans/{id}")).await;
     assert_eq!(plan["status"], "aborted", "{plan}");
-    let (st, b) = post("/api/estop/release".into(), tech, Some(json!({}))).await;
+    let (st, b) = post(&s, "/api/estop/release", "tech", Some(json!({}))).await;
     assert_eq!(st, StatusCode::OK, "{b}");
     // A fault suspected: the broken arm gets no calibration run.
     let (st, b) = post(
-        "/api/faults".into(),
-        train,
+        &s,
+        "/api/faults",
+        "train",
         Some(json!({"joint": 3, "kind": "locked", "angle_deg": 50})),
     )
     .await;
     assert_eq!(st, StatusCode::OK, "{b}");
-    let started = std::time::Instant::now();
-    loop {
-        let (_, doc) = call(&s.state, Method::GET, "/api/state", Some(tech), None).await;
-        if doc["workflow"]["phase"] == "fault_suspected" {
-            break;
-        }
-        assert!(started.elapsed().as_secs() < 20, "no suspicion: {doc}");
-        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-    }
-    let (st, b) = post("/api/calibration/run".into(), tech, None).await;
+    wait_for(&s, 20.0, "the fault suspected", |d| {
+        d["workflow"]["phase"] == "fault_suspected"
+    })
+    .await;
+    let (st, b) = post(&s, "/api/calibration/run", "tech", None).await;
     assert_eq!(st, StatusCode::CONFLICT, "{b}");
+    assert!(
+        b["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("FaultSuspected"),
+        "{b}"
+    );
     s.state.cell.shutdown();
 }

@@ -286,6 +286,32 @@ impl Db {
         })
     }
 
+    /// A calibration made by the run `plan_id`, with the run's status `verified` and `audit`,
+    /// in one transaction: a kill between them leaves neither.
+    pub fn save_run_calibration(
+        &self,
+        json: &str,
+        plan_id: &str,
+        audit: &[AuditEntry],
+    ) -> Result<(), DbError> {
+        self.with(|c| {
+            let tx = c.unchecked_transaction()?;
+            let t = now_unix();
+            tx.execute(
+                "INSERT INTO calibrations (t, json) VALUES (?1, ?2)",
+                params![t, json],
+            )?;
+            tx.execute(
+                "INSERT INTO plan_status (plan_id, t, status, reason) VALUES (?1, ?2, 'verified', NULL)",
+                params![plan_id, t],
+            )?;
+            for a in audit {
+                a.insert(&tx, t)?;
+            }
+            tx.commit()
+        })
+    }
+
     pub fn latest_calibration(&self) -> Result<Option<String>, DbError> {
         self.with(|c| {
             c.query_row(

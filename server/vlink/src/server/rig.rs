@@ -38,6 +38,13 @@ pub struct JointState {
     pub executing: Option<Progress>,
 }
 
+impl JointState {
+    /// The encoder readings, rad (the engine's unit).
+    pub fn measured_rad(&self) -> Joints {
+        self.q_measured_deg.map(f64::to_radians)
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Progress {
     pub plan_id: String,

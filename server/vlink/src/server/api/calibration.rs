@@ -43,20 +43,8 @@ pub async fn hand_eye(State(state): S, who: Auth) -> Result<Json<CalibrationAnsw
             .await?
             .map_err(|e| AppError::conflict(format!("calibration failed: {e}")))?;
             let (cal, _) = result;
-            let rec = Calibration {
-                hand_eye: cal.hand_eye,
-                intrinsics: cal.intrinsics,
-                method: cal.chosen.clone(),
-                rms_px: cal.residuals.rms_px,
-                uncertainty: cal.uncertainty.clone(),
-            };
-            let file = vlink_vision::bundle::HandEyeFile::new(
-                &cal.hand_eye,
-                Some(cal.chosen.clone()),
-                Some(&cal.intrinsics),
-                cal.uncertainty.as_ref(),
-            );
-            let text = serde_json::to_string(&file)?;
+            let rec = Calibration::solved(&cal);
+            let text = serde_json::to_string(&rec.file())?;
             let mut w = state.lock_workflow()?;
             w.calibrated(rec, || {
                 state

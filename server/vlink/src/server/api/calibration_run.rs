@@ -5,7 +5,7 @@
 //! real arm.
 
 use super::answers::PlanAnswer;
-use super::common::{entry, refuse_unless_arm_ready, S};
+use super::common::{believed_joints, entry, refuse_unless_arm_ready, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::db::AuditEntry;
 use crate::server::error::AppError;
@@ -153,13 +153,7 @@ pub async fn plan_calibration_run(
         )));
     };
     let camera_from_tag = view.pose.map(|p| p.camera_from_tag).unwrap_or_default();
-    let start: Joints = state
-        .cell
-        .arm
-        .state()
-        .borrow()
-        .q_measured_deg
-        .map(f64::to_radians);
+    let start = believed_joints(&state, None);
     // A failed run's placement if there is one, else one view's with the nominal mount.
     let rough = state.lock_workflow()?.rough_hand_eye().unwrap_or_else(|| {
         rough_hand_eye(
@@ -335,7 +329,6 @@ pub fn samples_at_holds(
 /// The run `id` ended at its start: the calibration from the frames at its holds, stored only
 /// when it passes its gates (enough poses, a small reprojection error); otherwise the run ends
 /// aborted with the reason.
-#[allow(clippy::result_large_err)]
 pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
     let inputs = state
         .workflow
@@ -352,106 +345,130 @@ pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
     let k = state.cell.camera.intrinsics();
     let size = state.cell.camera.tag().size_m;
     let robot = state.robot.clone();
-    #[allow(clippy::type_complexity, clippy::result_large_err)]
-    let outcome = tokio::task::spawn_blocking(move || -> Result<_, (String, Option<vlink_engine::handeye::HandEye>)> {
-        let k = k.ok_or(("the camera knows no intrinsics".to_string(), None))?;
-        let samples = samples_at_holds(&observed, &poses, &holds);
-        let seen = observed.iter().filter(|o| o.detection.is_some()).count();
-        tracing::info!(frames = observed.len(), with_tag = seen, samples = samples.len(), poses = poses.len(), "calibration run: samples");
-        if samples.len() < MIN_POSES {
-            // Too few to store, enough to guess the placement better for the next run.
-            let rough = (samples.len() >= 3)
-                .then(|| vlink_vision::handeye::calibrate(&robot, &samples, &k, size, None, &[]).ok())
-                .flatten()
-                .map(|c| c.hand_eye);
-            return Err((
-                format!(
-                    "the camera saw the tag at rest at {} of the {} poses ({MIN_POSES} are needed): nothing was stored{}",
-                    samples.len(),
-                    poses.len(),
-                    if rough.is_some() { "; the next run chooses its poses from what these showed" } else { "" }
-                ),
-                rough,
-            ));
-        }
-        let prior = vlink_vision::pipeline::default_prior(&k);
-        let cal = vlink_vision::handeye::calibrate(&robot, &samples, &k, size, Some(&prior), &[])
-            .map_err(|e| (format!("the calibration failed: {e}"), None))?;
-        if cal.residuals.rms_px.is_nan() || cal.residuals.rms_px > MAX_RMS_PX {
-            return Err((
-                format!(
-                    "the calibration's reprojection error is {:.2} px RMS (at most {MAX_RMS_PX} px is stored): nothing was stored",
-                    cal.residuals.rms_px
-                ),
-                Some(cal.hand_eye),
-            ));
-        }
-        Ok((cal, samples.len()))
+    let outcome = tokio::task::spawn_blocking(move || {
+        let k = k.ok_or_else(|| RunFailure::new("the camera knows no intrinsics"))?;
+        solve_run(&robot, &observed, (&poses, &holds), &k, size)
     })
     .await
-    .unwrap_or_else(|e| Err((format!("the calibration failed: {e}"), None)));
-    let mut rough = None;
-    let (outcome, file) = match outcome {
-        Ok((cal, n)) => {
-            let file = vlink_vision::bundle::HandEyeFile::new(
-                &cal.hand_eye,
-                Some(cal.chosen.clone()),
-                Some(&cal.intrinsics),
-                cal.uncertainty.as_ref(),
-            );
-            let rec = Calibration {
-                hand_eye: cal.hand_eye,
-                intrinsics: cal.intrinsics,
-                method: cal.chosen.clone(),
-                rms_px: cal.residuals.rms_px,
-                uncertainty: cal.uncertainty.clone(),
-            };
-            tracing::info!(plan = %id, samples = n, rms_px = cal.residuals.rms_px, method = %cal.chosen, "calibration run: calibrated");
-            (Ok(rec), Some((file, n)))
-        }
-        Err((reason, r)) => {
-            rough = r;
-            (Err(reason), None)
-        }
-    };
+    .unwrap_or_else(|e| Err(RunFailure::new(format!("the calibration failed: {e}"))));
     let Ok(mut w) = state.workflow.lock() else {
         return;
     };
+    let (outcome, rough) = match outcome {
+        Ok((cal, n)) => {
+            tracing::info!(plan = %id, samples = n, rms_px = cal.rms_px, method = %cal.method, "calibration run: calibrated");
+            (Ok((cal, n)), None)
+        }
+        Err(f) => (Err(f.reason), f.rough),
+    };
     if let Some(he) = rough {
-        w.keep_rough_hand_eye(he);
+        w.keep_rough_hand_eye(*he);
     }
-    let r = w.calibration_run_finished(&id, outcome, |o| -> Result<(), AppError> {
-        match (o, &file) {
-            (Ok(c), Some((file, n))) => {
-                let text = serde_json::to_string(file)?;
-                state.db.save_calibration(
-                    &text,
-                    &AuditEntry::system(
+    let record = |o: &Result<Calibration, String>, n: usize| -> Result<(), AppError> {
+        match o {
+            Ok(c) => state.db.save_run_calibration(
+                &serde_json::to_string(&c.file())?,
+                &id,
+                &[
+                    AuditEntry::system(
                         "cell",
                         "calibrated",
                         &format!("{id}: {} from {n} poses, rms {:.3} px", c.method, c.rms_px),
                     ),
-                )?;
-                state.db.set_plan_status(
-                    &id,
-                    PlanStatus::Verified.name(),
-                    None,
-                    &[AuditEntry::system("cell", "calibration_run_done", &id)],
-                )?;
-            }
-            (o, _) => {
-                let reason = o.as_ref().err().map_or("no calibration", String::as_str);
-                state.db.set_plan_status(
-                    &id,
-                    PlanStatus::Aborted.name(),
-                    Some(reason),
-                    &[AuditEntry::system("cell", "calibration_run_failed", reason)],
-                )?;
-            }
+                    AuditEntry::system("cell", "calibration_run_done", &id),
+                ],
+            )?,
+            Err(reason) => state.db.set_plan_status(
+                &id,
+                PlanStatus::Aborted.name(),
+                Some(reason),
+                &[AuditEntry::system("cell", "calibration_run_failed", reason)],
+            )?,
         }
         Ok(())
-    });
-    if let Err(e) = r {
+    };
+    let n = outcome.as_ref().map_or(0, |(_, n)| *n);
+    let outcome = outcome.map(|(c, _)| c);
+    if let Err(e) = w.calibration_run_finished(&id, outcome, |o| record(o, n)) {
+        // Not recorded: the run still ends (aborted, nothing kept), so that nothing waits on it.
         tracing::error!(plan = %id, error = ?e, "could not record a calibration run's end");
+        let _ = w.calibration_run_finished(
+            &id,
+            Err(format!(
+                "the calibration run's end could not be recorded: {}",
+                e.detail
+            )),
+            |_| Ok::<(), AppError>(()),
+        );
     }
+}
+
+/// Why a run stored nothing, and the rough placement it leaves for the next run, if any.
+#[derive(Debug)]
+struct RunFailure {
+    reason: String,
+    rough: Option<Box<vlink_engine::handeye::HandEye>>,
+}
+
+impl RunFailure {
+    fn new(reason: impl Into<String>) -> Self {
+        Self {
+            reason: reason.into(),
+            rough: None,
+        }
+    }
+}
+
+/// The calibration from a run's frames (`observed`) at its poses and holds, when it passes its
+/// gates, with the number of poses seen; else why not, with a rough placement when the poses
+/// seen allow one.
+fn solve_run(
+    robot: &vlink_engine::Robot,
+    observed: &[Observed],
+    (poses, holds): (&[Joints], &[Hold]),
+    k: &vlink_engine::camera::Intrinsics,
+    size: f64,
+) -> Result<(Calibration, usize), RunFailure> {
+    let samples = samples_at_holds(observed, poses, holds);
+    let seen = observed.iter().filter(|o| o.detection.is_some()).count();
+    tracing::info!(
+        frames = observed.len(),
+        with_tag = seen,
+        samples = samples.len(),
+        poses = poses.len(),
+        "calibration run: samples"
+    );
+    if samples.len() < MIN_POSES {
+        // Too few to store, enough to guess the placement better for the next run.
+        let rough = (samples.len() >= 3)
+            .then(|| vlink_vision::handeye::calibrate(robot, &samples, k, size, None, &[]).ok())
+            .flatten()
+            .map(|c| Box::new(c.hand_eye));
+        let next = if rough.is_some() {
+            "; the next run chooses its poses from what these showed"
+        } else {
+            ""
+        };
+        return Err(RunFailure {
+            reason: format!(
+                "the camera saw the tag at rest at {} of the {} poses ({MIN_POSES} are needed): nothing was stored{next}",
+                samples.len(),
+                poses.len(),
+            ),
+            rough,
+        });
+    }
+    let prior = vlink_vision::pipeline::default_prior(k);
+    let cal = vlink_vision::handeye::calibrate(robot, &samples, k, size, Some(&prior), &[])
+        .map_err(|e| RunFailure::new(format!("the calibration failed: {e}")))?;
+    if cal.residuals.rms_px.is_nan() || cal.residuals.rms_px > MAX_RMS_PX {
+        return Err(RunFailure {
+            reason: format!(
+                "the calibration's reprojection error is {:.2} px RMS (at most {MAX_RMS_PX} px is stored): nothing was stored",
+                cal.residuals.rms_px
+            ),
+            rough: Some(Box::new(cal.hand_eye)),
+        });
+    }
+    Ok((Calibration::solved(&cal), samples.len()))
 }

@@ -54,11 +54,11 @@ pub(super) fn check_joint(j: i64) -> Result<JointNo, AppError> {
     })
 }
 
-/// Where the arm is, as the pipeline knows it: the encoder readings, the broken joint at its
-/// recovered angle.
-pub(super) fn believed_joints(state: &AppState, joint: JointNo, angle: f64) -> Joints {
-    let m = state.cell.arm.state().borrow().q_measured_deg;
-    crate::server::workflow::believed(&m.map(f64::to_radians), Some((joint, angle)))
+/// Where the arm is, as the pipeline knows it: the encoder readings, with the broken joint at
+/// its recovered angle when there is one (`lock`: 1-based joint, rad).
+pub(super) fn believed_joints(state: &AppState, lock: Option<(JointNo, f64)>) -> Joints {
+    let readings = state.cell.arm.state().borrow().measured_rad();
+    crate::server::workflow::believed(&readings, lock)
 }
 
 /// Refuses (409) while the arm's driver is lost, or the cell holds after an e-stop.

@@ -24,11 +24,20 @@ pub async fn release_estop(State(state): S, who: Auth) -> Result<Json<StopAnswer
     if !state.cell.arm.state().borrow().estopped {
         return Err(AppError::conflict("the arm is not e-stopped"));
     }
-    {
-        let mut w = state.lock_workflow()?;
-        w.release(|| audit(&state, &who, "estop_released", "", None))?;
+    // The arm first (a real driver's start service can take seconds: off the runtime's
+    // workers); only a release the arm took is recorded.
+    let st = state.clone();
+    tokio::task::spawn_blocking(move || st.cell.arm.release())
+        .await?
+        .map_err(|e| AppError::conflict(format!("the arm was not released: {e}")))?;
+    let recorded = state
+        .lock_workflow()
+        .and_then(|mut w| w.release(|| audit(&state, &who, "estop_released", "", None)));
+    if let Err(e) = recorded {
+        // Not recorded: not released either (fail closed).
+        state.cell.arm.stop();
+        return Err(e);
     }
-    let _ = state.cell.arm.release();
     let mut watch = state.cell.arm.state();
     let _ = tokio::time::timeout(
         std::time::Duration::from_millis(500),

@@ -158,7 +158,7 @@ pub async fn create_plan(
     };
     let robot = state.robot.clone();
     let link_epoch = state.cell.arm.link().borrow().epoch;
-    let start = believed_joints(&state, joint, angle);
+    let start = believed_joints(&state, Some((joint, angle)));
     let locks =
         Locks::one(&robot, joint.get(), angle).map_err(|e| AppError::conflict(e.to_string()))?;
     let opts = PlanOptions {
@@ -373,16 +373,7 @@ pub async fn execute(
         )));
     }
     // The arm must be where the plan starts: within 0.01 rad, continuous joints normalised.
-    let now = match lock {
-        Some((joint, angle)) => believed_joints(&state, joint, angle),
-        None => state
-            .cell
-            .arm
-            .state()
-            .borrow()
-            .q_measured_deg
-            .map(f64::to_radians),
-    };
+    let now = believed_joints(&state, lock);
     let start = p.qs.first().copied().unwrap_or(now);
     for i in 0..N_JOINTS {
         let d = if state.robot.joints[i].is_continuous() {

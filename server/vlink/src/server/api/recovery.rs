@@ -123,12 +123,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     // The camera's own intrinsics and tag (a camera that knows none: the calibration's).
     let camera_k = state.cell.camera.intrinsics().unwrap_or(cal.intrinsics);
     let tag = state.cell.camera.tag();
-    let file = vlink_vision::bundle::HandEyeFile::new(
-        &cal.hand_eye,
-        Some(cal.method.clone()),
-        Some(&cal.intrinsics),
-        cal.uncertainty.as_ref(),
-    );
+    let file = cal.file();
     let dir = partial.clone();
     tokio::task::spawn_blocking(move || write_recording(&dir, (&camera_k, &tag), &frames, &file))
         .await?

@@ -56,8 +56,7 @@ pub fn state_doc(state: &AppState) -> StateDoc {
         }
     });
     let believed_deg =
-        crate::server::workflow::believed(&joints.q_measured_deg.map(f64::to_radians), lock)
-            .map(f64::to_degrees);
+        crate::server::workflow::believed(&joints.measured_rad(), lock).map(f64::to_degrees);
     StateDoc {
         workflow,
         believed_deg,

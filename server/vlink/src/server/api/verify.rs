@@ -163,13 +163,7 @@ fn verify(state: &AppState, id: &str) -> Value {
     let cell = pipeline_cell(&cal, &state.cell.camera.tag());
     let target = nalgebra::Vector3::from(plan.target_m);
     // The encoders now, the arm at rest: where it ended (the camera's frames may lag behind).
-    let end_reading = state
-        .cell
-        .arm
-        .state()
-        .borrow()
-        .q_measured_deg
-        .map(f64::to_radians);
+    let end_reading = state.cell.arm.state().borrow().measured_rad();
     judge(
         &state.robot,
         &cell,

@@ -53,7 +53,12 @@ pub enum Supply {
 fn from_camera_info(c: &vlink_ros1::CameraIntrinsics) -> Option<Intrinsics> {
     let d = |i: usize| c.distortion.get(i).copied().unwrap_or(0.0);
     let plumb = c.distortion_model.is_empty() || c.distortion_model == "plumb_bob";
-    (plumb && c.k_px[0] > 0.0 && c.k_px[4] > 0.0).then(|| Intrinsics {
+    let sane = c.k_px.iter().chain(&c.distortion).all(|v| v.is_finite())
+        && c.k_px[0] > 0.0
+        && c.k_px[4] > 0.0
+        && c.width_px > 0
+        && c.height_px > 0;
+    (plumb && sane).then(|| Intrinsics {
         width: c.width_px,
         height: c.height_px,
         fx: c.k_px[0],
@@ -411,4 +416,46 @@ fn overlay_geometry(
         vlink_engine::camera::project_tag(&pr.intrinsics, &camera_from_tag, size).map(|c| c.map(px))
     });
     (axes, predicted)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info(k_px: [f64; 9], distortion: Vec<f64>, model: &str) -> vlink_ros1::CameraIntrinsics {
+        vlink_ros1::CameraIntrinsics {
+            stamp: std::time::SystemTime::UNIX_EPOCH,
+            frame_id: "camera".into(),
+            width_px: 640,
+            height_px: 480,
+            k_px,
+            distortion_model: model.into(),
+            distortion,
+            rectification: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            projection_px: [0.0; 12],
+        }
+    }
+
+    #[test]
+    fn a_camera_info_gives_intrinsics_only_when_they_make_sense() {
+        let k = [600.0, 0.0, 320.0, 0.0, 601.0, 240.0, 0.0, 0.0, 1.0];
+        let got = from_camera_info(&info(k, vec![-0.04, 0.06, 0.001, 0.0, 0.0], "plumb_bob"))
+            .expect("intrinsics");
+        assert_eq!(
+            (got.fx, got.fy, got.cx, got.cy),
+            (600.0, 601.0, 320.0, 240.0)
+        );
+        assert_eq!(got.dist[2], 0.001);
+        // Missing coefficients are zero.
+        assert!(from_camera_info(&info(k, vec![], "")).is_some());
+        // Another model, a zero or not-a-number focal length, a not-a-number coefficient.
+        assert!(from_camera_info(&info(k, vec![], "equidistant")).is_none());
+        let mut zero = k;
+        zero[0] = 0.0;
+        assert!(from_camera_info(&info(zero, vec![], "plumb_bob")).is_none());
+        let mut nan = k;
+        nan[2] = f64::NAN;
+        assert!(from_camera_info(&info(nan, vec![], "plumb_bob")).is_none());
+        assert!(from_camera_info(&info(k, vec![f64::INFINITY], "plumb_bob")).is_none());
+    }
 }

@@ -107,15 +107,20 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                 return Err("--arm ros1 needs a real camera (--camera device:N, ros:NAMESPACE, ...): the simulated camera renders the simulated arm".into());
             }
             let stop = Arc::new(AtomicBool::new(false));
-            let namespace = config.camera.strip_prefix("ros:");
-            let (arm, topics, arm_thread) = ros1::start(&config.ros1, namespace, stop.clone())?;
+            let (arm, arm_thread) = ros1::start(&config.ros1, stop.clone())?;
+            let mut threads = vec![arm_thread];
             let (prediction_tx, prediction_rx) = watch::channel::<Option<Prediction>>(None);
-            let supply = match topics {
-                Some((frames, info)) => camera::Supply::Topic {
-                    frames,
-                    info,
-                    real: config.real,
-                },
+            let supply = match config.camera.strip_prefix("ros:") {
+                Some(namespace) => {
+                    let ((frames, info), t) =
+                        ros1::start_camera(&config.ros1.master_uri, namespace, stop.clone())?;
+                    threads.push(t);
+                    camera::Supply::Topic {
+                        frames,
+                        info,
+                        real: config.real,
+                    }
+                }
                 None => camera::Supply::Source {
                     spec: config.camera.clone(),
                     real: config.real,
@@ -129,13 +134,14 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                 prediction_rx,
                 stop.clone(),
             )?;
+            threads.push(camera_thread);
             Ok(CellHandle {
                 arm: Arc::new(arm),
                 camera: Arc::new(camera),
                 offline_calibration: None,
                 prediction: prediction_tx,
                 stop,
-                threads: Mutex::new(vec![arm_thread, camera_thread]),
+                threads: Mutex::new(threads),
             })
         }
     }

@@ -108,10 +108,14 @@ pub fn deviation(
             probe(q);
         }
     }
-    for (tk, q) in times.iter().zip(qs) {
-        if (lo..=hi).contains(tk) {
-            probe(*q);
-        }
+    // The waypoints inside the window (times rise: found by bisection, not by a scan of a plan
+    // of thousands of waypoints at every joint state).
+    let (first, last) = (
+        times.partition_point(|&x| x < lo),
+        times.partition_point(|&x| x <= hi),
+    );
+    for q in qs.iter().take(last).skip(first) {
+        probe(*q);
     }
     // Between waypoints the path is straight: the distance to each segment within the window
     // is at most the distance to its ends, which are probed; dense plans (5 mm steps) make that

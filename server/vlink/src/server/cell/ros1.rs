@@ -187,13 +187,54 @@ pub type CameraTopics = (
     watch::Receiver<Option<vlink_ros1::CameraIntrinsics>>,
 );
 
-/// The arm's thread and the handles to it; with `camera_namespace` (`/camera`), also that ROS
-/// camera's topics.
+/// A ROS camera's subscriber, on a thread and runtime of its own (decoding frames is CPU work
+/// that must not sit in front of the arm's stop), until `stop_thread` is set.
+pub fn start_camera(
+    master_uri: &str,
+    namespace: &str,
+    stop_thread: Arc<std::sync::atomic::AtomicBool>,
+) -> Result<(CameraTopics, std::thread::JoinHandle<()>), String> {
+    let config = vlink_ros1::CameraConfig::new(master_uri, namespace);
+    let (topics_tx, topics_rx) = std::sync::mpsc::channel::<Result<CameraTopics, String>>();
+    let thread = std::thread::Builder::new()
+        .name("ros1-camera".into())
+        .spawn(move || {
+            let rt = match tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                Ok(rt) => rt,
+                Err(e) => {
+                    let _ = topics_tx.send(Err(format!("the ROS camera's runtime: {e}")));
+                    return;
+                }
+            };
+            rt.block_on(async move {
+                let camera = match vlink_ros1::RosCamera::connect(config).await {
+                    Ok(c) => c,
+                    Err(e) => {
+                        let _ = topics_tx.send(Err(format!("the ROS camera: {e}")));
+                        return;
+                    }
+                };
+                let _ = topics_tx.send(Ok((camera.frames(), camera.camera_info())));
+                while !stop_thread.load(std::sync::atomic::Ordering::Acquire) {
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+            });
+        })
+        .map_err(|e| e.to_string())?;
+    let topics = topics_rx
+        .recv_timeout(Duration::from_secs(10))
+        .map_err(|_| "the ROS camera's subscriber did not start in 10 s".to_string())??;
+    Ok((topics, thread))
+}
+
+/// The arm's thread and the handles to it.
 pub fn start(
     settings: &Ros1Settings,
-    camera_namespace: Option<&str>,
     stop_thread: Arc<std::sync::atomic::AtomicBool>,
-) -> Result<(Ros1Arm, Option<CameraTopics>, std::thread::JoinHandle<()>), String> {
+) -> Result<(Ros1Arm, std::thread::JoinHandle<()>), String> {
     let config = settings.link_config()?;
     let tolerance = Tolerance {
         deviation_rad: settings.max_deviation_deg.to_radians(),
@@ -218,9 +259,6 @@ pub fn start(
         reason: Some("connecting to the ROS master".into()),
     });
     let events = events_tx.clone();
-    let camera_config =
-        camera_namespace.map(|ns| vlink_ros1::CameraConfig::new(&settings.master_uri, ns));
-    let (topics_tx, topics_rx) = std::sync::mpsc::channel::<Result<CameraTopics, String>>();
     let thread = std::thread::Builder::new()
         .name("ros1-arm".into())
         .spawn(move || {
@@ -231,25 +269,9 @@ pub fn start(
                 Ok(rt) => rt,
                 Err(e) => {
                     tracing::error!(error = %e, "the ROS arm's runtime did not start");
-                    let _ = topics_tx.send(Err(e.to_string()));
                     return;
                 }
             };
-            // The camera's subscriber lives as long as this thread.
-            let _camera = match camera_config {
-                Some(c) => match rt.block_on(vlink_ros1::RosCamera::connect(c)) {
-                    Ok(cam) => {
-                        let _ = topics_tx.send(Ok((cam.frames(), cam.camera_info())));
-                        Some(cam)
-                    }
-                    Err(e) => {
-                        let _ = topics_tx.send(Err(format!("the ROS camera: {e}")));
-                        return;
-                    }
-                },
-                None => None,
-            };
-            drop(topics_tx);
             rt.block_on(drive(
                 config,
                 tolerance,
@@ -261,14 +283,6 @@ pub fn start(
             ));
         })
         .map_err(|e| e.to_string())?;
-    let topics = match camera_namespace {
-        Some(_) => Some(
-            topics_rx
-                .recv_timeout(Duration::from_secs(10))
-                .map_err(|_| "the ROS camera's subscriber did not start in 10 s".to_string())??,
-        ),
-        None => None,
-    };
     Ok((
         Ros1Arm {
             name,
@@ -277,7 +291,6 @@ pub fn start(
             events: events_tx,
             link: link_rx,
         },
-        topics,
         thread,
     ))
 }
@@ -288,11 +301,34 @@ struct Running {
     watch: Watch,
     goal: TrajectoryGoal,
     started: Instant,
-    /// The plan's last waypoint, and the dead joint (0-based), for the end's touch-up.
+    end: End_,
+}
+
+/// What a plan's goal needs besides itself: the plan's last waypoint, the dead joint (0-based,
+/// not watched, not touched up), the link epoch it was planned in, the touch-ups made.
+#[derive(Clone, Copy)]
+struct End_ {
     end: Joints,
     dead: Option<usize>,
     link_epoch: u64,
     touch_ups: u32,
+}
+
+/// A goal handed to the driver and not yet accepted on the wire (the link waits for the action
+/// server): the main loop goes on meanwhile, so that a stop never waits for it.
+struct Pending {
+    plan_id: String,
+    watch: Watch,
+    end: End_,
+}
+
+/// What the link's slow calls, made in tasks of their own, answer.
+enum Answer {
+    Goal(Result<TrajectoryGoal, vlink_ros1::LinkError>),
+    Started(
+        Result<String, vlink_ros1::LinkError>,
+        std::sync::mpsc::Sender<Result<(), RigError>>,
+    ),
 }
 
 /// A goal that ends farther than this from the plan's last waypoint (any healthy joint, rad) is
@@ -301,6 +337,11 @@ struct Running {
 const TOUCH_UP_RAD: f64 = 0.05 * std::f64::consts::PI / 180.0;
 /// At most this many touch-ups per plan.
 const MAX_TOUCH_UPS: u32 = 2;
+
+/// The driver's latest six arm joints, rad.
+fn arm_joints(s: &vlink_ros1::JointSample) -> Option<Joints> {
+    (s.positions_rad.len() == N_JOINTS).then(|| std::array::from_fn(|i| s.positions_rad[i]))
+}
 
 #[allow(clippy::too_many_arguments)]
 async fn drive(
@@ -313,7 +354,7 @@ async fn drive(
     stop_thread: Arc<std::sync::atomic::AtomicBool>,
 ) {
     let link = match KinovaLink::connect(config).await {
-        Ok(l) => l,
+        Ok(l) => Arc::new(l),
         Err(e) => {
             let _ = link_tx.send(Link {
                 connected: false,
@@ -328,11 +369,23 @@ async fn drive(
     let mut joints = link.joint_states();
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let (answer_tx, mut answers) = mpsc::unbounded_channel::<Answer>();
     let mut running: Option<Running> = None;
+    let mut pending: Option<Pending> = None;
     let mut estopped = false;
     let mut suspected: Option<JointNo> = None;
     let mut last_sample_at: Option<Instant> = None;
     let mut was_connected = false;
+    // Hands a goal to the link in a task of its own (the answer comes as `Answer::Goal`).
+    let send_goal = |epoch: u64, times: &[f64], qs: &[Joints]| {
+        let (link, tx) = (link.clone(), answer_tx.clone());
+        let times = times.to_vec();
+        let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
+        tokio::spawn(async move {
+            let r = link.execute(epoch, &times, &positions, None).await;
+            let _ = tx.send(Answer::Goal(r));
+        });
+    };
     let publish = |running: &Option<Running>,
                    estopped: bool,
                    suspected: Option<JointNo>,
@@ -369,24 +422,38 @@ async fn drive(
             }
         });
     };
+    // Ends the plan in progress (or the one whose goal is on its way) with `reason`.
+    let stopped = |running: &mut Option<Running>, pending: &mut Option<Pending>, reason: &str| {
+        let id = running
+            .take()
+            .map(|r| r.plan_id)
+            .or_else(|| pending.take().map(|p| p.plan_id));
+        if let Some(plan_id) = id {
+            let _ = events.send(CellEvent::ExecutionStopped {
+                plan_id,
+                reason: reason.to_string(),
+            });
+        }
+    };
     loop {
         if stop_thread.load(std::sync::atomic::Ordering::Acquire) {
-            if running.is_some() {
+            if running.is_some() || pending.is_some() {
                 let _ = link.stop().await;
             }
             return;
         }
         tokio::select! {
+            // A command first when several are ready: the e-stop is one.
+            biased;
             c = commands.recv() => {
                 let Some(c) = c else { return };
                 match c {
                     Command::Stop => {
-                        // Never refused: the cancel goes on the wire first.
+                        // Never refused, never behind another call: the cancel goes on the wire
+                        // first (a goal still on its way is cancelled by the link when it lands).
                         let report = link.stop().await;
                         estopped = true;
-                        if let Some(r) = running.take() {
-                            let _ = events.send(CellEvent::ExecutionStopped { plan_id: r.plan_id, reason: "the e-stop".into() });
-                        }
+                        stopped(&mut running, &mut pending, "the e-stop");
                         if let Err(e) = &report.cancel {
                             tracing::error!(error = %e, "e-stop: the trajectory cancel");
                         }
@@ -401,18 +468,14 @@ async fn drive(
                         publish(&running, estopped, suspected, None);
                     }
                     Command::Release(reply) => {
-                        let r = link.start().await.map(|text| {
-                            tracing::info!(answer = %text, "release: the driver's start service");
-                        }).map_err(|e| RigError::Unsupported(format!("the driver's start service: {e}")));
-                        if r.is_ok() {
-                            estopped = false;
-                            suspected = None;
-                        }
-                        let _ = reply.send(r);
-                        publish(&running, estopped, suspected, None);
+                        let (link, tx) = (link.clone(), answer_tx.clone());
+                        tokio::spawn(async move {
+                            let r = link.start().await;
+                            let _ = tx.send(Answer::Started(r, reply));
+                        });
                     }
                     Command::Execute { plan_id, link_epoch, dead_joint, times, qs } => {
-                        if running.is_some() {
+                        if running.is_some() || pending.is_some() {
                             let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: "another plan is running".into() });
                             continue;
                         }
@@ -421,24 +484,53 @@ async fn drive(
                         // goal whose joints move at the end. Holding still for a moment ends it
                         // at rest (kinova_joint_trajectory_controller.cpp, tests/ros's fake).
                         let (mut times, mut qs) = (times, qs);
-                        if let (Some(&t), Some(&q)) = (times.last(), qs.last()) {
-                            times.push(t + FINAL_HOLD_SECS);
-                            qs.push(q);
-                        }
-                        let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
-                        match link.execute(link_epoch, &times, &positions, None).await {
-                            Ok(goal) => {
-                                let end = qs.last().copied().unwrap_or([0.0; N_JOINTS]);
-                                running = Some(Running { plan_id, watch: Watch::new(times, qs, tolerance).ignoring(dead_joint.map(JointNo::index)), goal, started: Instant::now(), end, dead: dead_joint.map(JointNo::index), link_epoch, touch_ups: 0 });
-                                suspected = None;
-                            }
-                            Err(e) => {
-                                let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: format!("the driver did not take it: {e}") });
-                            }
-                        }
-                        publish(&running, estopped, suspected, None);
+                        let (Some(&t_end), Some(&q_end)) = (times.last(), qs.last()) else {
+                            let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: "the plan has no waypoints".into() });
+                            continue;
+                        };
+                        times.push(t_end + FINAL_HOLD_SECS);
+                        qs.push(q_end);
+                        send_goal(link_epoch, &times, &qs);
+                        let dead = dead_joint.map(JointNo::index);
+                        pending = Some(Pending {
+                            plan_id,
+                            watch: Watch::new(times, qs, tolerance).ignoring(dead),
+                            end: End_ { end: q_end, dead, link_epoch, touch_ups: 0 },
+                        });
+                        suspected = None;
                     }
                 }
+            }
+            a = answers.recv() => {
+                let Some(a) = a else { return };
+                match a {
+                    Answer::Goal(r) => {
+                        let Some(p) = pending.take() else {
+                            // Its plan was stopped while the goal was on its way: the link
+                            // cancelled it (its stop latch), or it is cancelled here.
+                            if let Ok(goal) = r { let _ = goal.cancel().await; }
+                            continue;
+                        };
+                        match r {
+                            Ok(goal) => running = Some(Running { plan_id: p.plan_id, watch: p.watch, goal, started: Instant::now(), end: p.end }),
+                            Err(e) => {
+                                let what = if p.end.touch_ups > 0 { "the end's touch-up" } else { "it" };
+                                let _ = events.send(CellEvent::ExecutionStopped { plan_id: p.plan_id, reason: format!("the driver did not take {what}: {e}") });
+                            }
+                        }
+                    }
+                    Answer::Started(r, reply) => {
+                        let r = r.map(|text| {
+                            tracing::info!(answer = %text, "release: the driver's start service");
+                        }).map_err(|e| RigError::Unsupported(format!("the driver's start service: {e}")));
+                        if r.is_ok() {
+                            estopped = false;
+                            suspected = None;
+                        }
+                        let _ = reply.send(r);
+                    }
+                }
+                publish(&running, estopped, suspected, None);
             }
             changed = connection.changed() => {
                 if changed.is_err() { return; }
@@ -453,12 +545,13 @@ async fn drive(
                 if was_connected && !up {
                     // Lost: the plan in progress is stopped (the stop reaches the driver if its
                     // connection still stands), and the workflow told.
-                    if let Some(r) = running.take() {
+                    let reason = reason.unwrap_or_else(|| "lost".into());
+                    if running.is_some() || pending.is_some() {
                         let _ = link.stop().await;
                         estopped = true;
-                        let _ = events.send(CellEvent::ExecutionStopped { plan_id: r.plan_id, reason: format!("the arm's driver was lost: {}", reason.clone().unwrap_or_default()) });
+                        stopped(&mut running, &mut pending, &format!("the arm's driver was lost: {reason}"));
                     }
-                    let _ = events.send(CellEvent::LinkLost(reason.unwrap_or_else(|| "lost".into())));
+                    let _ = events.send(CellEvent::LinkLost(reason));
                     publish(&running, estopped, suspected, None);
                 } else if !was_connected && up && c.epoch > 1 {
                     let _ = events.send(CellEvent::LinkRestored);
@@ -467,25 +560,17 @@ async fn drive(
             }
             changed = joints.changed() => {
                 if changed.is_err() { return; }
-                let sample = joints.borrow_and_update().clone();
-                let Some(sample) = sample else { continue };
-                if sample.positions_rad.len() != N_JOINTS { continue; }
-                let measured: Joints = std::array::from_fn(|i| sample.positions_rad[i]);
-                last_sample_at = Some(sample.received_at);
-                if let Some(r) = &running {
-                    let t = sample.received_at.saturating_duration_since(r.started).as_secs_f64();
-                    if let Some(breach) = r.watch.reading(t, &measured) {
-                        let joint = match &breach {
-                            super::monitor::Breach::Deviation { joint, .. } => JointNo::from_index(*joint),
-                            _ => None,
-                        };
-                        let reason = breach.to_string();
-                        let _ = link.stop().await;
-                        estopped = true;
-                        if let Some(r) = running.take() {
-                            let _ = events.send(CellEvent::ExecutionStopped { plan_id: r.plan_id, reason });
-                        }
-                        if let Some(j) = joint {
+                let Some((measured, received_at)) = joints.borrow_and_update().as_ref().and_then(|s| Some((arm_joints(s)?, s.received_at))) else { continue };
+                last_sample_at = Some(received_at);
+                let breach = running.as_ref().and_then(|r| {
+                    r.watch.reading(received_at.saturating_duration_since(r.started).as_secs_f64(), &measured)
+                });
+                if let Some(breach) = breach {
+                    let _ = link.stop().await;
+                    estopped = true;
+                    stopped(&mut running, &mut pending, &breach.to_string());
+                    if let super::monitor::Breach::Deviation { joint, .. } = breach {
+                        if let Some(j) = JointNo::from_index(joint) {
                             suspected = Some(j);
                             let _ = events.send(CellEvent::FaultSuspected(j));
                         }
@@ -494,44 +579,32 @@ async fn drive(
                 publish(&running, estopped, suspected, Some(measured));
             }
             _ = tick.tick() => {
-                let outcome = running.as_ref().and_then(|r| ending(r, last_sample_at));
-                match outcome {
+                match running.as_ref().and_then(|r| ending(r, last_sample_at)) {
                     Some(End::Done) => {
+                        let Some(r) = running.take() else { continue };
                         // Where the arm is, against the plan's end: a touch-up when it is off.
-                        let here = joints.borrow().as_ref().filter(|s| s.positions_rad.len() == N_JOINTS).map(|s| -> Joints { std::array::from_fn(|i| s.positions_rad[i]) });
-                        let touch_up = match (&running, here) {
-                            (Some(r), Some(here)) if r.touch_ups < MAX_TOUCH_UPS => {
-                                let off = (0..N_JOINTS).filter(|&i| Some(i) != r.dead).map(|i| (here[i] - r.end[i]).abs()).fold(0.0f64, f64::max);
-                                (off > TOUCH_UP_RAD).then_some((here, off))
-                            }
-                            _ => None,
-                        };
-                        match (touch_up, running.take()) {
-                            (Some((here, off)), Some(mut r)) => {
-                                // Straight to the end in 1 s (at most 2 deg: the watch's own bound), then a hold.
-                                let mut target = r.end;
-                                if let Some(d) = r.dead { target[d] = here[d]; }
-                                let times = vec![0.0, 1.0, 1.0 + FINAL_HOLD_SECS];
-                                let qs = vec![here, target, target];
-                                let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
+                        let here = joints.borrow().as_ref().and_then(arm_joints);
+                        let e = r.end;
+                        let off = here.map(|h| (0..N_JOINTS).filter(|&i| Some(i) != e.dead).map(|i| (h[i] - e.end[i]).abs()).fold(0.0f64, f64::max));
+                        match (here, off) {
+                            (Some(here), Some(off)) if off > TOUCH_UP_RAD && e.touch_ups < MAX_TOUCH_UPS => {
+                                // Straight to the end in 1 s (it is within the watch's 2 deg),
+                                // then a hold; the dead joint stays where it reads.
+                                let mut target = e.end;
+                                if let Some(d) = e.dead { target[d] = here[d]; }
+                                let times = [0.0, 1.0, 1.0 + FINAL_HOLD_SECS];
+                                let qs = [here, target, target];
                                 tracing::info!(plan = %r.plan_id, off_deg = off.to_degrees(), "the arm ended off the plan's end: a touch-up");
-                                match link.execute(r.link_epoch, &times, &positions, None).await {
-                                    Ok(goal) => {
-                                        r.goal = goal;
-                                        r.watch = Watch::new(times, qs, tolerance).ignoring(r.dead);
-                                        r.started = Instant::now();
-                                        r.touch_ups += 1;
-                                        running = Some(r);
-                                    }
-                                    Err(e) => {
-                                        let _ = events.send(CellEvent::ExecutionStopped { plan_id: r.plan_id, reason: format!("the driver did not take the end's touch-up: {e}") });
-                                    }
-                                }
+                                send_goal(e.link_epoch, &times, &qs);
+                                pending = Some(Pending {
+                                    plan_id: r.plan_id,
+                                    watch: Watch::new(times.to_vec(), qs.to_vec(), tolerance).ignoring(e.dead),
+                                    end: End_ { touch_ups: e.touch_ups + 1, ..e },
+                                });
                             }
-                            (_, Some(r)) => {
+                            _ => {
                                 let _ = events.send(CellEvent::ExecutionDone(r.plan_id));
                             }
-                            (_, None) => {}
                         }
                     }
                     Some(End::Stopped { reason, stop }) => {
@@ -539,9 +612,7 @@ async fn drive(
                             let _ = link.stop().await;
                             estopped = true;
                         }
-                        if let Some(r) = running.take() {
-                            let _ = events.send(CellEvent::ExecutionStopped { plan_id: r.plan_id, reason });
-                        }
+                        stopped(&mut running, &mut pending, &reason);
                     }
                     None => {}
                 }

@@ -62,6 +62,30 @@ pub struct Calibration {
     pub uncertainty: Option<vlink_engine::handeye::Uncertainty>,
 }
 
+impl Calibration {
+    /// A hand-eye calibration as it was solved: the method chosen, its residuals, its
+    /// covariance.
+    pub fn solved(cal: &vlink_vision::handeye::Calibration) -> Self {
+        Self {
+            hand_eye: cal.hand_eye,
+            intrinsics: cal.intrinsics,
+            method: cal.chosen.clone(),
+            rms_px: cal.residuals.rms_px,
+            uncertainty: cal.uncertainty.clone(),
+        }
+    }
+
+    /// As the database keeps it (the bundle format's handeye.json).
+    pub fn file(&self) -> vlink_vision::bundle::HandEyeFile {
+        vlink_vision::bundle::HandEyeFile::new(
+            &self.hand_eye,
+            Some(self.method.clone()),
+            Some(&self.intrinsics),
+            self.uncertainty.as_ref(),
+        )
+    }
+}
+
 /// A recovery: the locked joint's angle (rad, the engine's unit) with its 95 % interval, how it
 /// came (the estimate as frames came, the joints ranked), and whether the technician accepted
 /// it. Said in degrees on the wire and in the database (see [`RecoveryWire`]).
