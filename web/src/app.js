@@ -78,12 +78,15 @@ function toast(message, kind = 'error') {
   toastTimer = setTimeout(() => (t.hidden = true), kind === 'error' ? 8000 : 3500);
 }
 
-// Whatever changes the header's size (the phase's words, the user's name, a rotated tablet), a
-// toast over it is laid out again.
-new ResizeObserver(() => {
+/** A toast on screen is laid out again (the header under it changed its words or its size). */
+function replaceToast() {
   const t = $('#toast');
   if (t && !t.hidden) placeToast(t);
-}).observe($('.bar'));
+}
+
+// Whatever changes the header's size (the phase's words, the user's name, a rotated tablet), a
+// toast over it is laid out again.
+new ResizeObserver(replaceToast).observe($('.bar'));
 
 /** Lays the toast over the header, from its left edge, short of every button in it. */
 function placeToast(t) {
@@ -269,8 +272,7 @@ function showLink() {
   const words = !all ? 'reconnecting' : silent ? 'no word' : 'live';
   if (l.textContent !== words) {
     l.textContent = words;
-    const t = $('#toast');
-    if (t && !t.hidden) placeToast(t);
+    replaceToast();
   }
   const b = $('#banner');
   let text = '';
@@ -367,8 +369,7 @@ function onState(doc, force) {
     phaseEl.dataset.phase = shownPhase;
     phaseEl.textContent = phaseText;
     // The header may re-flow (a phone's wraps): a toast over it is laid out again at once.
-    const t = $('#toast');
-    if (t && !t.hidden) placeToast(t);
+    replaceToast();
   }
   if (scene?.robot) {
     scene.setArm(believedJoints(doc));
