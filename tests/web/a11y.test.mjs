@@ -35,7 +35,7 @@ test('no serious or critical accessibility violation on the login, the console, 
 
   const tech = await openAs(cell.browser, cell.server.url, 'tech');
   await phase(tech, 'normal');
-  await tech.waitForSelector('#do-calibrate');
+  await tech.waitForSelector('#do-calibration-run');
   // The e-stop's accessible name contains what it says on it.
   const name = await tech.getAttribute('#estop', 'aria-label');
   assert.ok(name === null || name.includes(await tech.textContent('#estop')), name);

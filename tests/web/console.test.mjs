@@ -123,7 +123,7 @@ async function recoverAndPlan(page, joint, trueAngle, speedPct, preset = null) {
   assert.equal(await page.getAttribute('#do-confirm', 'data-joint'), String(joint), 'suspected joint');
   await page.click('#do-confirm');
   await phase(page, 'joint_confirmed');
-  await page.click('#do-calibrate');
+  await page.click('#do-use-calibration');
   await phase(page, 'calibrated');
   await page.click('#do-recover');
   await phase(page, 'angle_recovered');
@@ -193,7 +193,7 @@ async function stage(scenarioId) {
 test('the paper scenario (joint 3 at 50 deg, A to C): recovered, planned, and refused as out of reach', async () => {
   // The calibration run: planned, previewed, held to approve, executed by the simulated arm; the
   // calibration is stored when the run ends.
-  await tech.click('#do-calibrate');
+  await tech.click('#do-calibration-run');
   await phase(tech, 'plan_previewed');
   await tech.waitForFunction(() => /calibration run previewed/.test(document.querySelector('#action h2')?.textContent || ''), null, { timeout: 10000 });
   assert.match(await tech.textContent('#action'), /visits \d+ poses/);

@@ -64,7 +64,7 @@ test('on a phone: one column, no horizontal scroll, the E-STOP on screen, every 
     const size = `${viewport.width}x${viewport.height}`;
     const tech = await openAs(cell.browser, cell.server.url, 'tech', viewport);
     await phase(tech, 'normal');
-    await tech.waitForSelector('#do-calibrate');
+    await tech.waitForSelector('#do-calibration-run');
     await check(tech, `${size} technician, normal`);
     const grid = await tech.evaluate(() => getComputedStyle(document.querySelector('.grid')).gridTemplateColumns.split(' ').length);
     assert.equal(grid, 1, `${size}: ${grid} columns`);
@@ -110,7 +110,7 @@ test('with no calibration, a confirmed joint gets no button that can only be ref
   assert.equal((await call(tt, 'POST', '/api/fault/confirm', { joint: 3 })).status, 200);
   await phase(tech, 'joint_confirmed');
   await tech.waitForSelector('#no-calibration');
-  assert.equal(await tech.$('#do-calibrate'), null, 'a "Use the calibration" button with no calibration to use');
+  assert.equal(await tech.$('#do-use-calibration'), null, 'a "Use the calibration" button with no calibration to use');
   assert.match(await tech.textContent('#action'), /trainer clears the fault/);
   await shot(tech, 'no-calibration-next-step');
   await tech.context().close();

@@ -484,6 +484,15 @@ function techOnly(node) {
   return isTech() ? node : el('p', { class: 'muted' }, 'A technician acts here; you are watching.');
 }
 
+/**
+ * The calibration run's button, wherever a card offers it (one id, one call): it takes a fresh
+ * press of its own, as Execute does, so a finger that went down on something else cannot plan it.
+ */
+function calibrationRunButton(label, attrs = {}) {
+  return freshPress(button(label, { ...attrs, id: 'do-calibration-run' }),
+    (b) => act(b, () => api('POST', '/api/calibration/run'), 'Calibration run planned: check the motion, then hold to approve it.'));
+}
+
 function renderAction(doc) {
   const wf = doc.workflow || {};
   const box = $('#action');
@@ -511,8 +520,7 @@ function renderAction(doc) {
     case 'normal':
       parts.push(el('h2', {}, 'The arm is healthy'), el('p', {}, `The cell compares commanded and encoder angles. ${calText[0].toUpperCase()}${calText.slice(1)}.`));
       parts.push(el('p', {}, 'The calibration run: the arm visits about 25 poses near where it is, holding still at each while the camera looks at the tag. You preview the motion and approve it, as any plan.'));
-      parts.push(techOnly(button(cal ? 'Plan the calibration run again' : 'Plan the calibration run', { class: 'primary big', id: 'do-calibrate' },
-        (e) => act(e.target, () => api('POST', '/api/calibration/run'), 'Calibration run planned: check the motion, then hold to approve it.'))));
+      parts.push(techOnly(calibrationRunButton(cal ? 'Plan the calibration run again' : 'Plan the calibration run', { class: 'primary big' })));
       break;
     case 'fault_suspected': {
       const sj = wf.suspected_joint;
@@ -530,7 +538,7 @@ function renderAction(doc) {
       parts.push(el('h2', {}, `Joint ${wf.confirmed_joint} confirmed broken`));
       if (cal) {
         parts.push(el('p', {}, `Reuse the ${calText} (made while the arm was healthy).`),
-          techOnly(button('Use the calibration', { class: 'primary big', id: 'do-calibrate' },
+          techOnly(button('Use the calibration', { class: 'primary big', id: 'do-use-calibration' },
             (e) => act(e.target, () => api('POST', '/api/calibration/hand-eye')))));
       } else {
         // No button that can only be refused: say who can fix it, and how.
@@ -590,8 +598,7 @@ function renderAction(doc) {
       parts.push(...nextMove());
       // A calibration run that stopped or failed its gates: planned again from where the arm is.
       if (!wf.recovery && !wf.confirmed_joint && !doc.joints.estopped) {
-        parts.push(techOnly(button('Plan the calibration run again', { id: 'do-calibrate' },
-          (e) => act(e.target, () => api('POST', '/api/calibration/run'), 'Calibration run planned: check the motion, then hold to approve it.'))));
+        parts.push(techOnly(calibrationRunButton('Plan the calibration run again')));
       }
       break;
     default:
@@ -763,8 +770,8 @@ function calibrationDecision(wf, doc) {
   if (r.reasons?.length) parts.push(el('ul', { class: 'reasons' }, ...r.reasons.map((x) => el('li', {}, x))));
   if (!isTech()) parts.push(el('p', { class: 'muted' }, 'A technician approves the run; you are watching.'));
   else if (!doc.ok) parts.push(el('p', { class: 'warn' }, 'This run failed validation: it cannot be approved. Move the arm with its pendant and plan it again.'),
-    button('Plan the calibration run again', { id: 'do-calibrate' }, (e) => act(e.target, () => api('POST', '/api/calibration/run'))));
-  else parts.push(holdButton(doc), button('Plan it again', { id: 'do-calibrate' }, (e) => act(e.target, () => api('POST', '/api/calibration/run'))));
+    calibrationRunButton('Plan the calibration run again'));
+  else parts.push(holdButton(doc), calibrationRunButton('Plan it again'));
   return parts;
 }
 
