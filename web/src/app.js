@@ -484,11 +484,25 @@ function techOnly(node) {
   return isTech() ? node : el('p', { class: 'muted' }, 'A technician acts here; you are watching.');
 }
 
+/** The arm's driver is lost (the server's word in the state document). */
+const armLinkDown = () => S.state?.link?.connected === false;
+
+/**
+ * A control on the way to moving the arm (a plan, its approval, its execution, the calibration
+ * run): left out while the arm's driver is lost, when the server refuses each of them; the card's
+ * #link-lost says why, and they are drawn again when the driver is back.
+ */
+function whileLinked(node) {
+  return armLinkDown() ? null : node;
+}
+
 /**
  * The calibration run's button, wherever a card offers it (one id, one call): it takes a fresh
- * press of its own, as Execute does, so a finger that went down on something else cannot plan it.
+ * press of its own, as Execute does, so a finger that went down on something else cannot plan it;
+ * none while the arm's driver is lost (as `whileLinked`).
  */
 function calibrationRunButton(label, attrs = {}) {
+  if (armLinkDown()) return null;
   return freshPress(button(label, { ...attrs, id: 'do-calibration-run' }),
     (b) => act(b, () => api('POST', '/api/calibration/run'), 'Calibration run planned: check the motion, then hold to approve it.'));
 }
@@ -499,10 +513,10 @@ function renderAction(doc) {
   const parts = [];
   const cal = wf.calibration;
   const calText = cal ? `hand-eye calibration ${cal.method}${Number.isFinite(cal.rms_px) ? ` (${fmt(cal.rms_px)} px rms)` : ''}` : 'no hand-eye calibration yet';
-  if (doc.link && doc.link.connected === false) {
+  if (armLinkDown()) {
     // The driver is gone: nothing can run, and what was approved before must be approved again.
     parts.push(el('p', { class: 'warn', id: 'link-lost' },
-      `The arm's driver is disconnected (${doc.link.reason || 'no word from it'}). Nothing moves until it is back; vlink reconnects by itself, and every plan from before must be planned and approved again. Use the arm's own stop if it is moving.`));
+      `The arm's driver is disconnected (${doc.link.reason || 'no word from it'}). Nothing moves until it is back; vlink reconnects by itself, and every plan from before must be planned and approved again. Planning, approving, executing and the calibration run wait for it: their buttons come back with the driver. Use the arm's own stop if it is moving.`));
   }
   if (doc.joints.estopped) {
     parts.push(el('p', { class: 'warn' }, 'The arm was e-stopped and holds where it is.'));
@@ -514,7 +528,7 @@ function renderAction(doc) {
     if (doc.joints.estopped || !wf.recovery) return [];
     const again = button('Recover the angle again', { id: 'do-recover' }, (e) => act(e.target, () => api('POST', '/api/recovery')));
     if (!wf.recovery.accepted) return [el('p', {}, 'The recovered angle is no longer accepted: measure it again.'), techOnly(again)];
-    return [techOnly(el('div', {}, planForm(), again))];
+    return [techOnly(el('div', {}, whileLinked(planForm()), again))];
   };
   switch (wf.phase) {
     case 'normal':
@@ -560,7 +574,7 @@ function renderAction(doc) {
           button(`Accept ${fmt(wf.recovery.angle_deg, 2)}°`, { class: 'primary big', id: 'do-accept' },
             (e) => act(e.target, () => api('POST', '/api/recovery/accept'))),
           button('Recover again', { id: 'do-recover' }, (e) => act(e.target, () => api('POST', '/api/recovery'))))));
-      } else parts.push(techOnly(planForm()));
+      } else parts.push(techOnly(whileLinked(planForm())));
       break;
     case 'plan_previewed':
       parts.push(...planDecision(wf));
@@ -574,8 +588,8 @@ function renderAction(doc) {
       parts.push(techOnly(el('div', { class: 'buttons execute-row' },
         button('Withdraw approval', { id: 'do-withdraw' },
           (e) => act(e.target, () => api('POST', `/api/plans/${wf.current_plan}/withdraw`), 'Approval withdrawn: the plan is a preview again.')),
-        freshPress(button('Execute', { class: 'primary big', id: 'do-execute' }),
-          (b) => act(b, () => api('POST', `/api/plans/${wf.current_plan}/execute`))))));
+        whileLinked(freshPress(button('Execute', { class: 'primary big', id: 'do-execute' }),
+          (b) => act(b, () => api('POST', `/api/plans/${wf.current_plan}/execute`)))))));
       break;
     case 'executing':
       parts.push(el('h2', {}, S.plan?.plans?.kind === 'calibration' && S.planId === wf.current_plan
@@ -607,7 +621,7 @@ function renderAction(doc) {
   if (isTrainer() && ['normal', 'verified', 'aborted'].includes(wf.phase)) {
     parts.push(el('p', { class: 'muted' }, 'Trainer: stage a fault or a scenario in the Trainer tab.'));
   }
-  box.replaceChildren(...parts);
+  box.replaceChildren(...parts.filter(Boolean));
   // A new card starts at the top of its panel: its heading and its reason are what to read first.
   const card = `${wf.phase}|${wf.current_plan}|${S.plan?.id === wf.current_plan}|${doc.joints.estopped}`;
   if (card !== S.cardKey) {
@@ -747,14 +761,14 @@ function planDecision(wf) {
       const body = { task, pick_m, place_m, target_m, speed_scale };
       parts.push(el('div', { class: 'offer', id: 'plan-offer' },
         el('p', {}, `vlink found a task nearby that validates: ${offer.detail}.`),
-        button(`Preview it (${offer.task === 'point_to_point' ? 'target' : 'place'} moved ${fmt(offer.moved_mm, 0)} mm)`, { class: 'primary big', id: 'do-plan-offer' }, (e) => {
+        whileLinked(button(`Preview it (${offer.task === 'point_to_point' ? 'target' : 'place'} moved ${fmt(offer.moved_mm, 0)} mm)`, { class: 'primary big', id: 'do-plan-offer' }, (e) => {
           S.task = body;
           return act(e.target, () => api('POST', '/api/plans', body));
-        })));
+        }))));
     }
-    parts.push(planForm());
+    parts.push(whileLinked(planForm()));
   } else {
-    parts.push(holdButton(doc), el('details', {}, el('summary', {}, 'Plan again instead'), planForm()));
+    parts.push(whileLinked(holdButton(doc)), whileLinked(el('details', {}, el('summary', {}, 'Plan again instead'), planForm())));
   }
   return parts;
 }
@@ -771,8 +785,8 @@ function calibrationDecision(wf, doc) {
   if (!isTech()) parts.push(el('p', { class: 'muted' }, 'A technician approves the run; you are watching.'));
   else if (!doc.ok) parts.push(el('p', { class: 'warn' }, 'This run failed validation: it cannot be approved. Move the arm with its pendant and plan it again.'),
     calibrationRunButton('Plan the calibration run again'));
-  else parts.push(holdButton(doc), calibrationRunButton('Plan it again'));
-  return parts;
+  else parts.push(whileLinked(holdButton(doc)), calibrationRunButton('Plan it again'));
+  return parts.filter(Boolean);
 }
 
 /**
@@ -791,7 +805,7 @@ function freshPress(b, onPress, armMs = 600) {
   b.addEventListener('pointerup', (ev) => {
     const ours = armed && down === ev.pointerId;
     down = null;
-    if (ours && !b.disabled) onPress(b);
+    if (ours && !b.disabled && b.isConnected) onPress(b);
   });
   for (const ev of ['pointercancel', 'pointerleave']) b.addEventListener(ev, () => { down = null; });
   let key = null;
@@ -802,7 +816,7 @@ function freshPress(b, onPress, armMs = 600) {
     }
   });
   b.addEventListener('keyup', (ev) => {
-    if (ev.key === key && !b.disabled) onPress(b);
+    if (ev.key === key && !b.disabled && b.isConnected) onPress(b);
     key = null;
   });
   return b;
@@ -849,10 +863,10 @@ function suggestion(doc) {
   const body = { task: 'pick_and_place', pick_m: pts.A, place_m: pts.B, speed_scale: speed };
   return [el('div', { class: 'offer', id: 'plan-suggestion' },
     el('p', {}, `No place within 5 cm of this one validates. The arm reaches nearer its base: the paper's fallback is to place at B (${pts.B.map((v) => fmt(v, 2)).join(', ')}) m instead.`),
-    button('Preview pick at A, place at B', { class: 'primary big', id: 'do-plan-ab' }, (e) => {
+    whileLinked(button('Preview pick at A, place at B', { class: 'primary big', id: 'do-plan-ab' }, (e) => {
       S.task = body;
       return act(e.target, () => api('POST', '/api/plans', body));
-    }))];
+    })))];
 }
 
 /**
@@ -903,6 +917,9 @@ function holdButton(doc) {
     timer = setTimeout(async () => {
       timer = null;
       b.classList.remove('holding');
+      // The card was drawn again during the hold (the plan changed, the arm's driver was lost):
+      // this button is no longer on the page and what it would approve is stale. Nothing fires.
+      if (!b.isConnected) return;
       // The hold is done: the release that follows belongs to nothing, and where the finger is
       // nothing that moves the arm may be drawn (renderAction keeps Execute off this rectangle).
       if (pointer !== null) quiet.pointer = pointer;
