@@ -345,6 +345,108 @@ async fn the_papers_case_fails_closed_and_a_place_beyond_reach_gets_the_nearest_
     assert_error(s, &v, 409, "stale");
 }
 
+/// The recovery's look motion and the paper's acceptance case: joint 3 locked at 50 deg, the
+/// angle recovered where the arm stopped, then over a look motion of the healthy joints
+/// (previewed, approved by its hash, executed like any plan: the locked joint never commanded
+/// to move), accepted, and pick at A, place at B through to verified.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_papers_fault_recovered_over_a_look_motion_then_a_to_b_verified() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let server = setup("look");
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    // No look before there is a confirmed joint and a calibration.
+    let (s, v) = tech.post("/api/recovery/look", json!({})).await;
+    assert_error(s, &v, 409, "recovering the angle");
+    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    lock_until_suspected(&tech, &train, 3, 50.0).await;
+    let at_rest = confirm_and_recover(&tech, 3, 50.0).await;
+    // Where it stopped (the frames may include the last of the stop).
+    let at_rest_views = at_rest["configurations"].as_u64().expect("configurations");
+    // Absurd asks and the wrong role.
+    for (body, needle) in [
+        (json!({"poses": 0}), "poses"),
+        (json!({"poses": 9}), "poses"),
+        (json!({"reach_deg": 90}), "reach_deg"),
+        (json!({"hold_secs": -1}), "hold_secs"),
+        (json!({"speed_scale": "fast"}), "speed_scale"),
+        (json!({"joint": 2}), "unknown field"),
+    ] {
+        let (s, v) = tech.post("/api/recovery/look", body.clone()).await;
+        assert_error(s, &v, 400, needle);
+    }
+    let (s, v) = train.post("/api/recovery/look", json!({})).await;
+    assert_error(s, &v, 403, "");
+    // The look: the start and 3 more configurations, joint 3 held at the estimate throughout.
+    let (s, look) = tech.post("/api/recovery/look", json!({})).await;
+    assert_eq!(s, 201, "{look}");
+    let p = &look["plans"];
+    assert_eq!(p["kind"], "look", "{p}");
+    assert_eq!(look["ok"], true, "{}", p["adapted"]["report"]);
+    assert_eq!(p["poses_deg"].as_array().map(Vec::len), Some(4), "{p}");
+    let planned_with = p["planned_with_deg"].as_f64().expect("planned_with_deg");
+    assert!(
+        (planned_with - at_rest["angle_deg"].as_f64().expect("angle")).abs() < 1e-9,
+        "{p}"
+    );
+    let waypoints = p["adapted"]["waypoints"].as_array().expect("waypoints");
+    for w in waypoints {
+        let q3 = w["q_deg"][2].as_f64().expect("q");
+        assert!(
+            (q3 - planned_with).abs() < 1e-9,
+            "joint 3 commanded to {q3}"
+        );
+    }
+    let first = &waypoints[0]["q_deg"];
+    let last = &waypoints[waypoints.len() - 1]["q_deg"];
+    assert_eq!(first, last, "the look ends where it started");
+    approve_and_execute(&tech, &look).await;
+    assert_eq!(
+        tech.wait_phase(&["angle_recovered", "aborted"], 90).await,
+        "angle_recovered",
+        "{}",
+        tech.get("/api/state").await.1
+    );
+    let (s, rec) = tech.get("/api/recovery").await;
+    assert_eq!(s, 200, "{rec}");
+    let views = rec["configurations"].as_u64().expect("configurations");
+    assert_eq!(views, 4, "the start and 3 more: {rec}");
+    assert!(views > at_rest_views, "{rec}");
+    let err = (rec["angle_deg"].as_f64().expect("angle") - 50.0).abs();
+    let ci = rec["ci95_deg"].as_f64().expect("ci");
+    assert!(err < 0.15, "{rec}");
+    // A 95 % interval misses 1 time in 20: twice it, about 1 in 10^5 for an honest one.
+    assert!(
+        err <= 2.0 * ci,
+        "error {err} deg against an interval of +-{ci}: {rec}"
+    );
+    assert_eq!(rec["look_advised"], false, "{rec}");
+    let (s, plan) = tech
+        .get(&format!("/api/plans/{}", look["id"].as_str().expect("id")))
+        .await;
+    assert_eq!(s, 200, "{plan}");
+    assert_eq!(plan["status"], "verified", "{plan}");
+    let audit = tech.get("/api/audit").await.1.to_string();
+    assert!(
+        audit.contains("look_previewed") && audit.contains("look_done"),
+        "{audit}"
+    );
+    // Accepted, A to B, verified.
+    let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let (s, plan) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.25, 0.02], "speed_scale": 1.0}),
+        )
+        .await;
+    assert_eq!(s, 201, "{plan}");
+    assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
+    approve_and_execute(&tech, &plan).await;
+    expect_verified(&tech).await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
     let _one = ONE_AT_A_TIME.lock().await;

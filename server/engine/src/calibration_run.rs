@@ -127,6 +127,25 @@ pub fn plan_run(
         });
     }
     let poses = nearest_first(start, chosen);
+    let (waypoints, holds, report) = tour(robot, start, &poses, opts.hold_secs, plan);
+    Ok(CalibrationRun {
+        poses,
+        waypoints,
+        holds,
+        report,
+    })
+}
+
+/// One timed joint trajectory from `start` through every pose in order, holding still
+/// `hold_secs` at each (a pose equal to where the arm is gets its hold with no move), and back
+/// to `start`; validated as any plan is (limits, velocities, accelerations, clearance).
+pub(crate) fn tour(
+    robot: &Robot,
+    start: &Joints,
+    poses: &[Joints],
+    hold_secs: f64,
+    plan: &PlanOptions,
+) -> (Vec<Waypoint>, Vec<Hold>, ValidationReport) {
     let limits = Limits {
         speed_scale: plan.speed_scale,
         max_tool_speed_m_s: plan.max_tool_speed_m_s,
@@ -154,42 +173,39 @@ pub fn plan_run(
         .collect();
     for (pose, to) in stops {
         let from = waypoints.last().map(|w| w.q).unwrap_or(*start);
-        let n = steps(robot, &from, &to, plan.step_m);
-        let qs: Vec<Joints> = (0..=n)
-            .map(|k| {
-                let s = k as f64 / n as f64;
-                std::array::from_fn(|i| from[i] + (to[i] - from[i]) * s)
-            })
-            .collect();
-        let tool: Vec<[f64; 3]> = qs
-            .iter()
-            .map(|q| {
-                let p = robot.fk(q).translation.vector;
-                [p.x, p.y, p.z]
-            })
-            .collect();
-        let dts = parameterise(robot, &qs, &tool, &limits);
         let mut t = waypoints.last().map(|w| w.t_secs).unwrap_or(0.0);
-        for (q, dt) in qs.iter().skip(1).zip(dts) {
-            t += dt;
-            waypoints.push(at(t, *q));
+        if from != to {
+            let n = steps(robot, &from, &to, plan.step_m);
+            let qs: Vec<Joints> = (0..=n)
+                .map(|k| {
+                    let s = k as f64 / n as f64;
+                    std::array::from_fn(|i| from[i] + (to[i] - from[i]) * s)
+                })
+                .collect();
+            let tool: Vec<[f64; 3]> = qs
+                .iter()
+                .map(|q| {
+                    let p = robot.fk(q).translation.vector;
+                    [p.x, p.y, p.z]
+                })
+                .collect();
+            let dts = parameterise(robot, &qs, &tool, &limits);
+            for (q, dt) in qs.iter().skip(1).zip(dts) {
+                t += dt;
+                waypoints.push(at(t, *q));
+            }
         }
         if let Some(pose) = pose {
             holds.push(Hold {
                 pose,
                 from_secs: t,
-                to_secs: t + opts.hold_secs,
+                to_secs: t + hold_secs,
             });
-            waypoints.push(at(t + opts.hold_secs, to));
+            waypoints.push(at(t + hold_secs, to));
         }
     }
     let report = validate(robot, &waypoints, plan);
-    Ok(CalibrationRun {
-        poses,
-        waypoints,
-        holds,
-        report,
-    })
+    (waypoints, holds, report)
 }
 
 /// Straight joint moves short enough that the tool moves at most `step_m` between waypoints

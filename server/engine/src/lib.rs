@@ -21,6 +21,7 @@ pub mod camera;
 pub mod dh;
 pub mod handeye;
 pub mod ik;
+pub mod look;
 pub mod paper_ik;
 pub mod plan;
 mod plan_types;

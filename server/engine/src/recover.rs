@@ -32,6 +32,11 @@ pub struct Cell {
     /// Further tags of known layout (a tag cube): `tag0_from_tag` for tags 1, 2, ... (the
     /// calibrated `tool_from_tag` is tag 0's). Empty for a single tag.
     pub layout: Vec<Isometry3<f64>>,
+    /// The corner error shared by every frame of one view, px RMS (the detector's bias at that
+    /// viewpoint, the encoders' and the model's errors there): averaging frames of one
+    /// configuration does not shrink it. The calibration's reprojection error measures it; 0
+    /// when unknown.
+    pub view_error_px: f64,
 }
 
 impl Cell {
@@ -75,6 +80,7 @@ impl Cell {
             tag_size_m: self.tag_size_m,
             uncertainty: None,
             layout: self.layout.clone(),
+            view_error_px: self.view_error_px,
         }
     }
 }
@@ -192,6 +198,47 @@ pub struct Fit {
     pub frames_used: usize,
     /// Frames left out: no detection, or an outlier.
     pub frames_dropped: usize,
+    /// Configurations of the arm among the frames used (frames whose readings of the joints
+    /// the fit uses agree within [`SAME_CONFIGURATION_RAD`]).
+    pub configurations: usize,
+}
+
+/// Frames whose readings of the joints a fit uses agree within this (rad, every joint) were
+/// taken in one configuration of the arm (0.2 deg: the encoders' noise at rest is far smaller,
+/// a look motion's configurations are degrees apart).
+pub const SAME_CONFIGURATION_RAD: f64 = 0.2 * PI / 180.0;
+
+/// A view's corner coordinates (4 corners, x and y) ...
+const VIEW_COORDINATES: f64 = 8.0;
+/// ... and how many independent measures they count as in a recovery's interval.
+const INDEPENDENT_PER_VIEW: f64 = 4.0;
+
+/// Each frame's configuration: an index, in the order first seen (greedy: a frame joins the
+/// first configuration whose first frame it agrees with).
+fn configurations(frames: &[&Frame], unknown: &Unknown) -> Vec<usize> {
+    let used = |i: usize| match *unknown {
+        Unknown::Locked(j) => i != j,
+        Unknown::TwoLocked(a, b) => i != a && i != b,
+        Unknown::Offset(_) => true,
+    };
+    let mut firsts: Vec<&Joints> = Vec::new();
+    frames
+        .iter()
+        .map(|f| {
+            let same = |q: &Joints| {
+                (0..N_JOINTS)
+                    .filter(|&i| used(i))
+                    .all(|i| wrap_pi(q[i] - f.q_reading[i]).abs() <= SAME_CONFIGURATION_RAD)
+            };
+            match firsts.iter().position(|q| same(q)) {
+                Some(c) => c,
+                None => {
+                    firsts.push(&f.q_reading);
+                    firsts.len() - 1
+                }
+            }
+        })
+        .collect()
 }
 
 /// Why a fit could not be made.
@@ -448,20 +495,49 @@ pub fn fit(
             .collect();
         (p, jac, r) = refine(robot, cell, &unknown, &used, p);
     }
-    // Cluster-robust covariance: (J^T J)^-1 (sum_k g_k g_k^T) (J^T J)^-1, g_k = J_k^T r_k.
+    // Cluster-robust covariance: (J^T J)^-1 (sum_k g_k g_k^T) (J^T J)^-1, g_k = J_k^T r_k, with
+    // the frames of one configuration as one cluster: errors shared by a view (its detector
+    // bias, its encoder offsets) do not average out over its frames. With fewer than 3
+    // configurations the spread between views cannot be measured; the floor below stands in.
     let jtj = jac.transpose() * &jac;
     let inv = jtj
         .clone()
         .try_inverse()
         .unwrap_or_else(|| DMatrix::from_element(d, d, f64::INFINITY));
-    let mut meat = DMatrix::zeros(d, d);
     let (starts, n) = offsets(&used);
-    for (f, &at) in used.iter().zip(&starts) {
-        let g = jac.rows(at, f.residual_len()).transpose() * r.rows(at, f.residual_len());
+    let labels = configurations(&used, &unknown);
+    let views = labels.iter().max().map_or(0, |m| m + 1);
+    let mut by_view = vec![DVector::zeros(d); views];
+    let mut meat = DMatrix::zeros(d, d);
+    // The information of one frame of each view: sum over views of the mean J_k^T J_k.
+    let mut one_frame_a_view = DMatrix::zeros(d, d);
+    let mut frames_in = vec![0usize; views];
+    for &c in &labels {
+        frames_in[c] += 1;
+    }
+    for ((f, &at), &c) in used.iter().zip(&starts).zip(&labels) {
+        let jk = jac.rows(at, f.residual_len());
+        let g = jk.transpose() * r.rows(at, f.residual_len());
         meat += &g * g.transpose();
+        by_view[c] += &g;
+        one_frame_a_view += jk.transpose() * jk / frames_in[c] as f64;
     }
     let m = used.len() as f64;
     let cov = &inv * meat * &inv * (m / (m - d as f64).max(1.0));
+    let cov_views = (views >= 3).then(|| {
+        let mut meat = DMatrix::zeros(d, d);
+        for g in &by_view {
+            meat += g * g.transpose();
+        }
+        let v = views as f64;
+        &inv * meat * &inv * (v / (v - d as f64).max(1.0))
+    });
+    // The floor: every view carries a shared corner error of `view_error_px`, and its 8 corner
+    // coordinates are not 8 independent measures (a tag's corners come from the lines fitted
+    // to its 4 edges: two corners on one edge share its error): counted as 4.
+    let floor = one_frame_a_view
+        .try_inverse()
+        .map(|i| i * (VIEW_COORDINATES / INDEPENDENT_PER_VIEW) * cell.view_error_px.powi(2));
     // The sandwich alone can be optimistic with few frames; never report less than the
     // plain least-squares interval.
     let sigma2 = r.norm_squared() / ((r.len() - d).max(1)) as f64;
@@ -493,7 +569,10 @@ pub fn fit(
     });
     let ci95 = (0..d)
         .map(|i| {
-            let noise = cov[(i, i)].max(plain[(i, i)]);
+            let noise = cov[(i, i)]
+                .max(plain[(i, i)])
+                .max(cov_views.as_ref().map_or(0.0, |c| c[(i, i)]))
+                .max(floor.as_ref().map_or(0.0, |c| c[(i, i)]));
             let calibration = from_calibration.as_ref().map_or(0.0, |c| c[(i, i)]);
             1.96 * (noise + calibration).sqrt()
         })
@@ -508,6 +587,7 @@ pub fn fit(
         rms_px: (r.norm_squared() / r.len() as f64).sqrt(),
         frames_used: used.len(),
         frames_dropped: frames.len() - used.len(),
+        configurations: views,
     })
 }
 

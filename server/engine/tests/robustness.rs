@@ -591,6 +591,7 @@ fn test_cell() -> Cell {
         tag_size_m: 0.04,
         uncertainty: None,
         layout: Vec::new(),
+        view_error_px: 0.0,
     }
 }
 

@@ -98,6 +98,10 @@ pub struct HandEyeFile {
     /// tool_from_tag, fx, fy, cx, cy, k1, k2), row-major; rad, m, px.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub covariance: Option<Vec<f64>>,
+    /// Its RMS corner reprojection error, px: the error a view of the tag carries (a recovery's
+    /// interval counts it once for every configuration seen).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rms_px: Option<f64>,
 }
 
 /// A 4 x 4 row-major matrix from a transform.
@@ -139,6 +143,7 @@ impl HandEyeFile {
             tool_from_tag: to_rows(&he.tool_from_tag),
             method,
             covariance: uncertainty.map(|u| u.covariance.clone()),
+            rms_px: None,
             intrinsics: intrinsics.map(|k| RefinedIntrinsics {
                 fx: k.fx,
                 fy: k.fy,
@@ -146,6 +151,19 @@ impl HandEyeFile {
                 cy: k.cy,
             }),
         }
+    }
+
+    /// The same, with its reprojection error (px RMS; kept only when finite and not negative).
+    pub fn with_rms_px(mut self, rms_px: f64) -> Self {
+        self.rms_px = (rms_px.is_finite() && rms_px >= 0.0).then_some(rms_px);
+        self
+    }
+
+    /// The reprojection error a view carries, px (0 when the file does not say).
+    pub fn view_error_px(&self) -> f64 {
+        self.rms_px
+            .filter(|r| r.is_finite() && *r >= 0.0)
+            .unwrap_or(0.0)
     }
 
     /// Reads and checks `handeye.json`.

@@ -6,7 +6,7 @@ use crate::error::VisionError;
 use crate::handeye::{calibrate, Calibration};
 use crate::pipeline::{self, default_prior, FaultKind, Tracker};
 use crate::sim::SimCell;
-use crate::simulate::{calibration_frames, recovery_frames, SimFault};
+use crate::simulate::{calibration_frames, recovery_frames_in, SimFault};
 use std::time::Instant;
 use vlink_engine::recover::Cell;
 use vlink_engine::robot::wrap_pi;
@@ -108,14 +108,14 @@ impl Trial {
     }
 }
 
-/// Recovers `joint` locked at `angle` with `frames` frames.
+/// Recovers `joint` locked at `angle` with `frames` frames spread over `configs` configurations
+/// of the arm (see [`recovery_frames_in`]).
 pub fn trial(
     cell: &SimCell,
     detector: &TagDetector,
     cal: &Calibration,
-    joint: usize,
-    angle: f64,
-    frames: usize,
+    (joint, angle): (usize, f64),
+    (frames, configs): (usize, usize),
     seed: u64,
 ) -> Result<Trial, VisionError> {
     let pc = Cell {
@@ -124,11 +124,12 @@ pub fn trial(
         tag_size_m: cell.config.tag_size_m,
         uncertainty: cal.uncertainty.clone(),
         layout: cell.layout().to_vec(),
+        view_error_px: cal.residuals.rms_px,
     };
-    let sim = recovery_frames(
+    let sim = recovery_frames_in(
         cell,
         &SimFault::Locked(vec![(joint, angle)]),
-        frames,
+        (frames, configs),
         seed,
         detector,
         Some(&pc),

@@ -402,6 +402,7 @@ pub fn cell_from(bundle: &Bundle, handeye: &HandEyeFile) -> Result<Cell, VisionE
         intrinsics: handeye.intrinsics(&bundle.camera),
         tag_size_m: bundle.tag.size_m,
         uncertainty: handeye.uncertainty(),
+        view_error_px: handeye.view_error_px(),
         layout: bundle.tag.layout().map_err(|detail| VisionError::Format {
             path: bundle.dir.join("tag.json").to_string_lossy().into(),
             detail,

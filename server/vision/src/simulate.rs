@@ -73,6 +73,20 @@ pub fn recovery_frames(
     detector: &TagDetector,
     calibration: Option<&Cell>,
 ) -> Result<Vec<SimFrame>, VisionError> {
+    recovery_frames_in(cell, fault, (frames, 3), seed, detector, calibration)
+}
+
+/// [`recovery_frames`] with `configs` configurations (1: the frames where the arm stopped only;
+/// more: the healthy joints then visit `configs - 1` others, within 6 deg of it), the frames
+/// spread evenly over them.
+pub fn recovery_frames_in(
+    cell: &SimCell,
+    fault: &SimFault,
+    (frames, configs): (usize, usize),
+    seed: u64,
+    detector: &TagDetector,
+    calibration: Option<&Cell>,
+) -> Result<Vec<SimFrame>, VisionError> {
     let robot = &cell.robot;
     let mut rng = SplitMix64::new(seed ^ 0x2EC);
     let mut base = robot.home;
@@ -123,7 +137,7 @@ pub fn recovery_frames(
             }
         }
     }
-    let configs: Vec<Joints> = (0..3)
+    let configs: Vec<Joints> = (0..configs.max(1))
         .map(|c| {
             let mut q = base;
             if c > 0 {

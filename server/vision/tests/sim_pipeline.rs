@@ -198,6 +198,7 @@ fn locked_offset_and_two_locked_joints_are_recovered() {
         tag_size_m: 0.03,
         uncertainty: cal.uncertainty.clone(),
         layout: Vec::new(),
+        view_error_px: 0.0,
     };
     let observe = |fault: &SimFault, seed: u64| {
         let frames = recovery_frames(&cell, fault, 30, seed, &det, Some(&pc)).expect("frames");
@@ -276,6 +277,7 @@ fn a_tag_out_of_view_gets_a_motion_that_brings_it_back() {
         tag_size_m: 0.03,
         uncertainty: cal.uncertainty.clone(),
         layout: Vec::new(),
+        view_error_px: 0.0,
     };
     // Joint 4 stuck half a turn from home: the tag faces away.
     let mut q = cell.robot.home;
@@ -319,6 +321,7 @@ fn a_tag_cube_shows_several_tags_and_all_of_them_feed_the_fit() {
         tag_size_m: 0.03,
         uncertainty: cal.uncertainty.clone(),
         layout: cell.layout().to_vec(),
+        view_error_px: 0.0,
     };
     // The layout predicts where the other tags are: with the true world their corners land
     // where they are detected.
@@ -329,6 +332,7 @@ fn a_tag_cube_shows_several_tags_and_all_of_them_feed_the_fit() {
         tag_size_m: 0.03,
         uncertainty: None,
         layout: cell.layout().to_vec(),
+        view_error_px: 0.0,
     };
     for d in det.detect(&image).expect("detect") {
         let i = d.id as usize;

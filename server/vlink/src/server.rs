@@ -60,6 +60,7 @@ pub fn app(state: Arc<AppState>) -> Router {
             "/api/recovery",
             post(api::run_recovery).get(api::get_recovery),
         )
+        .route("/api/recovery/look", post(api::look::plan_look_motion))
         .route("/api/recovery/accept", post(api::accept_recovery));
     let plans = Router::new()
         .route("/api/plans", post(api::create_plan))
@@ -279,7 +280,7 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
                 // Refined from the camera's own (a camera that knows none cannot reuse it).
                 intrinsics: f.intrinsics(&cell.camera.intrinsics()?),
                 method: f.method.clone().unwrap_or_default(),
-                rms_px: f64::NAN,
+                rms_px: f.rms_px.unwrap_or(f64::NAN),
                 uncertainty: f.uncertainty(),
             })
         });

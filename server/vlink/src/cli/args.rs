@@ -220,6 +220,13 @@ pub(crate) struct BenchArgs {
     /// Recover: a tag cube on the tool instead of one tag.
     #[arg(long)]
     pub(crate) cube: bool,
+    /// Recover: configurations of the arm per trial (1: where it stopped only; more: a look
+    /// motion's).
+    #[arg(long, default_value_t = 3)]
+    pub(crate) configs: usize,
+    /// Recover: simulated cells (each its own camera, tag mounting and intrinsics).
+    #[arg(long, default_value_t = 1)]
+    pub(crate) cells: usize,
     /// Serve: seconds of camera streaming to measure; flood: seconds per scenario.
     #[arg(long, default_value_t = 20.0)]
     pub(crate) secs: f64,

@@ -20,6 +20,8 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
         frames,
         angles,
         cube,
+        configs,
+        cells,
         secs,
         viewers,
         json,
@@ -104,7 +106,17 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
             if frames < 4 {
                 return Err("--frames: at least 4 per trial".to_string().into());
             }
-            bench_vision::recover(cube, &robot, angles, frames, json)
+            if !(1..=20).contains(&cells) || !(1..=10).contains(&configs) {
+                return Err("--cells: 1 to 20; --configs: 1 to 10".to_string().into());
+            }
+            let case = bench_vision::RecoverCase {
+                cube,
+                angles,
+                frames,
+                configs,
+                cells,
+            };
+            bench_vision::recover(&robot, case, json)
         }
         BenchKind::Plan => {
             let b = bench::plan(&robot, runs)?;

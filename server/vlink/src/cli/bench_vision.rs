@@ -139,6 +139,7 @@ struct JointStats {
 
 #[derive(Serialize)]
 struct TrialOut {
+    cell: u64,
     joint: usize,
     true_angle_deg: f64,
     estimate_deg: Option<f64>,
@@ -148,14 +149,23 @@ struct TrialOut {
     failure: Option<String>,
 }
 
+/// One simulated cell of the benchmark and how far its calibration is from its truth.
 #[derive(Serialize)]
-struct RecoverBench {
+struct CellOut {
+    seed: u64,
     calibration_method: String,
     hand_eye_camera_error_mm: f64,
     hand_eye_camera_error_deg: f64,
     hand_eye_tag_error_mm: f64,
     hand_eye_tag_error_deg: f64,
+    rms_px: f64,
+}
+
+#[derive(Serialize)]
+struct RecoverBench {
     frames_per_trial: usize,
+    configurations_per_trial: usize,
+    cells: Vec<CellOut>,
     all: JointStats,
     joints: Vec<JointStats>,
     trials: Vec<TrialOut>,
@@ -195,54 +205,80 @@ fn stats(joint: usize, trials: &[&evaluate::Trial]) -> JointStats {
 /// them; see docs/BENCHMARKS.md).
 const CALIBRATION_POSES: usize = 25;
 
-/// `vlink bench recover`: locked-angle accuracy on the simulated cell.
-pub(crate) fn recover(
-    cube: bool,
-    robot: &Robot,
-    angles_per_joint: usize,
-    frames: usize,
-    json: bool,
-) -> Result<(), Failure> {
-    let config = sim::SimConfig {
+/// What `vlink bench recover` runs: `cells` simulated cells (seeds 1, 2, ...: each its own
+/// camera placement, tag mounting and intrinsics), each calibrated from 25 samples, then
+/// `angles` locked angles per joint, `frames` frames each over `configs` configurations.
+pub(crate) struct RecoverCase {
+    pub(crate) cube: bool,
+    pub(crate) angles: usize,
+    pub(crate) frames: usize,
+    pub(crate) configs: usize,
+    pub(crate) cells: usize,
+}
+
+/// `vlink bench recover`: locked-angle accuracy on simulated cells, against their truth.
+pub(crate) fn recover(robot: &Robot, case: RecoverCase, json: bool) -> Result<(), Failure> {
+    let RecoverCase {
         cube,
-        ..sim::SimConfig::default()
-    };
-    let cell = sim::SimCell::new(robot.clone(), config).map_err(|e| e.to_string())?;
+        angles: angles_per_joint,
+        frames,
+        configs,
+        cells,
+    } = case;
     let det = detector("tag36h11")?;
-    let (cal, acc) = evaluate::calibrate_cell(&cell, &det, CALIBRATION_POSES, 7, true)
-        .map_err(|e| e.to_string())?;
     let mut trials = Vec::new();
-    for j in 0..6 {
-        for (i, a) in evaluate::trial_angles(&cell, j, angles_per_joint)
-            .into_iter()
-            .enumerate()
-        {
-            trials.push(
-                evaluate::trial(&cell, &det, &cal, j, a, frames, 1000 + (j * 100 + i) as u64)
-                    .map_err(|e| e.to_string())?,
-            );
+    let mut cells_out = Vec::new();
+    for seed in 1..=cells as u64 {
+        let config = sim::SimConfig {
+            cube,
+            seed,
+            ..sim::SimConfig::default()
+        };
+        let cell = sim::SimCell::new(robot.clone(), config).map_err(|e| e.to_string())?;
+        let (cal, acc) = evaluate::calibrate_cell(&cell, &det, CALIBRATION_POSES, 7, true)
+            .map_err(|e| e.to_string())?;
+        cells_out.push(CellOut {
+            seed,
+            calibration_method: cal.chosen.clone(),
+            hand_eye_camera_error_mm: acc.camera_m * 1e3,
+            hand_eye_camera_error_deg: acc.camera_rad.to_degrees(),
+            hand_eye_tag_error_mm: acc.tag_m * 1e3,
+            hand_eye_tag_error_deg: acc.tag_rad.to_degrees(),
+            rms_px: cal.residuals.rms_px,
+        });
+        for j in 0..6 {
+            for (i, a) in evaluate::trial_angles(&cell, j, angles_per_joint)
+                .into_iter()
+                .enumerate()
+            {
+                let trial_seed = 1000 * seed + (j * 100 + i) as u64;
+                let t = evaluate::trial(&cell, &det, &cal, (j, a), (frames, configs), trial_seed)
+                    .map_err(|e| e.to_string())?;
+                trials.push((seed, t));
+            }
         }
     }
-    let all: Vec<&evaluate::Trial> = trials.iter().collect();
+    let all: Vec<&evaluate::Trial> = trials.iter().map(|(_, t)| t).collect();
     let out = RecoverBench {
-        calibration_method: cal.chosen.clone(),
-        hand_eye_camera_error_mm: acc.camera_m * 1e3,
-        hand_eye_camera_error_deg: acc.camera_rad.to_degrees(),
-        hand_eye_tag_error_mm: acc.tag_m * 1e3,
-        hand_eye_tag_error_deg: acc.tag_rad.to_degrees(),
         frames_per_trial: frames,
+        configurations_per_trial: configs,
+        cells: cells_out,
         all: stats(0, &all),
         joints: (0..6)
             .map(|j| {
                 stats(
                     j + 1,
-                    &trials.iter().filter(|t| t.joint == j).collect::<Vec<_>>(),
+                    &all.iter()
+                        .filter(|t| t.joint == j)
+                        .copied()
+                        .collect::<Vec<_>>(),
                 )
             })
             .collect(),
         trials: trials
             .iter()
-            .map(|t| TrialOut {
+            .map(|(cell, t)| TrialOut {
+                cell: *cell,
                 joint: t.joint + 1,
                 true_angle_deg: t.true_angle.to_degrees(),
                 estimate_deg: t.failure.is_none().then(|| t.estimate.to_degrees()),
@@ -254,14 +290,16 @@ pub(crate) fn recover(
             .collect(),
     };
     output::emit(json, &out, |w| {
+        for c in &out.cells {
+            writeln!(
+                w,
+                "cell {}: hand-eye ({}), from {} simulated samples, against the truth: camera {:.2} mm / {:.3} deg, tag {:.2} mm / {:.3} deg, {:.3} px RMS",
+                c.seed, c.calibration_method, CALIBRATION_POSES, c.hand_eye_camera_error_mm, c.hand_eye_camera_error_deg, c.hand_eye_tag_error_mm, c.hand_eye_tag_error_deg, c.rms_px
+            )?;
+        }
         writeln!(
             w,
-            "hand-eye ({}), from {} simulated samples, against the truth: camera {:.2} mm / {:.3} deg, tag {:.2} mm / {:.3} deg",
-            out.calibration_method, CALIBRATION_POSES, out.hand_eye_camera_error_mm, out.hand_eye_camera_error_deg, out.hand_eye_tag_error_mm, out.hand_eye_tag_error_deg
-        )?;
-        writeln!(
-            w,
-            "locked-angle recovery, {frames} frames per trial, {angles_per_joint} angles per joint:"
+            "locked-angle recovery over {cells} cells, {frames} frames over {configs} configurations per trial, {angles_per_joint} angles per joint:"
         )?;
         writeln!(
             w,

@@ -190,7 +190,8 @@ pub(crate) fn calibrate(cmd: CalibrateArgs) -> Result<(), Failure> {
         Some(cal.chosen.clone()),
         Some(&cal.intrinsics),
         cal.uncertainty.as_ref(),
-    );
+    )
+    .with_rms_px(cal.residuals.rms_px);
     file.write(&bundle.handeye_path())
         .map_err(|e| e.to_string())?;
     let out = CalibrateOut {

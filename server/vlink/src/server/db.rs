@@ -348,6 +348,38 @@ impl Db {
         })
     }
 
+    /// A recovery made by a look motion (`plan_id`), the plan verified and the audit rows, in
+    /// one transaction: the recovery's id is taken inside it. Returns the id.
+    pub fn save_look_recovery(
+        &self,
+        json: &str,
+        plan_id: &str,
+        audit: &[AuditEntry],
+    ) -> Result<i64, DbError> {
+        self.with(|c| {
+            let tx = c.unchecked_transaction()?;
+            let t = now_unix();
+            let id: i64 = tx.query_row(
+                "SELECT coalesce(max(id), 0) + 1 FROM recoveries",
+                [],
+                |r| r.get(0),
+            )?;
+            tx.execute(
+                "INSERT INTO recoveries (id, t, json) VALUES (?1, ?2, ?3)",
+                params![id, t, json],
+            )?;
+            tx.execute(
+                "INSERT INTO plan_status (plan_id, t, status, reason) VALUES (?1, ?2, 'verified', NULL)",
+                params![plan_id, t],
+            )?;
+            for a in audit {
+                a.insert(&tx, t)?;
+            }
+            tx.commit()?;
+            Ok(id)
+        })
+    }
+
     /// Writes a new plan, previewed, with the audit row that records it, in one transaction:
     /// both or neither. An id already taken is an error (ids are never reused).
     pub fn save_plan(

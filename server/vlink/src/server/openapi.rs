@@ -23,6 +23,7 @@ use utoipa::OpenApi;
         super::api::hand_eye,
         super::api::faults::report_fault,
         super::api::calibration_run::plan_calibration_run,
+        super::api::look::plan_look_motion,
         super::api::run_recovery,
         super::api::get_recovery,
         super::api::accept_recovery,

@@ -256,50 +256,67 @@ pub async fn plan_calibration_run(
     ))
 }
 
-/// One sample per pose held: the frames whose encoder readings are near the pose (2 deg) and
-/// still (within 0.05 deg of where the arm held), after the first few while it settles, their
-/// tag corners and readings averaged, with the middle frame's pose.
-/// Poses where the camera did not see the tag give none.
+/// The frames taken at each pose held, in the order of `holds`: those whose encoder readings
+/// are near the pose (2 deg) and still (within 0.05 deg of where the arm held), after the first
+/// few while it settles, with the tag seen, at most 12. `ignore`: a joint (0-based) whose
+/// reading means nothing (a dead encoder).
+pub(super) fn frames_at_holds<'a>(
+    observed: &'a [Observed],
+    poses: &[Joints],
+    holds: &[Hold],
+    ignore: Option<usize>,
+) -> Vec<Vec<&'a Observed>> {
+    let used = |i: &usize| Some(*i) != ignore;
+    holds
+        .iter()
+        .map(|h| {
+            let Some(pose) = poses.get(h.pose) else {
+                return Vec::new();
+            };
+            let near: Vec<&Observed> = observed
+                .iter()
+                .filter(|o| {
+                    (0..N_JOINTS).filter(used).all(|i| {
+                        (nearest_turn(o.q_reading[i], pose[i]) - pose[i]).abs() < NEAR_POSE_RAD
+                    })
+                })
+                .collect();
+            if near.is_empty() {
+                return Vec::new();
+            }
+            // Where the arm held: the median reading of the frames near the pose.
+            let held: Joints = std::array::from_fn(|i| {
+                let mut v: Vec<f64> = near
+                    .iter()
+                    .map(|o| nearest_turn(o.q_reading[i], pose[i]))
+                    .collect();
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            });
+            near.into_iter()
+                .filter(|o| {
+                    (0..N_JOINTS).filter(used).all(|i| {
+                        (nearest_turn(o.q_reading[i], held[i]) - held[i]).abs() < STILL_RAD
+                    })
+                })
+                .skip(SETTLING_FRAMES)
+                .filter(|o| o.detection.is_some() && o.pose.is_some())
+                .take(FRAMES_PER_POSE)
+                .collect()
+        })
+        .collect()
+}
+
+/// One sample per pose held: the frames at it ([`frames_at_holds`]), their tag corners and
+/// readings averaged, with the middle frame's pose. Poses where the camera did not see the tag
+/// in 2 frames or more give none.
 pub fn samples_at_holds(
     observed: &[Observed],
     poses: &[Joints],
     holds: &[Hold],
 ) -> Vec<vlink_engine::handeye::Sample> {
     let mut out = Vec::new();
-    for h in holds {
-        let Some(pose) = poses.get(h.pose) else {
-            continue;
-        };
-        let near: Vec<&Observed> = observed
-            .iter()
-            .filter(|o| {
-                (0..N_JOINTS).all(|i| {
-                    (nearest_turn(o.q_reading[i], pose[i]) - pose[i]).abs() < NEAR_POSE_RAD
-                })
-            })
-            .collect();
-        if near.is_empty() {
-            continue;
-        }
-        // Where the arm held: the median reading of the frames near the pose.
-        let held: Joints = std::array::from_fn(|i| {
-            let mut v: Vec<f64> = near
-                .iter()
-                .map(|o| nearest_turn(o.q_reading[i], pose[i]))
-                .collect();
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        });
-        let at: Vec<&Observed> = near
-            .into_iter()
-            .filter(|o| {
-                (0..N_JOINTS)
-                    .all(|i| (nearest_turn(o.q_reading[i], held[i]) - held[i]).abs() < STILL_RAD)
-            })
-            .skip(SETTLING_FRAMES)
-            .filter(|o| o.detection.is_some() && o.pose.is_some())
-            .take(FRAMES_PER_POSE)
-            .collect();
+    for at in frames_at_holds(observed, poses, holds, None) {
         if at.len() < 2 {
             continue;
         }
@@ -336,7 +353,7 @@ pub(super) async fn finish_calibration_run(state: Arc<AppState>, id: String) {
         .ok()
         .and_then(|w| match &w.plan(&id)?.kind {
             PlanKind::Calibration { poses, holds } => Some((poses.clone(), holds.clone())),
-            PlanKind::Task => None,
+            _ => None,
         });
     let Some((poses, holds)) = inputs else {
         return;

@@ -3,6 +3,7 @@
 
 use super::calibration_run::finish_calibration_run;
 use super::common::log_failed;
+use super::look::finish_look;
 use super::verify::finish_execution;
 use crate::server::cell::CellEvent;
 use crate::server::db::AuditEntry;
@@ -79,12 +80,17 @@ pub async fn watch_cell(state: Arc<AppState>) {
             CellEvent::ExecutionDone(id) => {
                 // The hold at rest (or the calibration's solve) can take seconds: the other
                 // events go on meanwhile.
-                let calibration = state.workflow.lock().ok().is_some_and(|w| {
-                    w.plan(&id)
-                        .is_some_and(|p| matches!(p.kind, PlanKind::Calibration { .. }))
+                let (calibration, look) = state.workflow.lock().ok().map_or((false, false), |w| {
+                    let kind = w.plan(&id).map(|p| &p.kind);
+                    (
+                        matches!(kind, Some(PlanKind::Calibration { .. })),
+                        matches!(kind, Some(PlanKind::Look { .. })),
+                    )
                 });
                 if calibration {
                     tokio::spawn(finish_calibration_run(state.clone(), id));
+                } else if look {
+                    tokio::spawn(finish_look(state.clone(), id));
                 } else {
                     tokio::spawn(finish_execution(state.clone(), id));
                 }

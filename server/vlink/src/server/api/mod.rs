@@ -9,6 +9,7 @@ mod common;
 pub mod estop;
 pub mod events;
 pub mod faults;
+pub mod look;
 pub mod plans;
 pub mod recordings;
 pub mod recovery;

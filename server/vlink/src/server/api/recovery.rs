@@ -14,6 +14,69 @@ use serde_json::{json, Value};
 use vlink_engine::recover::{self, Cell, Frame, Unknown};
 use vlink_engine::robot::nearest_turn;
 
+/// What the fit reads of an observation: the encoders and the tag's corners.
+pub(super) fn frame_of(o: &vlink_vision::pipeline::Observed) -> Frame {
+    Frame::single(
+        o.q_reading,
+        o.detection.as_ref().map(|d| d.corners_opencv()),
+    )
+}
+
+/// The recovery of `joint` from `frames` (one configuration or several): the joints ranked,
+/// the estimate as frames came (the paper's Fig. 4: the same fit on the first 3, 6, 9, ...
+/// frames), the fit over all; a continuous joint's angle on the turn `commanded_rad` is on.
+pub(super) fn recover_from(
+    robot: &vlink_engine::Robot,
+    cell: &Cell,
+    frames: &[Frame],
+    joint: JointNo,
+    commanded_rad: f64,
+) -> Result<Recovery, recover::RecoverError> {
+    let ranking = recover::rank_joints(robot, cell, frames);
+    let unknown = Unknown::Locked(joint.index());
+    let history: Vec<(usize, f64, f64)> = (3..frames.len())
+        .step_by(3)
+        .filter_map(|n| recover::fit(robot, cell, &frames[..n], unknown).ok())
+        .map(|f| (f.frames_used, f.params[0], f.ci95[0]))
+        .collect();
+    let f = recover::fit(robot, cell, frames, unknown)?;
+    let on_turn = |a: f64| {
+        if robot.joints[joint.index()].is_continuous() {
+            nearest_turn(a, commanded_rad)
+        } else {
+            a
+        }
+    };
+    let angle = on_turn(f.params[0]);
+    let history = history
+        .iter()
+        .map(|&(frames, a, ci)| (frames, on_turn(a), ci))
+        .chain(std::iter::once((f.frames_used, angle, f.ci95[0])))
+        .map(|(frames, a, ci)| Estimate {
+            frames,
+            angle_deg: a.to_degrees(),
+            ci95_deg: ci.to_degrees(),
+        })
+        .collect();
+    Ok(Recovery {
+        joint,
+        angle_rad: angle,
+        ci95_rad: f.ci95[0],
+        frames_used: f.frames_used,
+        ranking: ranking
+            .iter()
+            .map(|h| RankedJoint {
+                joint: JointNo::from_index(h.joint),
+                score: h.rms_px,
+                angle_deg: h.angle.to_degrees(),
+            })
+            .collect(),
+        history,
+        accepted: false,
+        configurations: f.configurations,
+    })
+}
+
 pub(super) fn pipeline_cell(c: &Calibration, tag: &crate::server::rig::TagSpec) -> Cell {
     Cell {
         hand_eye: c.hand_eye,
@@ -21,6 +84,7 @@ pub(super) fn pipeline_cell(c: &Calibration, tag: &crate::server::rig::TagSpec) 
         tag_size_m: tag.size_m,
         uncertainty: c.uncertainty.clone(),
         layout: Vec::new(),
+        view_error_px: if c.rms_px.is_finite() { c.rms_px } else { 0.0 },
     }
 }
 
@@ -52,66 +116,18 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     let observed = seen.snapshot();
     let cell = pipeline_cell(&cal, &state.cell.camera.tag());
     let robot = state.robot.clone();
-    let fit = tokio::task::spawn_blocking(move || {
-        let frames: Vec<Frame> = observed
-            .iter()
-            .map(|o| {
-                Frame::single(
-                    o.q_reading,
-                    o.detection.as_ref().map(|d| d.corners_opencv()),
-                )
-            })
-            .collect();
-        let ranking = recover::rank_joints(&robot, &cell, &frames);
-        let unknown = Unknown::Locked(joint.index());
-        // How the estimate converges as frames come in (the paper's Fig. 4): the same fit on the
-        // first 3, 6, 9, ... frames.
-        let history: Vec<(usize, f64, f64)> = (3..frames.len())
-            .step_by(3)
-            .filter_map(|n| recover::fit(&robot, &cell, &frames[..n], unknown).ok())
-            .map(|f| (f.frames_used, f.params[0], f.ci95[0]))
-            .collect();
-        recover::fit(&robot, &cell, &frames, unknown).map(|f| (f, ranking, history))
-    })
-    .await?
-    .map_err(|e| AppError::conflict(format!("no estimate: {e}")))?;
-    let (f, ranking, history) = fit;
     // A continuous joint's angle on the turn the controller last commanded.
     let commanded = state.cell.arm.state().borrow().q_cmd_deg[joint.index()].to_radians();
-    let on_turn = |a: f64| {
-        if state.robot.joints[joint.index()].is_continuous() {
-            nearest_turn(a, commanded)
-        } else {
-            a
-        }
-    };
-    let angle = on_turn(f.params[0]);
-    let history = history
-        .iter()
-        .map(|&(frames, a, ci)| (frames, on_turn(a), ci))
-        .chain(std::iter::once((f.frames_used, angle, f.ci95[0])))
-        .map(|(frames, a, ci)| Estimate {
-            frames,
-            angle_deg: a.to_degrees(),
-            ci95_deg: ci.to_degrees(),
-        })
-        .collect();
-    let rec = Recovery {
-        joint,
-        angle_rad: angle,
-        ci95_rad: f.ci95[0],
-        frames_used: f.frames_used,
-        ranking: ranking
-            .iter()
-            .map(|h| RankedJoint {
-                joint: JointNo::from_index(h.joint),
-                score: h.rms_px,
-                angle_deg: h.angle.to_degrees(),
-            })
-            .collect(),
-        history,
-        accepted: false,
-    };
+    let rec = tokio::task::spawn_blocking(move || {
+        let frames: Vec<Frame> = observed.iter().map(frame_of).collect();
+        recover_from(&robot, &cell, &frames, joint, commanded)
+    })
+    .await?
+    .map_err(|e| {
+        AppError::conflict(format!(
+            "no estimate: {e}; if the camera cannot see the tag from here, plan a look motion (POST /api/recovery/look)"
+        ))
+    })?;
     // The recording first, under a name of its own; it gets the recovery's id once that is
     // stored, so a failure leaves neither a recovery without its recording nor one half-written.
     let frames = seen.last_frames(30);

@@ -346,6 +346,7 @@ mod tests {
             tag_size_m: sim.config.tag_size_m,
             uncertainty: None,
             layout: Vec::new(),
+            view_error_px: 0.0,
         };
         let mut start = robot.home;
         start[3] = true_deg.to_radians();

@@ -507,6 +507,62 @@ impl Workflow {
         Ok(true)
     }
 
+    /// A look motion may be planned now: whenever a recovery may be made. Returns what it
+    /// needs, the epoch to plan it in, and the locked joint's latest estimate (rad) with its
+    /// interval's half-width, when there is one.
+    #[allow(clippy::type_complexity)]
+    pub fn look_inputs(&self) -> Result<(RecoveryInputs, u64, Option<(f64, f64)>), Refused> {
+        let inputs = self.recovery_inputs()?;
+        let estimate = self
+            .recovery
+            .as_ref()
+            .filter(|r| r.joint == inputs.joint)
+            .map(|r| (r.angle_rad, r.ci95_rad));
+        Ok((inputs, self.epoch, estimate))
+    }
+
+    /// The look motion `id` ended: the recovery over every configuration seen (stored by
+    /// `record`, the phase angle recovered) or why there is none (aborted with that reason).
+    /// Returns whether this ended it (not when an e-stop or a stop had ended it first).
+    pub fn look_finished<E: From<Refused>>(
+        &mut self,
+        id: &str,
+        outcome: Result<Recovery, String>,
+        record: impl FnOnce(&Result<Recovery, String>) -> Result<(), E>,
+    ) -> Result<bool, E> {
+        let mine = self.phase == Phase::Executing
+            && self.current_plan.as_deref() == Some(id)
+            && self
+                .plans
+                .get(id)
+                .is_some_and(|p| p.status == PlanStatus::Executing);
+        if !mine {
+            return Ok(false);
+        }
+        let outcome = match outcome {
+            Ok(r) if self.confirmed_joint != Some(r.joint) => {
+                Err("the confirmed joint changed during the look motion: recover again".into())
+            }
+            o => o,
+        };
+        record(&outcome)?;
+        match outcome {
+            Ok(r) => {
+                self.recovery = Some(r);
+                self.phase = Phase::AngleRecovered;
+                self.abort_reason = None;
+                self.set_status(id, PlanStatus::Verified);
+            }
+            Err(reason) => {
+                self.phase = Phase::Aborted;
+                self.abort_reason = Some(reason);
+                self.set_status(id, PlanStatus::Aborted);
+            }
+        }
+        self.bump();
+        Ok(true)
+    }
+
     /// What planning needs, when a plan may be made now.
     pub fn planning_inputs(&self) -> Result<PlanningInputs, Refused> {
         self.expect(PLANNING_PHASES, "planning")?;
@@ -632,6 +688,13 @@ impl Workflow {
         self.refuse_stale(&p)?;
         let lock = match p.kind {
             PlanKind::Calibration { .. } => None,
+            // The look keeps the joint where it was planned: the latest recovery, when newer,
+            // made the plan stale already (a recovery bumps the epoch).
+            PlanKind::Look {
+                joint,
+                estimate_rad,
+                ..
+            } => Some((joint, estimate_rad)),
             PlanKind::Task => Some(
                 self.recovery
                     .as_ref()

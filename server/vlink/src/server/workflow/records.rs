@@ -83,6 +83,7 @@ impl Calibration {
             Some(&self.intrinsics),
             self.uncertainty.as_ref(),
         )
+        .with_rms_px(self.rms_px)
     }
 }
 
@@ -101,6 +102,9 @@ pub struct Recovery {
     /// estimate itself.
     pub history: Vec<Estimate>,
     pub accepted: bool,
+    /// Configurations of the arm the frames came from (1: where it stopped; more: a look
+    /// motion's).
+    pub configurations: usize,
 }
 
 /// One joint as the recovery ranked it: how well a lock there explains the frames.
@@ -130,7 +134,15 @@ pub struct RecoveryWire<'a> {
     pub ranking: &'a [RankedJoint],
     pub history: &'a [Estimate],
     pub accepted: bool,
+    pub configurations: usize,
+    /// The interval is wider than a task wants ([`LOOK_ADVISED_CI95_DEG`]) and the recovery
+    /// came from one configuration: a look motion (`POST /api/recovery/look`) narrows it.
+    pub look_advised: bool,
 }
+
+/// A recovered angle's 95 % interval wider than this (deg) advises a look motion: 0.1 deg at
+/// joint 2 or 3 moves the tool by about 1 mm at the Jaco2's reach.
+pub const LOOK_ADVISED_CI95_DEG: f64 = 0.1;
 
 impl Serialize for Recovery {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
@@ -142,6 +154,9 @@ impl Serialize for Recovery {
             ranking: &self.ranking,
             history: &self.history,
             accepted: self.accepted,
+            configurations: self.configurations,
+            look_advised: self.configurations <= 1
+                && self.ci95_rad.to_degrees() > LOOK_ADVISED_CI95_DEG,
         }
         .serialize(s)
     }
@@ -178,6 +193,15 @@ pub enum PlanKind {
     /// The hand-eye calibration run of the healthy arm: the poses it visits, in order, and when
     /// it holds still at each (the camera's frames then are the calibration's samples).
     Calibration {
+        poses: Vec<Joints>,
+        holds: Vec<vlink_engine::calibration_run::Hold>,
+    },
+    /// The recovery's look motion: the healthy joints visit `poses` (the start first), holding
+    /// still at each, with `joint` locked at `estimate_rad` (what it was planned with); the
+    /// recovery then fits the angle over every configuration seen.
+    Look {
+        joint: JointNo,
+        estimate_rad: f64,
         poses: Vec<Joints>,
         holds: Vec<vlink_engine::calibration_run::Hold>,
     },

@@ -36,6 +36,7 @@ fn recovery(joint: JointNo) -> Recovery {
         ranking: Vec::new(),
         history: Vec::new(),
         accepted: false,
+        configurations: 1,
     }
 }
 
