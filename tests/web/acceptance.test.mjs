@@ -94,6 +94,21 @@ test('the paper\'s acceptance case on a phone: joint 3 locked at 50 deg, A to B,
   const r = await page.evaluate(() => window.vlink.S.state.workflow.recovery);
   assert.equal(r.joint, 3);
   assert.ok(Math.abs(r.angle_deg - 50) < 0.15, `recovered ${r.angle_deg} deg, truth 50`);
+  // The look motion: planned by a tap, previewed, approved by hold, executed; the angle is then
+  // recovered over the start and 3 more views, joint 3 never commanded to move.
+  await tapWhenArmed(page, '#do-look');
+  const look = await planShown(page, 'look motion previewed');
+  assert.equal(look.plans.kind, 'look');
+  assert.ok(look.plans.adapted.waypoints.every((w) => Math.abs(w.q_deg[2] - look.plans.planned_with_deg) < 1e-9), 'joint 3 commanded to move');
+  assert.match(await page.textContent('#action'), /Joint 3 stays at/);
+  await approveAndExecute(page);
+  await phase(page, 'angle_recovered', 90000);
+  const r2 = await page.evaluate(() => window.vlink.S.state.workflow.recovery);
+  // 4 views held; this cell runs 10 times faster than real time, so a hold is about 4 frames and
+  // one may fall short of the 2 still frames a view needs.
+  assert.ok(r2.configurations >= 3 && r2.configurations <= 4, JSON.stringify(r2));
+  assert.ok(Math.abs(r2.angle_deg - 50) < 0.15, `recovered ${r2.angle_deg} deg over the look, truth 50`);
+  await page.waitForFunction(() => /in [34] views/.test(document.querySelector('#action')?.textContent || ''));
   await page.tap('#do-accept');
   await phase(page, 'angle_accepted');
 

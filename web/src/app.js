@@ -507,6 +507,13 @@ function calibrationRunButton(label, attrs = {}) {
     (b) => act(b, () => api('POST', '/api/calibration/run'), 'Calibration run planned: check the motion, then hold to approve it.'));
 }
 
+/** The look motion: the healthy joints visit a few nearby configurations so that the camera sees the tag from several views; planned, previewed and approved like any plan. */
+function lookButton(label, attrs = {}) {
+  if (armLinkDown()) return null;
+  return freshPress(button(label, { ...attrs, id: 'do-look' }),
+    (b) => act(b, () => api('POST', '/api/recovery/look'), 'Look motion planned: check it in the 3D view, then hold to approve it.'));
+}
+
 function renderAction(doc) {
   const wf = doc.workflow || {};
   const box = $('#action');
@@ -563,8 +570,11 @@ function renderAction(doc) {
     case 'calibrated':
       parts.push(el('h2', {}, `Recover joint ${wf.confirmed_joint}'s angle`), tagWatch(),
         el('p', {}, `The camera's next 30 frames, through the ${calText}, fit the locked angle.`));
-      parts.push(techOnly(button('Recover the angle', { class: 'primary big', id: 'do-recover' },
-        (e) => act(e.target, () => api('POST', '/api/recovery')))));
+      parts.push(techOnly(el('div', { class: 'buttons' },
+        button('Recover the angle', { class: 'primary big', id: 'do-recover' },
+          (e) => act(e.target, () => api('POST', '/api/recovery'))),
+        lookButton('Look from several views'))));
+      parts.push(el('p', { class: 'muted' }, 'If the camera cannot see the tag from here, "Look from several views" moves the healthy joints a little (you approve the motion first) and recovers the angle from every view.'));
       break;
     case 'angle_recovered':
     case 'angle_accepted':
@@ -573,7 +583,9 @@ function renderAction(doc) {
         parts.push(techOnly(el('div', { class: 'buttons' },
           button(`Accept ${fmt(wf.recovery.angle_deg, 2)}°`, { class: 'primary big', id: 'do-accept' },
             (e) => act(e.target, () => api('POST', '/api/recovery/accept'))),
-          button('Recover again', { id: 'do-recover' }, (e) => act(e.target, () => api('POST', '/api/recovery'))))));
+          button('Recover again', { id: 'do-recover' }, (e) => act(e.target, () => api('POST', '/api/recovery'))),
+          lookButton(wf.recovery.look_advised ? 'Narrow it: look from several views' : 'Look from several views',
+            wf.recovery.look_advised ? { class: 'primary' } : {}))));
       } else parts.push(techOnly(whileLinked(planForm())));
       break;
     case 'plan_previewed':
@@ -593,7 +605,9 @@ function renderAction(doc) {
       break;
     case 'executing':
       parts.push(el('h2', {}, S.plan?.plans?.kind === 'calibration' && S.planId === wf.current_plan
-        ? `Calibrating: ${wf.current_plan} visits ${S.plan.plans.poses_deg.length} poses` : `Executing ${wf.current_plan}`), tagWatch(), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
+        ? `Calibrating: ${wf.current_plan} visits ${S.plan.plans.poses_deg.length} poses`
+        : S.plan?.plans?.kind === 'look' && S.planId === wf.current_plan
+          ? `Looking: ${wf.current_plan} visits ${S.plan.plans.poses_deg.length - 1} views` : `Executing ${wf.current_plan}`), tagWatch(), el('div', { class: 'progress' }, el('span', { id: 'progress-fill' })),
         el('p', { id: 'progress-text', class: 'mono' }), el('p', {}, 'Tap E-STOP to stop the arm at once.'));
       break;
     case 'verified': {
@@ -647,8 +661,9 @@ function recoveryView(wf) {
   const best = r.ranking?.[0];
   return [
     el('h2', {}, `Joint ${r.joint}: ${fmt(r.angle_deg, 3)}° ± ${fmt(r.ci95_deg, 3)}°`),
-    el('p', {}, `From ${r.frames_used} camera frames (95 % interval). ${r.accepted ? 'Accepted.' : 'Check it before accepting.'}`
+    el('p', {}, `From ${r.frames_used} camera frames in ${r.configurations ?? 1} ${(r.configurations ?? 1) === 1 ? 'view' : 'views'} of the arm (95 % interval). ${r.accepted ? 'Accepted.' : 'Check it before accepting.'}`
       + (best && best.joint !== r.joint ? ` Warning: the camera's view is explained best by joint ${best.joint}, not ${r.joint}.` : '')),
+    ...(r.look_advised && !r.accepted ? [el('p', { class: 'warn', id: 'look-advised' }, `The interval is wider than 0.1°: a look motion adds views and narrows it.`)] : []),
     el('div', { class: 'chart recovery-chart' }),
     el('table', { class: 'ranking' },
       el('thead', {}, el('tr', {}, el('th', {}, 'Hypothesis'), el('th', {}, 'Fit (px rms)'), el('th', {}, 'Angle'))),
@@ -665,7 +680,8 @@ function xyzInputs(name, value) {
 /** The task the form starts from: the current plan's (as the server keeps it), this page's last, or A to C. */
 function defaultTask() {
   const planned = S.plan && S.plan.id === S.state?.workflow?.current_plan ? S.plan.plans.request : null;
-  if (planned) return planned;
+  // A calibration run's or a look's request is not a task the form plans.
+  if (planned && (planned.task === 'pick_and_place' || planned.task === 'point_to_point')) return planned;
   if (S.task) return S.task;
   const p = S.scenarios?.points_m;
   return { task: 'pick_and_place', pick_m: p?.A || [0.16, -0.25, 0.02], place_m: p?.C || [-0.16, -0.5, 0.03] };
@@ -735,6 +751,7 @@ function planDecision(wf) {
   }
   const a = doc.plans.adapted;
   if (doc.plans.kind === 'calibration') return calibrationDecision(wf, doc);
+  if (doc.plans.kind === 'look') return lookDecision(wf, doc);
   // A refused plan says so first, with its reason, then what to do next.
   const parts = doc.ok
     ? [el('h2', {}, `${wf.current_plan} previewed`)]
@@ -786,6 +803,20 @@ function calibrationDecision(wf, doc) {
   else if (!doc.ok) parts.push(el('p', { class: 'warn' }, 'This run failed validation: it cannot be approved. Move the arm with its pendant and plan it again.'),
     calibrationRunButton('Plan the calibration run again'));
   else parts.push(whileLinked(holdButton(doc)), calibrationRunButton('Plan it again'));
+  return parts.filter(Boolean);
+}
+
+/** The look motion's preview: its views, its time, its checks, and the approval. */
+function lookDecision(wf, doc) {
+  const p = doc.plans;
+  const r = p.adapted.report;
+  const parts = [el('h2', doc.ok ? {} : { class: 'refused', id: 'plan-heading' },
+    `${wf.current_plan}: look motion ${doc.ok ? 'previewed' : 'refused'}`)];
+  parts.push(el('p', {}, `Joint ${p.joint} stays at ${fmt(p.planned_with_deg, 2)}° (never commanded). The healthy joints visit ${p.poses_deg.length - 1} views within ${fmt(p.request.reach_deg, 0)}° of where they are, holding still ${fmt(p.request.hold_secs, 1)} s at each (and here first), and come back: ${fmt(r.duration_secs, 0)} s at ${fmt(100 * p.request.speed_scale, 0)} % speed, tool at most ${fmt(r.max_tool_speed_mm_s, 0)} mm/s, closest to the table ${fmt(r.min_clearance_mm, 0)} mm (${r.min_clearance_part}). The camera sees the tag from each view for any angle of joint ${p.joint} from ${fmt(p.range_deg[0], 1)}° to ${fmt(p.range_deg[1], 1)}°.`));
+  if (r.reasons?.length) parts.push(el('ul', { class: 'reasons' }, ...r.reasons.map((x) => el('li', {}, x))));
+  if (!isTech()) parts.push(el('p', { class: 'muted' }, 'A technician approves the look; you are watching.'));
+  else if (!doc.ok) parts.push(el('p', { class: 'warn' }, 'This look failed validation: it cannot be approved.'), lookButton('Plan the look again'));
+  else parts.push(whileLinked(holdButton(doc)), lookButton('Plan it again'));
   return parts.filter(Boolean);
 }
 
@@ -970,8 +1001,8 @@ function showPlan(doc) {
   scene?.setPaths(doc.plans);
   $('#plan-summary').replaceChildren(
     el('p', {}, el('b', {}, `${doc.id}`), ` · ${doc.status || ''} · hash ${doc.hash.slice(0, 12)}`),
-    ...(doc.plans.kind === 'calibration'
-      ? [el('p', { class: 'path adapted' }, planWords(`Calibration run, ${doc.plans.poses_deg.length} poses`, adapted))]
+    ...(doc.plans.kind === 'calibration' || doc.plans.kind === 'look'
+      ? [el('p', { class: 'path adapted' }, planWords(doc.plans.kind === 'look' ? `Look motion, ${doc.plans.poses_deg.length - 1} views` : `Calibration run, ${doc.plans.poses_deg.length} poses`, adapted))]
       : [el('p', { class: 'path healthy' }, planWords('Healthy arm', healthy)),
         el('p', { class: 'path unadapted' }, planWords('Locked arm, unadapted', unadapted)),
         el('p', { class: 'path adapted' }, planWords('Locked arm, adapted', adapted))]),
