@@ -130,6 +130,7 @@ async fn a_goal_is_accepted_and_succeeds_with_segment_velocities() {
     let epoch = connected(&link).await.epoch;
 
     let (times, q) = move_joint1(&link, 0.2, 0.6).await;
+    let wall = SystemTime::now();
     let mut goal = link.execute(epoch, &times, &q, None).await.unwrap();
     let mut states = goal.watch();
     let seen = tokio::spawn(async move {
@@ -161,6 +162,18 @@ async fn a_goal_is_accepted_and_succeeds_with_segment_velocities() {
     let ev = peer
         .wait_event("goal_received", WAIT, |e| e["id"] == goal.id())
         .await;
+    // A figure (docs/BENCHMARKS.md), not a pass mark.
+    let wire_ms = (ev["t"].as_f64().unwrap()
+        - wall
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .unwrap()
+            .as_secs_f64())
+        * 1e3;
+    println!("execute(): the goal received by the rospy peer {wire_ms:.2} ms after the call");
+    assert!(
+        wire_ms > -50.0,
+        "the peer's clock is this machine's: {wire_ms} ms"
+    );
     let names: Vec<String> = serde_json::from_value(ev["names"].clone()).unwrap();
     assert_eq!(names, link.config().arm_joints);
     let v: Vec<Vec<f64>> = serde_json::from_value(ev["velocities"].clone()).unwrap();
@@ -182,6 +195,27 @@ async fn a_goal_is_accepted_and_succeeds_with_segment_velocities() {
         now[0],
         q[2][0]
     );
+
+    // A second goal on the wired link: what an execute costs once connected (a figure).
+    let (times, q) = move_joint1(&link, 0.1, 0.4).await;
+    let wall = SystemTime::now();
+    let mut goal = link.execute(epoch, &times, &q, None).await.unwrap();
+    let ev = peer
+        .wait_event("goal_received", WAIT, |e| e["id"] == goal.id())
+        .await;
+    let warm_ms = (ev["t"].as_f64().unwrap()
+        - wall
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .unwrap()
+            .as_secs_f64())
+        * 1e3;
+    println!(
+        "execute(), wired: the goal received by the rospy peer {warm_ms:.2} ms after the call"
+    );
+    assert!(matches!(
+        goal.wait_terminal(Duration::from_secs(5)).await.unwrap(),
+        GoalState::Succeeded { .. }
+    ));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
