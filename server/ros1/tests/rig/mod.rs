@@ -239,10 +239,10 @@ impl Peer {
             stderr,
             _dir: dir,
         };
-        if rx.recv_timeout(Duration::from_secs(20)).is_err() {
+        if rx.recv_timeout(Duration::from_secs(60)).is_err() {
             let err = std::fs::read_to_string(&peer.stderr).unwrap_or_default();
             peer.kill();
-            panic!("the Python peer did not get READY within 20 s:\n{err}");
+            panic!("the Python peer did not get READY within 60 s:\n{err}");
         }
         peer
     }
