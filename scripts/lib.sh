@@ -158,13 +158,6 @@ ensure_schemathesis() {
   [ -x "$SCHEMATHESIS" ] || { say "schemathesis did not install"; exit 1; }
 }
 
-# Debian's ROS 1 (a real roscore, rospy, actionlib) for the ROS tests, and the rig's generated
-# message classes (tests/ros/setup.sh: idempotent).
-ensure_ros() {
-  dpkg -s python3-genmsg >/dev/null 2>&1 || apt_install python3-genmsg
-  bash tests/ros/setup.sh
-}
-
 setup() {
   ensure_apt_packages "${APT_PACKAGES[@]}"
   ensure_rust

@@ -9,12 +9,11 @@ cargo fmt --all -- --check
 say "cargo clippy (warnings are errors)"
 cargo clippy --release --locked --workspace --all-targets -- -D warnings
 ensure_chromium
-say "ROS 1 rig (tests/ros/setup.sh)"
-ensure_ros
 say "cargo test"
 log="$(mktemp)"
 weblog="$(mktemp)"
-trap 'rm -f "$log" "$weblog"' EXIT
+rosl="$(mktemp)"
+trap 'rm -f "$log" "$weblog" "$rosl"' EXIT
 set +e
 cargo test --release --locked --workspace --no-fail-fast 2>&1 | tee "$log"
 status="${PIPESTATUS[0]}"
@@ -22,10 +21,10 @@ status="${PIPESTATUS[0]}"
 say "browser tests (node --test tests/web, Chromium headless)"
 node --test --test-reporter=spec --test-concurrency=1 tests/web/*.test.mjs 2>&1 | tee "$weblog"
 webstatus="${PIPESTATUS[0]}"
-# The ROS 1 cell: the fake Jaco2 driver's own tests, then vlink against it (real roscore).
-say "ROS 1 tests (tests/ros, real roscore, the fake Jaco2 driver, the real binary)"
-rosl="$(mktemp)"
-trap 'rm -f "$log" "$weblog" "$rosl"' EXIT
+# The ROS 1 cell: run_tests.sh sets ROS 1 up (tests/ros/setup.sh installs Debian's ROS when it
+# is missing: a failure there is a failed test, not the end of the run), then runs the result
+# counter's tests, the fake Jaco2 driver's own tests and vlink against it (real roscore).
+say "ROS 1 tests (tests/ros: setup, a real roscore, the fake Jaco2 driver, the real binary)"
 VLINK_BIN="$PWD/target/release/vlink" bash tests/ros/run_tests.sh 2>&1 | tee "$rosl"
 rosstatus="${PIPESTATUS[0]}"
 # The API fuzzer against the same binary: one test, passed or failed.
@@ -40,10 +39,9 @@ awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += 
      END { printf "cargo: %d passed, %d failed\n", p, f }' "$log" >&2
 awk 'NF == 3 && $2 == "pass" { p += $3 } NF == 3 && $2 == "fail" { f += $3 }
      END { printf "browser: %d passed, %d failed\n", p, f }' "$weblog" >&2
-# unittest: "Ran N tests", then "OK" or "FAILED (failures=F, errors=E)".
-ros_counts() { awk '/^Ran [0-9]+ test/ { n += $2 } /^FAILED/ { if (match($0, /failures=[0-9]+/)) f += substr($0, RSTART + 9, RLENGTH - 9); if (match($0, /errors=[0-9]+/)) f += substr($0, RSTART + 7, RLENGTH - 7) }
-     END { if (n == 0 && f == 0) f = 1; printf "%d %d\n", n - f, f }' "$rosl"; }
-read -r ros_p ros_f < <(ros_counts)
+# unittest's verbose lines of each suite's last attempt (a retried suite counts once), and at
+# least one failure when the runner failed (see tests/ros/count_results.awk).
+read -r ros_p ros_f < <(awk -v status="$rosstatus" -f tests/ros/count_results.awk "$rosl" || echo 0 1)
 printf 'ros: %d passed, %d failed\n' "$ros_p" "$ros_f" >&2
 printf 'api fuzzing: %d passed, %d failed\n' "$fuzz_p" "$fuzz_f" >&2
 awk -v out="$weblog" -v fp="$fuzz_p" -v ff="$fuzz_f" -v rp="$ros_p" -v rf="$ros_f" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }

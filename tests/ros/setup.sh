@@ -19,7 +19,7 @@ GENPY=/usr/lib/genpy
 die() { echo "setup.sh: ERROR: $*" >&2; exit 1; }
 
 # ---- 1. Debian packages ---------------------------------------------------
-APT_PACKAGES=(ros-core python3-rospy python3-actionlib python3-genpy
+APT_PACKAGES=(ros-core python3-rospy python3-actionlib python3-genpy python3-genmsg
               python3-opencv python3-numpy
               python3-std-msgs python3-geometry-msgs python3-sensor-msgs
               python3-actionlib-msgs python3-trajectory-msgs)
