@@ -824,7 +824,7 @@ class FakeJaco2:
             self.arm.unlock()
             return None
         if key == "reject_next_goal":
-            self.reject_next_goal = str(value)
+            self.reject_next_goal = None if value is None else str(value)   # null: no longer
             return None
         if key == "abort_active":
             with self.server_lock:

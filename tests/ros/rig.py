@@ -8,6 +8,10 @@ From Python:
         ...
         rig.restart_fake(signal.SIGKILL)
 
+    rig.kill_master(); rig.start_master()   # the master crashes and comes back on its port
+    control = FakeControl()                 # after rospy.init_node: the fake's trainer channel
+    control.control_ok(lock={"joint": 3, "at_deg": 50.0})
+
 From a shell:
     /usr/bin/python3 tests/ros/rig.py --up [-- FAKE_ARGS...]
         prints ROS_MASTER_URI=http://127.0.0.1:PORT once everything answers,
@@ -21,6 +25,7 @@ processes the rig started (their process groups) are ended.
 """
 import argparse
 import atexit
+import json
 import os
 import shutil
 import signal
@@ -28,6 +33,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import xmlrpc.client
 
@@ -35,6 +41,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.abspath(os.path.join(HERE, "..", ".."))
 GENERATED_MSGS = os.environ.get("VLINK_ROS_PY", os.path.join(ROOT, "target", "ros-py"))
 PYTHON = "/usr/bin/python3"   # Debian's: the one that sees rospy
+READY_PARAM = "/fake_jaco2/ready_pid"   # fake_jaco2.py sets its pid there once it is fully up
 
 
 class RigError(RuntimeError):
@@ -95,20 +102,53 @@ class Rig:
                 "PYTHONUNBUFFERED": "1",
             })
             self.env.pop("ROS_IP", None)
-            log = open(os.path.join(self.log_dir, "roscore.log"), "ab")
-            self.master = subprocess.Popen(["roscore", "-p", str(port)], env=self.env, stdout=log,
-                                           stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                           start_new_session=True)
-            log.close()
-            if self._wait_for_master():
+            if self._launch_master():
                 break
-            self._end(self.master)   # port taken meanwhile, or a slow start: try another port
-            self.master = None
+            # port taken meanwhile, or a slow start: try another port
         else:
             raise RigError("roscore did not answer; roscore.log ends:\n%s" % self.log_tail("roscore.log"))
         if self.start_fake_on_enter:
             self.start_fake()
         return self
+
+    def _launch_master(self):
+        """roscore on the port of master_uri; True once it answers, else it is ended."""
+        port = self.master_uri.rsplit(":", 1)[1]
+        log = open(os.path.join(self.log_dir, "roscore.log"), "ab")
+        self.master = subprocess.Popen(["roscore", "-p", port], env=self.env, stdout=log,
+                                       stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                       start_new_session=True)
+        log.close()
+        if self._wait_for_master():
+            return True
+        self._end(self.master)
+        self.master = None
+        return False
+
+    # -- the master ----------------------------------------------------------------
+    def kill_master(self, sig=signal.SIGKILL):
+        """Ends the master (roscore with its rosmaster and rosout) as a crash would, by default;
+        the fake and every other node keep running, unregistered. Returns its exit status."""
+        if self.master is None:
+            raise RigError("the master is not running")
+        status = self._end(self.master, sig)
+        self.master = None
+        return status
+
+    def start_master(self):
+        """Starts a new master on the same port (ROS_MASTER_URI unchanged) after kill_master, and
+        waits until it answers. It knows no node: rospy and roscpp nodes never register again by
+        themselves (see reregister_rospy_node), a relaunched driver registers afresh."""
+        if self.master is not None:
+            raise RigError("the master is already running")
+        deadline = time.monotonic() + self.timeout_s
+        while True:   # the old master's port can take a moment to be free again
+            if self._launch_master():
+                return
+            if time.monotonic() > deadline:
+                raise RigError("roscore did not come back on %s; roscore.log ends:\n%s"
+                               % (self.master_uri, self.log_tail("roscore.log")))
+            time.sleep(0.5)
 
     def down(self):
         self.stop_fake()
@@ -145,6 +185,17 @@ class Rig:
         status = self._end(self.fake, sig)
         self.fake = None
         return status
+
+    def fake_registered(self):
+        """True when the running fake is known to the master (a master that restarted has not
+        heard of it: it set its ready parameter on the old one)."""
+        if self.fake is None or self.master is None:
+            return False
+        try:
+            code, _, ready_pid = self.master_proxy().getParam("/rig", READY_PARAM)
+        except OSError:
+            return False
+        return code == 1 and ready_pid == self.fake.pid
 
     def restart_fake(self, sig=signal.SIGTERM, extra_args=None):
         self.stop_fake(sig)
@@ -193,7 +244,7 @@ class Rig:
                 missing = [t for t in needed_topics if t not in published]
                 missing += [s for s in needed_services if s not in services]
                 # the fake sets its pid there once it is fully up (after all registrations)
-                code, _, ready_pid = self.master_proxy().getParam("/rig", "/fake_jaco2/ready_pid")
+                code, _, ready_pid = self.master_proxy().getParam("/rig", READY_PARAM)
                 if code != 1 or ready_pid != self.fake.pid:
                     missing.append("/fake_jaco2/ready_pid = %d" % self.fake.pid)
                 if not missing:
@@ -206,23 +257,158 @@ class Rig:
 
     @staticmethod
     def _end(process, sig=signal.SIGTERM):
-        """Ends a process the rig started, with its children (its own process group)."""
+        """Ends a process the rig started, with its process group and its descendants' groups:
+        roslaunch (roscore) starts rosmaster and rosout in process groups of their own, which a
+        SIGKILL of roscore's group alone would leave running."""
+        groups = [process.pid] + [pid for pid in descendants(process.pid) if pid_is_group_leader(pid)]
         if process.poll() is None:
-            try:
-                os.killpg(process.pid, sig)
-            except ProcessLookupError:
-                pass
+            for group in ([process.pid] if sig != signal.SIGKILL else groups):
+                kill_group(group, sig)
             try:
                 process.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
+                kill_group(process.pid, signal.SIGKILL)
                 process.wait(timeout=10)
-        # children left in the group (roscore's rosmaster, rosout) after the leader exited
-        try:
-            os.killpg(process.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+        # whatever is left of it (children that outlived the leader)
+        for group in groups:
+            kill_group(group, signal.SIGKILL)
         return process.returncode
+
+
+def kill_group(pgid, sig):
+    try:
+        os.killpg(pgid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def descendants(pid):
+    """The pids of pid's children, their children, and so on (from /proc)."""
+    children = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open("/proc/%s/stat" % entry) as f:
+                stat = f.read()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()   # after "pid (comm) ": state, ppid, ...
+        children.setdefault(int(fields[1]), []).append(int(entry))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def pid_is_group_leader(pid):
+    try:
+        return os.getpgid(pid) == pid
+    except ProcessLookupError:
+        return False
+
+
+def reregister_rospy_node():
+    """Registers this process's rospy node (rospy.init_node done) with a master that restarted:
+    every publication and subscription again, and each subscription is told the publishers the
+    new master already knows (the node's own publisherUpdate, which only adds connections).
+    Publishers that register later are then announced to the node by the master, as usual.
+    rospy never does this by itself."""
+    import rospy
+    from rospy.impl.registration import get_topic_manager
+    caller_id = rospy.get_name()
+    node_uri = rospy.core.get_node_uri()
+    master = xmlrpc.client.ServerProxy(os.environ["ROS_MASTER_URI"])
+    node = xmlrpc.client.ServerProxy(node_uri)
+    topics = get_topic_manager()
+    for topic, topic_type in topics.get_publications():
+        code, text, _ = master.registerPublisher(caller_id, topic, topic_type, node_uri)
+        if code != 1:
+            raise RigError("registerPublisher %s: %s" % (topic, text))
+    for topic, topic_type in topics.get_subscriptions():
+        code, text, publishers = master.registerSubscriber(caller_id, topic, topic_type, node_uri)
+        if code != 1:
+            raise RigError("registerSubscriber %s: %s" % (topic, text))
+        if publishers:
+            node.publisherUpdate("/master", topic, publishers)
+
+
+class FakeControl:
+    """The fake's trainer channel for tests (after rospy.init_node): a JSON command on
+    /fake_jaco2/control, its acknowledgement on /fake_jaco2/control_ack. Every command carries
+    an id and is answered by the ack with that id; it is sent again (3 times in all) when no ack
+    comes within a second, as a message can be lost while a restarted fake connects."""
+
+    def __init__(self):
+        import rospy
+        from std_msgs.msg import String
+        self._rospy = rospy
+        self._string = String
+        self._acks = threading.Condition()
+        self._received = []   # (monotonic time, ack text)
+        self._next_id = 0
+        self._sub = rospy.Subscriber("/fake_jaco2/control_ack", String, self._on_ack, queue_size=20)
+        self.pub = rospy.Publisher("/fake_jaco2/control", String, queue_size=10)
+
+    def _on_ack(self, message):
+        with self._acks:
+            self._received.append((time.monotonic(), message.data))
+            del self._received[:-200]
+            self._acks.notify_all()
+
+    def wait_connected(self, timeout=10.0):
+        """True once the fake subscribes to the commands and publishes the acks to us."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.pub.get_num_connections() > 0 and self._sub.get_num_connections() > 0:
+                return True
+            time.sleep(0.02)
+        return False
+
+    def wait_ack(self, predicate, timeout, after):
+        """The first ack text received after monotonic time `after` for which predicate holds,
+        or None after `timeout` s."""
+        deadline = time.monotonic() + timeout
+        with self._acks:
+            while True:
+                for t, text in self._received:
+                    if t >= after and predicate(text):
+                        return text
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._acks.wait(left)
+
+    def control(self, **command):
+        """Sends one command; gives its ack (a dict: "ok", and "error" when refused)."""
+        self._next_id += 1
+        command_id = self._next_id
+        text = json.dumps(dict(command, id=command_id))
+        sent = time.monotonic()
+
+        def ours(ack_text):
+            try:
+                return json.loads(ack_text).get("id") == command_id
+            except ValueError:
+                return False
+
+        if not self.wait_connected():
+            raise AssertionError("the fake's control channel is not connected (command %s)" % command)
+        for _ in range(3):
+            self.pub.publish(self._string(text))
+            ack = self.wait_ack(ours, timeout=1.0, after=sent)
+            if ack is not None:
+                return json.loads(ack)
+        raise AssertionError("the fake did not acknowledge %s" % command)
+
+    def control_ok(self, **command):
+        """Sends one command that must be accepted; gives its ack."""
+        ack = self.control(**command)
+        if not ack["ok"]:
+            raise AssertionError("the fake refused %s: %s" % (command, ack.get("error")))
+        return ack
 
 
 def main(argv):

@@ -14,7 +14,6 @@ Tolerances (and why):
     the TRUE joints (cv2.aruco without corner refinement lands within about 1.3 px).
 """
 import collections
-import json
 import math
 import os
 import signal
@@ -77,49 +76,83 @@ def tearDownModule():
 
 
 class Recorder:
-    """Keeps (receipt time, message) of a topic."""
+    """Keeps (receipt time, message) of a topic; waits are woken by each message."""
 
     def __init__(self, topic, msg_type, keep=4000):
-        self.lock = threading.Lock()
+        self.cond = threading.Condition()
         self.items = collections.deque(maxlen=keep)
         self.sub = rospy.Subscriber(topic, msg_type, self.on_msg, queue_size=100)
 
     def on_msg(self, m):
-        with self.lock:
+        with self.cond:
             self.items.append((time.monotonic(), m))
+            self.cond.notify_all()
 
     def since(self, t):
-        with self.lock:
+        with self.cond:
             return [(ts, m) for ts, m in self.items if ts >= t]
 
     def latest(self):
-        with self.lock:
+        with self.cond:
             return self.items[-1][1] if self.items else None
+
+    def _wait_for(self, find, timeout):
+        """find(items) until it gives something other than None, at most `timeout` s."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                found = find(self.items)
+                if found is not None:
+                    return found
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.cond.wait(left)
 
     def fresh(self, predicate=lambda m: True, timeout=3.0):
         """The first message STAMPED after this call (header.stamp > ROS time now) for
         which predicate holds, or None. Receipt order across topics is not send order;
         stamps tell what was measured after an acknowledged command."""
         since = rospy.Time.now()
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self.lock:
-                items = list(self.items)
-            for _, m in items:
-                if m.header.stamp > since and predicate(m):
-                    return m
-            time.sleep(0.01)
-        return None
+        return self._wait_for(lambda items: next(
+            (m for _, m in items if m.header.stamp > since and predicate(m)), None), timeout)
 
     def wait(self, predicate=lambda m: True, timeout=3.0, after=None):
-        deadline = time.monotonic() + timeout
+        """The first message received after monotonic time `after` (default: now) for which
+        predicate holds, or None."""
         after = time.monotonic() if after is None else after
-        while time.monotonic() < deadline:
-            for ts, m in self.since(after):
-                if predicate(m):
-                    return m
-            time.sleep(0.01)
-        return None
+        return self._wait_for(lambda items: next(
+            (m for ts, m in items if ts >= after and predicate(m)), None), timeout)
+
+    def next_n(self, n, timeout, after=None):
+        """The first `n` messages received after monotonic time `after` (default: now); fails
+        the test when they do not come within `timeout` s."""
+        after = time.monotonic() if after is None else after
+
+        def enough(items):
+            got = [m for ts, m in items if ts >= after]
+            return got[:n] if len(got) >= n else None
+
+        got = self._wait_for(enough, timeout)
+        if got is None:
+            raise AssertionError("%d messages on %s not received within %.1f s (got %d)" % (
+                n, self.sub.resolved_name, timeout, len(self.since(after))))
+        return got
+
+
+def rate_hz(messages):
+    """The rate of `messages` by their header stamps (what the publisher measured)."""
+    stamps = np.array([m.header.stamp.to_sec() for m in messages])
+    return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+
+def pick_and_place_poses():
+    """Tool-down poses (deg) above A, at A, above B, at B: the pick-and-place's."""
+    above_a = model.solve_tool_down((0.16, -0.25, 0.12), model.HOME_DEG)
+    at_a = model.solve_tool_down((0.16, -0.25, 0.02), above_a)
+    above_b = model.solve_tool_down((-0.16, -0.25, 0.12), above_a)
+    at_b = model.solve_tool_down((-0.16, -0.25, 0.02), above_b)
+    return above_a, at_a, above_b, at_b
 
 
 class Client:
@@ -128,15 +161,16 @@ class Client:
 
     def __init__(self):
         M = msg
+        from actionlib_msgs.msg import GoalStatus
+        self.S = GoalStatus
         self.joint_state = Recorder(DRIVER + "/out/joint_state", M["JointState"])
         self.joint_angles = Recorder(DRIVER + "/out/joint_angles", M["JointAngles"])
         self.truth = Recorder("/fake_jaco2/true_joint_state", M["JointState"])
         self.controller_state = Recorder(DRIVER + "/trajectory_controller/state",
                                          M["FollowJointTrajectoryFeedback"])
-        self.acks = Recorder("/fake_jaco2/control_ack", M["String"])
         self.images = Recorder("/camera/image_raw", M["Image"], keep=100)
         self.camera_info = Recorder("/camera/camera_info", M["CameraInfo"], keep=200)
-        self.control_pub = rospy.Publisher("/fake_jaco2/control", M["String"], queue_size=10)
+        self.fake = rig_module.FakeControl()
         self.velocity_pub = rospy.Publisher(DRIVER + "/in/joint_velocity", M["JointVelocity"], queue_size=10)
         self.trajectory = actionlib.SimpleActionClient("/%s/follow_joint_trajectory" % ROBOT,
                                                        M["FollowJointTrajectoryAction"])
@@ -144,43 +178,43 @@ class Client:
                                                          M["FollowJointTrajectoryAction"])
         self.fingers = actionlib.SimpleActionClient(DRIVER + "/fingers_action/finger_positions",
                                                     M["SetFingersPositionAction"])
-        self.next_id = 0
         self.connect()
 
-    def connect(self):
+    def action_connections(self):
+        """The trajectory clients' goal and cancel connections (rospy's objects) as they are now:
+        a restarted server connects with new ones."""
+        return [c for client in (self.trajectory, self.trajectory_b)
+                for pub in (client.action_client.pub_goal, client.action_client.pub_cancel)
+                for c in pub.impl.connections]
+
+    def connect(self, stale=()):
+        """Waits for the fake's servers, services and channels; `stale`: connections from
+        action_connections() before a restart, which do not count."""
         for client in (self.trajectory, self.trajectory_b, self.fingers):
             assert client.wait_for_server(rospy.Duration(10)), "action server not found"
         for service in ("in/stop", "in/start", "in/home_arm"):
             rospy.wait_for_service(DRIVER + "/" + service, timeout=10)
+        assert self.fake.wait_connected(10), "fake's control channel not connected"
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and (self.control_pub.get_num_connections() == 0
-                                               or self.velocity_pub.get_num_connections() == 0):
+        while time.monotonic() < deadline and self.velocity_pub.get_num_connections() == 0:
             time.sleep(0.05)
-        assert self.control_pub.get_num_connections() > 0, "fake's control channel not connected"
+        assert self.velocity_pub.get_num_connections() > 0, "fake's joint velocity input not connected"
         assert self.truth.wait(timeout=5) is not None, "no true joint state"
+        def connected(pub):   # a live connection of the server's, not one from before a restart
+            return any(all(c is not old for old in stale) for c in pub.impl.connections)
 
-    # -- trainer channel ------------------------------------------------------
+        for client in (self.trajectory, self.trajectory_b):   # goals and cancels reach the server
+            pubs = (client.action_client.pub_goal, client.action_client.pub_cancel)
+            while time.monotonic() < deadline and not all(connected(p) for p in pubs):
+                time.sleep(0.05)
+            assert all(connected(p) for p in pubs), "the action server is not connected to our goals"
+
+    # -- trainer channel (rig.FakeControl: ids, acks, resent when lost) ---------
     def control(self, **command):
-        self.next_id += 1
-        command_id = self.next_id
-        sent = time.monotonic()
-        text = json.dumps(dict(command, id=command_id))
-        ack = None
-        for _ in range(3):   # a message can be lost while a restarted fake reconnects
-            self.control_pub.publish(msg["String"](text))
-            ack = self.acks.wait(lambda m: json.loads(m.data).get("id") == command_id, timeout=1.0,
-                                 after=sent - 1)
-            if ack is not None:
-                break
-        if ack is None:
-            raise AssertionError("no ack for control %s" % command)
-        return json.loads(ack.data)
+        return self.fake.control(**command)
 
     def control_ok(self, **command):
-        ack = self.control(**command)
-        if not ack["ok"]:
-            raise AssertionError("control %s refused: %s" % (command, ack.get("error")))
-        return ack
+        return self.fake.control_ok(**command)
 
     # -- services -----------------------------------------------------------------
     def call(self, name, srv_type):
@@ -227,14 +261,30 @@ class Client:
             time.sleep(0.02)
         return None
 
+    def wait_moved(self, joint, by_deg, start_deg, timeout=3.0):
+        """The first TRUE angles with joint `joint` (0-based) at least `by_deg` from start_deg;
+        fails the test when it does not move so far."""
+        q = self.wait_true(lambda q: abs(q[joint] - start_deg[joint]) >= by_deg, timeout=timeout)
+        assert q is not None, "joint %d did not move %.1f deg within %.1f s" % (joint + 1, by_deg, timeout)
+        return q
+
+    def true_over(self, n, after=None, timeout=5.0):
+        """The TRUE angles (deg) of the next `n` true states received after monotonic time
+        `after` (default: now): at 100 Hz, n/100 s of the arm."""
+        return [np.array(m.position[:6]) / DEG for m in self.truth.next_n(n, timeout, after)]
+
     def reset(self):
         """A known state: no goal, arm started, nothing locked or silenced, at home."""
         for client in (self.trajectory, self.trajectory_b):
             client.cancel_all_goals()
+        for client in (self.trajectory, self.trajectory_b):   # the cancelled replays have stopped
+            if client.gh is not None and client.get_state() in (self.S.PENDING, self.S.ACTIVE,
+                                                                 self.S.PREEMPTING, self.S.RECALLING):
+                client.wait_for_result(rospy.Duration(3.0))
         self.control_ok(unlock=True)
         self.control_ok(silence=False)
+        self.control_ok(reject_next_goal=None)
         self.call("in/start", "Start")
-        time.sleep(0.1)    # a cancelled replay stops on the controller's next 10 ms tick
         self.control_ok(set_joints_deg=[float(v) for v in HOME])
         assert self.wait_still(), "arm not still after reset"
 
@@ -306,12 +356,9 @@ class FakeJaco2Test(unittest.TestCase):
     def test_joint_state_rate_names_units(self):
         c = self.c
         t0 = time.monotonic()
-        time.sleep(2.05)
-        states = [m for _, m in c.joint_state.since(t0)]
-        angles = [m for _, m in c.joint_angles.since(t0)]
-        self.assertGreaterEqual(len(states), 18)
-        stamps = np.array([m.header.stamp.to_sec() for m in states])
-        rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+        states = c.joint_state.next_n(21, timeout=5.0, after=t0)   # 2 s at 10 Hz
+        angles = c.joint_angles.next_n(21, timeout=5.0, after=t0)
+        rate = rate_hz(states)
         self.assertAlmostEqual(rate, 10.0, delta=0.5, msg="joint_state rate %.2f Hz" % rate)
         # noetic-devel: 6 arm joints, 3 fingers, 3 finger tips (joint_total_number_ = 6 + 2*3)
         expected_names = (ARM_JOINTS + ["%s_joint_finger_%d" % (ROBOT, i) for i in (1, 2, 3)]
@@ -337,7 +384,6 @@ class FakeJaco2Test(unittest.TestCase):
         target[0] = 400.0     # joint 1 is continuous
         target[3] = -200.0
         c.control_ok(set_joints_deg=list(target))
-        t0 = time.monotonic()
         m = c.joint_state.fresh()
         self.assertAlmostEqual(m.position[0], 400.0 * DEG, delta=0.001)
         self.assertAlmostEqual(m.position[3], -200.0 * DEG, delta=0.001)
@@ -418,8 +464,8 @@ class FakeJaco2Test(unittest.TestCase):
             self.assertStatus(c.trajectory, self.S.REJECTED)
             # kinova-ros rejects with neither a result nor a text
             self.assertEqual(c.trajectory.get_goal_status_text(), "")
-        time.sleep(0.3)
-        np.testing.assert_allclose(c.true_deg(), start, atol=1e-9)
+        for q in c.true_over(30):   # 0.3 s of the arm after the last rejection: it never moved
+            np.testing.assert_allclose(q, start, atol=1e-9)
 
     def test_permuted_names_are_accepted_but_velocities_go_by_index(self):
         """setsEqual accepts any order; the controller then applies velocities[k] to
@@ -449,47 +495,51 @@ class FakeJaco2Test(unittest.TestCase):
         start = c.true_deg()
         first = Client.goal(start, [start + [30.0, 0, 0, 0, 0, 0]], [3.0])
         c.trajectory.send_goal(first)
-        time.sleep(0.8)
+        c.wait_moved(0, 5.0, start)   # under way (10 deg/s)
         at_preemption = c.true_deg()
         # second goal: joint 4 at a constant 10 deg/s for 1 s (its result does not depend on
         # which of its points kinova's controller starts from: see docs/ROS_RIG.md)
         second = Client.goal(at_preemption, [at_preemption + [0, 0, 0, 5.0, 0, 0],
                                              at_preemption + [0, 0, 0, 10.0, 0, 0]], [0.5, 1.0])
+        sent = time.monotonic()
         c.trajectory_b.send_goal(second)
         self.assertTrue(c.trajectory.wait_for_result(rospy.Duration(2.0)))
         self.assertStatus(c.trajectory, self.S.PREEMPTED)
         self.assertTrue(c.trajectory_b.wait_for_result(rospy.Duration(5.0)))
         self.assertStatus(c.trajectory_b, self.S.SUCCEEDED)
-        moved = c.true_deg() - at_preemption
-        self.assertLess(abs(moved[0]), 1.0, "joint 1 kept going after preemption: %.2f" % moved[0])
-        self.assertAlmostEqual(moved[3], 10.0, delta=0.5)
+        # From the first state the second goal drives (joint 4 moving) on, joint 1 stands: the
+        # first goal's replay is over (how long the switch took is not judged here), far short
+        # of its +30 deg.
+        samples = c.true_samples(sent)
+        driven = next(i for i, (_, _, v) in enumerate(samples) if abs(v[3]) > 1e-9)
+        joint_1 = np.array([q[0] for _, q, _ in samples[driven:]])
+        self.assertLess(np.ptp(joint_1), 1e-9, "joint 1 kept going under the second goal")
+        self.assertLess(joint_1[0] - start[0], 10.0)
+        self.assertAlmostEqual(c.true_deg()[3] - at_preemption[3], 10.0, delta=0.5)
 
     def test_cancel_stops_the_arm(self):
         c = self.c
         start = c.true_deg()
-        c.trajectory.send_goal(Client.goal(start, [start + [0, 0, 0, 40.0, 0, 0]], [2.0]))
-        time.sleep(0.7)
+        c.trajectory.send_goal(Client.goal(start, [start + [0, 0, 0, 40.0, 0, 0]], [2.0]))   # 20 deg/s
+        c.wait_moved(3, 10.0, start)
         t_cancel = time.monotonic()
         c.trajectory.cancel_goal()
         self.assertTrue(c.trajectory.wait_for_result(rospy.Duration(2.0)))
         self.assertStatus(c.trajectory, self.S.PREEMPTED)
-        time.sleep(0.4)
-        after = [q for ts, q, _ in c.true_samples(t_cancel + 0.15)]
-        self.assertGreater(len(after), 10)
+        after = c.true_over(20, after=t_cancel + 0.15)
         self.assertLess(np.abs(np.array(after) - after[0]).max(), 1e-9, "arm moving after cancel")
         moved = after[0][3] - start[3]
-        self.assertTrue(10.0 < moved < 20.0, "joint 4 moved %.2f deg before the cancel took" % moved)
+        # 10 deg when cancelled, and not much farther (3 s of the 2 s goal's 40 deg would be all)
+        self.assertTrue(10.0 <= moved < 20.0, "joint 4 moved %.2f deg before the cancel took" % moved)
 
     def test_stop_halts_within_100ms_and_refuses_motion_until_start(self):
         c = self.c
         start = c.true_deg()
         c.trajectory.send_goal(Client.goal(start, [start + [30.0, 0, 0, 0, 0, 0]], [2.0]))   # 15 deg/s
-        time.sleep(0.6)
+        c.wait_moved(0, 5.0, start)
         t_stop = time.monotonic()
         self.assertEqual(c.call("in/stop", "Stop").stop_result, "Arm stopped")
-        time.sleep(0.5)
-        held = [q for _, q, _ in c.true_samples(t_stop + 0.1)]
-        self.assertGreater(len(held), 20)
+        held = c.true_over(30, after=t_stop + 0.1)
         self.assertLess(np.abs(np.array(held) - held[0]).max(), 1e-9, "moving 100 ms after stop")
         stopped_at = held[0]
         # the replay goes on (its velocities are dropped), and kinova-ros's server, which knows
@@ -500,11 +550,11 @@ class FakeJaco2Test(unittest.TestCase):
         # while stopped: new goals and velocity commands do not move the arm
         self.run_goal(Client.goal(stopped_at, [stopped_at + [0, 5.0, 0, 0, 0, 0]], [0.5]))
         self.assertStatus(c.trajectory, self.S.SUCCEEDED)   # as kinova-ros: time up, arm still
-        for _ in range(30):
+        for _ in range(30):   # 0.3 s of velocity commands at the driver's 100 Hz
             c.velocity_pub.publish(msg["JointVelocity"](joint1=20.0))
             time.sleep(0.01)
-        time.sleep(0.1)
-        np.testing.assert_allclose(c.true_deg(), stopped_at, atol=1e-9)
+        for q in c.true_over(10):   # and 0.1 s after them
+            np.testing.assert_allclose(q, stopped_at, atol=1e-9)
         # fingers refuse too
         c.fingers.send_goal(msg["SetFingersPositionGoal"](msg["FingerPosition"](3000.0, 3000.0, 3000.0)))
         self.assertTrue(c.fingers.wait_for_result(rospy.Duration(3.0)))
@@ -521,14 +571,24 @@ class FakeJaco2Test(unittest.TestCase):
         c = self.c
         start = c.true_deg()
         c.trajectory.send_goal(Client.goal(start, [start + [0, 0, 0, 0, 0, 40.0]], [2.0]))   # 20 deg/s
-        time.sleep(0.5)
+        c.wait_moved(5, 5.0, start)
+        t_stop = time.monotonic()
         c.call("in/stop", "Stop")
-        time.sleep(0.5)
+        held = c.true_over(50)   # stopped for 0.5 s of the replay (the stimulus, not a wait)
+        self.assertLess(np.ptp(np.array(held)[:, 5]), 1e-9)
+        t_start = time.monotonic()
         c.call("in/start", "Start")
         self.assertTrue(c.trajectory.wait_for_result(rospy.Duration(4.0)))
         self.assertStatus(c.trajectory, self.S.SUCCEEDED)
         moved = c.true_deg()[5] - start[5]
-        self.assertAlmostEqual(moved, 30.0, delta=1.5)   # 2 s of replay minus the 0.5 s stopped
+        # 2 s of replay at 20 deg/s minus the time the arm stood stopped (the TRUE states'
+        # stamps: from the first still one after the stop to the first moving one after the start)
+        samples = [(ts, m.header.stamp.to_sec(), abs(m.velocity[5]) > 1e-9) for ts, m in c.truth.since(t_stop)]
+        halted = next(stamp for ts, stamp, moving in samples if not moving)
+        resumed = next(stamp for ts, stamp, moving in samples if ts >= t_start and moving)
+        stopped_s = resumed - halted
+        self.assertAlmostEqual(moved, 20.0 * (2.0 - stopped_s), delta=1.0,
+                               msg="stopped %.2f s" % stopped_s)
 
     # ------------------------------------------------------------ locked joint
     def test_locked_joint_does_not_move_and_its_encoder_freezes(self):
@@ -566,13 +626,12 @@ class FakeJaco2Test(unittest.TestCase):
         c = self.c
         start = c.true_deg()
         c.trajectory.send_goal(Client.goal(start, [start + [0, 0, 0, 20.0, 0, 0]], [10.0]))
-        time.sleep(0.3)
+        c.wait_moved(3, 0.5, start)
         c.control_ok(silence=True)
         t_silent = time.monotonic()
-        time.sleep(1.2)
+        c.truth.next_n(100, timeout=5.0, after=t_silent + 0.2)   # 1 s of the node, which is up
         self.assertEqual(c.joint_state.since(t_silent + 0.2), [], "joint_state published while silenced")
         self.assertEqual(c.controller_state.since(t_silent + 0.2), [])
-        self.assertGreater(len(c.truth.since(t_silent + 0.2)), 50)   # the node is up
         self.assertEqual(c.call("in/start", "Start").start_result, "Arm started")   # and answers
         # kinova's watchdog (1 Hz) aborts once the controller state is 5 s old
         self.assertTrue(c.trajectory.wait_for_result(rospy.Duration(8.0)))
@@ -594,17 +653,20 @@ class FakeJaco2Test(unittest.TestCase):
         # only the next one
         self.run_goal(Client.goal(start, [start + 2.0], [0.5]))
         self.assertStatus(c.trajectory, self.S.SUCCEEDED)
+        # and null takes a rejection back
+        c.control_ok(reject_next_goal="not this one")
+        c.control_ok(reject_next_goal=None)
+        here = c.true_deg()
+        self.run_goal(Client.goal(here, [here - 2.0], [0.5]))
+        self.assertStatus(c.trajectory, self.S.SUCCEEDED)
         here = c.true_deg()
         c.trajectory.send_goal(Client.goal(here, [here + [20.0, 0, 0, 0, 0, 0]], [2.0]))
-        time.sleep(0.5)
+        c.wait_moved(0, 2.0, here)
         self.assertTrue(c.control_ok(abort_active="joint 3 overheated")["aborted"])
         self.assertTrue(c.trajectory.wait_for_result(rospy.Duration(2.0)))
         self.assertStatus(c.trajectory, self.S.ABORTED)
         self.assertEqual(c.trajectory.get_result().error_string, "joint 3 overheated")
-        time.sleep(0.2)
-        a = c.true_deg()
-        time.sleep(0.2)
-        np.testing.assert_allclose(c.true_deg(), a, atol=1e-9)
+        self.assertTrue(c.wait_still(samples=20), "the arm moves after the abort")
         self.assertFalse(c.control_ok(abort_active="nothing to abort")["aborted"])
 
     def test_bad_control_messages_are_refused_with_a_reason(self):
@@ -614,9 +676,9 @@ class FakeJaco2Test(unittest.TestCase):
             ack = c.control(**command)
             self.assertFalse(ack["ok"], command)
             self.assertTrue(ack["error"])
-        c.control_pub.publish(msg["String"]("not json"))
-        ack = c.acks.wait(lambda m: "JSONDecodeError" in m.data, after=time.monotonic() - 0.5)
-        self.assertIsNotNone(ack)
+        sent = time.monotonic()
+        c.fake.pub.publish(msg["String"]("not json"))
+        self.assertIsNotNone(c.fake.wait_ack(lambda text: "JSONDecodeError" in text, timeout=3.0, after=sent))
 
     # ----------------------------------------------------------------- fingers
     def test_fingers_move_at_a_finite_speed(self):
@@ -652,8 +714,8 @@ class FakeJaco2Test(unittest.TestCase):
         c.control_ok(set_joints_deg=list(away))
         c.call("in/stop", "Stop")
         c.call("in/home_arm", "HomeArm")
-        time.sleep(0.5)
-        np.testing.assert_allclose(c.true_deg(), away, atol=1e-9)
+        for q in c.true_over(50):   # 0.5 s after its answer: nothing moved
+            np.testing.assert_allclose(q, away, atol=1e-9)
 
     # ------------------------------------------------------------------ camera
     def fresh_frame(self):
@@ -681,11 +743,10 @@ class FakeJaco2Test(unittest.TestCase):
     def test_camera_streams_at_rate_with_nominal_intrinsics(self):
         c = self.c
         t0 = time.monotonic()
-        time.sleep(1.5)
-        frames = [m for _, m in c.images.since(t0)]
-        infos = [m for _, m in c.camera_info.since(t0)]
-        stamps = np.array([m.header.stamp.to_sec() for m in frames])
-        rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+        frames = c.images.next_n(31, timeout=5.0, after=t0)   # 1 s at the nominal 30 Hz
+        infos = c.camera_info.since(t0)
+        infos = [m for _, m in infos]
+        rate = rate_hz(frames)
         self.assertGreaterEqual(rate, 20.0, "camera at %.1f Hz" % rate)
         m = frames[-1]
         self.assertEqual((m.width, m.height, m.encoding, m.step), (640, 480, "mono8", 640))
@@ -705,10 +766,7 @@ class FakeJaco2Test(unittest.TestCase):
     def test_tag_visible_at_home_and_along_the_pick_and_place(self):
         c = self.c
         scene = model.Scene()
-        above_a = model.solve_tool_down((0.16, -0.25, 0.12), model.HOME_DEG)
-        at_a = model.solve_tool_down((0.16, -0.25, 0.02), above_a)
-        above_b = model.solve_tool_down((-0.16, -0.25, 0.12), above_a)
-        at_b = model.solve_tool_down((-0.16, -0.25, 0.02), above_b)
+        above_a, at_a, above_b, at_b = pick_and_place_poses()
         for name, q in (("home", HOME), ("above A", above_a), ("A", at_a), ("above B", above_b), ("B", at_b)):
             with self.subTest(pose=name):
                 c.control_ok(set_joints_deg=[float(v) for v in q])
@@ -761,10 +819,7 @@ class ModelTest(unittest.TestCase):
     def test_tag_in_view_along_the_task_path(self):
         """Home -> above A -> A -> above A -> above B -> B, straight in joint space."""
         scene = model.Scene()
-        above_a = model.solve_tool_down((0.16, -0.25, 0.12), model.HOME_DEG)
-        at_a = model.solve_tool_down((0.16, -0.25, 0.02), above_a)
-        above_b = model.solve_tool_down((-0.16, -0.25, 0.12), above_a)
-        at_b = model.solve_tool_down((-0.16, -0.25, 0.02), above_b)
+        above_a, at_a, above_b, at_b = pick_and_place_poses()
         legs = [HOME, above_a, at_a, above_a, above_b, at_b]
         for q0, q1 in zip(legs[:-1], legs[1:]):
             for s in np.linspace(0.0, 1.0, 21):
@@ -785,9 +840,11 @@ class ZRestartTest(unittest.TestCase):
         self.assertEqual(RIG.stop_fake(signal.SIGTERM), 0)
         self.assertLess(time.monotonic() - t0, 3.0, "SIGTERM took %.1f s" % (time.monotonic() - t0))
         RIG.start_fake(["--camera"])
+        c.connect()
+        before = c.action_connections()
         RIG.restart_fake(signal.SIGKILL, extra_args=["--stop-aborts-goals", "--seed", "8"])
         t_restart = rospy.Time.now()
-        c.connect()
+        c.connect(stale=before)
         for client in (c.trajectory, c.trajectory_b):   # wait for the NEW server's status
             deadline = time.monotonic() + 10.0
             while time.monotonic() < deadline:
@@ -795,13 +852,11 @@ class ZRestartTest(unittest.TestCase):
                 if status is not None and status.header.stamp > t_restart:
                     break
                 time.sleep(0.05)
-        time.sleep(0.5)   # and for it to connect to our goal/cancel publishers
-        t0 = time.monotonic()
         self.assertIsNotNone(c.joint_state.fresh(timeout=5.0), "no joint state after restart")
         c.reset()
         start = c.true_deg()
         c.trajectory.send_goal(Client.goal(start, [start + [20.0, 0, 0, 0, 0, 0]], [2.0]))
-        time.sleep(0.5)
+        c.wait_moved(0, 2.0, start)
         c.call("in/stop", "Stop")
         self.assertTrue(c.trajectory.wait_for_result(rospy.Duration(2.0)))
         self.assertEqual(c.trajectory.get_state(), S.ABORTED)
