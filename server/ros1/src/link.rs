@@ -709,18 +709,32 @@ async fn call<T: RosServiceType>(
     Err(err(last))
 }
 
-/// Keeps a stop-service connection ready while connected.
+/// Keeps a stop-service connection to the driver of the current connection ready, so that a
+/// stop reaches it while the master is down: looked up when there is none, and again in every
+/// new connection epoch, since a reconnection may be a relaunched driver that the old connection
+/// no longer reaches. A lookup that fails keeps the connection there is (a master that restarted
+/// does not know a driver that kept running, whose old connection still works) and is tried
+/// again every second.
 async fn warm_stop_client(inner: Weak<LinkInner>) {
+    let Some(mut status) = inner.upgrade().map(|i| i.session.status()) else {
+        return;
+    };
+    // The epoch in which the cached connection was looked up.
+    let mut looked_up_in: Option<u64> = None;
     loop {
-        tokio::time::sleep(Duration::from_secs(1)).await;
+        // At once on a change of the connection, else every second.
+        if let Ok(Err(_)) = tokio::time::timeout(Duration::from_secs(1), status.changed()).await {
+            return; // the session ended
+        }
         let Some(inner) = inner.upgrade() else { return };
         let Some(name) = inner.shared.config.stop_service.clone() else {
             return;
         };
-        if !inner.session.status().borrow().is_connected() {
+        let connection = status.borrow_and_update().clone();
+        if !connection.is_connected() {
             continue;
         }
-        if inner.stop_client.lock().await.is_some() {
+        if looked_up_in == Some(connection.epoch) && inner.stop_client.lock().await.is_some() {
             continue;
         }
         // Looked up without holding the cache, so that a stop() meanwhile is not kept waiting.
@@ -730,10 +744,8 @@ async fn warm_stop_client(inner: Weak<LinkInner>) {
         let t = inner.shared.config.call_timeout;
         let lookup = node.service_client::<kinova_msgs::Stop>(&name);
         if let Ok(Ok(c)) = tokio::time::timeout(t, lookup).await {
-            let mut cached = inner.stop_client.lock().await;
-            if cached.is_none() {
-                *cached = Some(c);
-            }
+            *inner.stop_client.lock().await = Some(c);
+            looked_up_in = Some(connection.epoch);
         }
     }
 }

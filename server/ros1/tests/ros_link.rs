@@ -523,6 +523,63 @@ async fn a_restarted_roscore_is_registered_with_again() {
         .await;
 }
 
+/// A stop while the master is down, after the master restarted (the driver kept running, and
+/// the new master does not know its stop service) and after the driver was relaunched (its old
+/// stop-service connection is dead): both times the stop service of the driver that runs is
+/// reached.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stop_without_a_master_reaches_the_driver_that_runs() {
+    let mut master = Roscore::start();
+    let mut old_peer = Peer::start(&master, &[]);
+    let link = KinovaLink::connect(config(&master)).await.unwrap();
+    let first = connected(&link).await.epoch;
+    let mut rx = link.connection();
+    // The stop-service connection is looked up within a second of a connection.
+    let warm = Duration::from_millis(1500);
+    tokio::time::sleep(warm).await;
+
+    // The master restarts; the driver keeps running (unknown to the new master).
+    master.restart();
+    let c = wait_state(&mut rx, "connected again", WAIT, |c| {
+        c.is_connected() && c.epoch > first
+    })
+    .await;
+    tokio::time::sleep(warm).await; // its lookup at the new master fails: the old one is kept
+    master.kill();
+    wait_state(&mut rx, "disconnected", Duration::from_secs(3), |c| {
+        !c.is_connected()
+    })
+    .await;
+    let report = link.stop().await;
+    assert_eq!(report.service.unwrap().wait().await.unwrap(), "Arm stopped");
+    old_peer.wait_event("stop_service", WAIT, |_| true).await;
+
+    // The master comes back and the driver is relaunched: found through the new master.
+    master.restart();
+    let c = wait_state(&mut rx, "connected again", WAIT, |x| {
+        x.is_connected() && x.epoch > c.epoch
+    })
+    .await;
+    old_peer.kill();
+    let peer = Peer::start(&master, &[]);
+    wait_state(&mut rx, "connected to the relaunched driver", WAIT, |x| {
+        x.is_connected() && x.epoch > c.epoch
+    })
+    .await;
+    tokio::time::sleep(warm).await;
+    master.kill();
+    wait_state(&mut rx, "disconnected", Duration::from_secs(3), |c| {
+        !c.is_connected()
+    })
+    .await;
+    let report = link.stop().await;
+    report.cancel.clone().expect("cancel queued");
+    // The relaunched driver's stop service, over the connection looked up in its epoch (the
+    // old driver's is dead, and no lookup is possible without a master).
+    assert_eq!(report.service.unwrap().wait().await.unwrap(), "Arm stopped");
+    peer.wait_event("stop_service", WAIT, |_| true).await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unreachable_master_is_reported_and_waited_for() {
     let port = rig::free_port();
