@@ -499,8 +499,10 @@ class FakeJaco2:
             return
         self.arm.command_velocity([msg.joint1, msg.joint2, msg.joint3, msg.joint4, msg.joint5, msg.joint6])
 
-    def on_stop(self, _request):
+    def on_stop(self, request):
         from kinova_msgs.srv import StopResponse
+        self.rospy.loginfo("fake_jaco2: in/stop called by %s",
+                           getattr(request, "_connection_header", {}).get("callerid", "?"))
         self.arm.stop()
         if self.args.stop_aborts_goals:
             with self.server_lock:
@@ -837,8 +839,11 @@ class FakeJaco2:
         if key == "set_joints_deg":
             self.arm.teleport(value)
             return None
+        if key == "status":   # a question, not a change: what a test cannot see on the topics
+            return {"stopped": self.arm.stopped, "silenced": self.silenced,
+                    "goal_active": self.active_goal is not None}
         raise ValueError("unknown command %r (lock, unlock, reject_next_goal, abort_active, silence, "
-                         "set_joints_deg)" % key)
+                         "set_joints_deg, status)" % key)
 
     # -------------------------------------------------------------------- camera
     def start_camera(self, seed_sequence):

@@ -559,8 +559,10 @@ class FakeJaco2Test(unittest.TestCase):
         c.fingers.send_goal(msg["SetFingersPositionGoal"](msg["FingerPosition"](3000.0, 3000.0, 3000.0)))
         self.assertTrue(c.fingers.wait_for_result(rospy.Duration(3.0)))
         self.assertStatus(c.fingers, self.S.ABORTED)
+        self.assertTrue(c.control_ok(status=True)["stopped"])
         # after start, motion works again
         self.assertEqual(c.call("in/start", "Start").start_result, "Arm started")
+        self.assertFalse(c.control_ok(status=True)["stopped"])
         self.run_goal(Client.goal(stopped_at, [stopped_at + [0, 5.0, 0, 0, 0, 0]], [0.5]))
         self.assertStatus(c.trajectory, self.S.SUCCEEDED)
         self.assertAlmostEqual(c.true_deg()[1] - stopped_at[1], 5.0, delta=0.5)

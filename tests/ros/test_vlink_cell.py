@@ -16,12 +16,16 @@ Tolerances (and why):
     camera is an independent renderer, so a few tenths of a degree of model mismatch is honest);
   * the e-stop: the TRUE joints stand still (moving under 0.05 deg) from 100 ms after the e-stop
     request was sent;
-  * a lost driver: vlink says `disconnected` within 1.5 s (three 0.1 s periods, plus the poll).
+  * a lost driver: vlink says `disconnected` within 1.5 s (three 0.1 s periods, plus the poll);
+  * a lost master: vlink says `disconnected` within 3 s (it asks the master every 0.25 s and two
+    lookups must go unanswered, plus the poll; a loaded machine gets the rest), and a plan under
+    way when it went stops: the TRUE joints still (under 0.05 deg) from 0.5 s after vlink said so
+    (the stop goes over the driver's connections, which do not need the master).
 """
 import json
-import re
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -43,6 +47,7 @@ sys.path.insert(0, rig_module.GENERATED_MSGS)
 BIN = os.environ.get("VLINK_BIN", os.path.join(ROOT, "target", "release", "vlink"))
 PASSWORD = "correct horse"
 ROBOT = "j2n6s300"
+PLACE_B_M = [-0.16, -0.25, 0.02]   # where the pick and place puts its part down
 
 RIG = None
 VLINK = None
@@ -53,33 +58,56 @@ TRUTH = None
 class Vlink:
     """The real binary, its data directory, its users, and a little HTTP client."""
 
+    START_TIMEOUT_S = 30.0
+
     def __init__(self, master_uri):
         self.data = tempfile.mkdtemp(prefix="vlink-ros-cell-")
+        self.log = None
+        self.proc = None
+        self.reader = None
+        self.url = None
+        self.stdout_lines = []
+        self.started = threading.Event()   # the URL was printed, or stdout ended
+        try:
+            self._start(master_uri)
+        except BaseException:
+            self.stop()   # neither the process nor its data directory outlives a failed start
+            raise
+
+    def _start(self, master_uri):
         for user, role in (("tech", "technician"), ("train", "trainer"), ("view", "viewer")):
             subprocess.run([BIN, "user", "add", user, "--role", role, "--data-dir", self.data],
-                           input=PASSWORD + "\n", text=True, check=True, capture_output=True)
+                           input=PASSWORD + "\n", text=True, check=True, capture_output=True, timeout=60)
         self.log = open(os.path.join(self.data, "serve.log"), "w+")
         self.proc = subprocess.Popen(
             [BIN, "serve", "--addr", "127.0.0.1:0", "--data-dir", self.data, "--arm", "ros1",
              "--ros-master-uri", master_uri, "--camera", "ros:/camera",
              "--web-dir", os.path.join(self.data, "no-web")],
-            stdout=subprocess.PIPE, stderr=self.log, text=True,
+            stdout=subprocess.PIPE, stderr=self.log, stdin=subprocess.DEVNULL, text=True,
             env=dict(os.environ, ROS_HOSTNAME="127.0.0.1", RUST_LOG="vlink=info"))
-        self.url = None
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if "vlink serving on" in line:
-                self.url = line.split("vlink serving on", 1)[1].strip()
-                break
-            if self.proc.poll() is not None:
-                break
-        if not self.url:
-            raise RuntimeError("vlink serve did not start: %s" % self.log_tail())
+        # stdout is read on a thread of its own, to its end: a wait for its first line has a
+        # deadline, and a pipe nobody reads never blocks the server.
+        self.reader = threading.Thread(target=self._read_stdout, name="vlink-stdout", daemon=True)
+        self.reader.start()
+        if not self.started.wait(self.START_TIMEOUT_S) or self.url is None:
+            raise RuntimeError("vlink serve did not say where it serves within %.0f s (exit status %s); "
+                               "stdout %r; its log ends:\n%s" % (self.START_TIMEOUT_S, self.proc.poll(),
+                                                                 "".join(self.stdout_lines[-10:]),
+                                                                 self.log_tail()))
         self.tokens = {u: self.call("POST", "/api/session", {"user": u, "password": PASSWORD})[1]["token"]
                        for u in ("tech", "train", "view")}
 
+    def _read_stdout(self):
+        for line in self.proc.stdout:
+            self.stdout_lines.append(line)
+            if self.url is None and "vlink serving on" in line:
+                self.url = line.split("vlink serving on", 1)[1].strip()
+                self.started.set()
+        self.started.set()   # it ended without saying so
+
     def log_tail(self, lines=30):
+        if self.log is None:
+            return "(no log)"
         self.log.flush()
         with open(self.log.name, errors="replace") as f:
             text = "".join(f.readlines()[-lines:])
@@ -121,61 +149,71 @@ class Vlink:
                          timeout, "phase %s" % want)
 
     def stop(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        self.log.close()
-        shutil.rmtree(self.data, ignore_errors=True)
+        """Ends the server (SIGINT, SIGKILL after 10 s) and removes its data (kept with
+        VLINK_ROS_RIG_KEEP_LOGS=1); safe to call on a Vlink whose start failed half-way, and
+        twice."""
+        if self.proc is not None:
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGINT)
+                try:
+                    self.proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait(10)
+            if self.reader is not None:
+                self.reader.join(5)   # stdout ends with the process
+            self.proc.stdout.close()
+        if self.log is not None:
+            self.log.close()
+        if os.environ.get("VLINK_ROS_RIG_KEEP_LOGS"):   # as the rig keeps its own
+            print("vlink's data and serve.log kept in %s" % self.data, file=sys.stderr)
+        else:
+            shutil.rmtree(self.data, ignore_errors=True)
 
 
 class Truth:
-    """The fake's TRUE joints (deg), kept as they come, for the tests' judgement only."""
+    """The fake's TRUE joints (deg), kept as they come, for the tests' judgement only, and the
+    fake's trainer channel (rig.FakeControl)."""
 
     def __init__(self):
         from sensor_msgs.msg import JointState
-        from std_msgs.msg import String
-        self.lock = threading.Lock()
+        self.cond = threading.Condition()
         self.items = []
-        self.acks = []
         rospy.Subscriber("/fake_jaco2/true_joint_state", JointState, self.on_truth, queue_size=100)
-        rospy.Subscriber("/fake_jaco2/control_ack", String, self.on_ack, queue_size=10)
-        self.control_pub = rospy.Publisher("/fake_jaco2/control", String, queue_size=10)
+        self.fake = rig_module.FakeControl()
 
     def on_truth(self, m):
         names = ["%s_joint_%d" % (ROBOT, i) for i in range(1, 7)]
         q = [math.degrees(m.position[m.name.index(n)]) for n in names]
-        with self.lock:
+        with self.cond:
             self.items.append((time.monotonic(), q))
             del self.items[:-2000]
-
-    def on_ack(self, m):
-        with self.lock:
-            self.acks.append(m.data)
+            self.cond.notify_all()
 
     def latest(self):
-        with self.lock:
+        with self.cond:
             return self.items[-1][1] if self.items else None
 
     def since(self, t):
-        with self.lock:
+        with self.cond:
             return [(ts, q) for ts, q in self.items if ts >= t]
 
+    def over(self, t0, secs, timeout=10.0):
+        """The TRUE joints received from monotonic time t0 for `secs` s, once one came after
+        that (a wait on the samples, not a sleep)."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not (self.items and self.items[-1][0] >= t0 + secs):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError("no true joint state %.1f s after the mark within %.0f s"
+                                         % (secs, timeout))
+                self.cond.wait(left)
+            return [(ts, q) for ts, q in self.items if t0 <= ts <= t0 + secs]
+
     def control(self, **command):
-        from std_msgs.msg import String
-        n = len(self.acks)
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline:
-            self.control_pub.publish(String(json.dumps(command)))
-            t = time.monotonic() + 0.5
-            while time.monotonic() < t:
-                with self.lock:
-                    if len(self.acks) > n:
-                        return self.acks[-1]
-                time.sleep(0.02)
-        raise AssertionError("the fake did not acknowledge %s" % command)
+        """A command the fake must accept (its ack checked, by id); gives the ack."""
+        return self.fake.control_ok(**command)
 
 
 def setUpModule():
@@ -212,7 +250,63 @@ def approve_and_execute(plan):
     return b
 
 
+JOINT_3_LOCK = {"joint": 3, "at_deg": 50.0}   # the paper's fault, from test_03 on
+
+
+def bring_the_cell_back(where):
+    """After the master or the driver was killed: the master back on its port (this node
+    registered with it again: rospy does not), the driver relaunched where the arm stood with
+    joint 3 locked (kinova-ros registers with a master only when it starts, so a real driver is
+    relaunched too). Does nothing when the master runs and knows the driver. As a cleanup it
+    keeps one test's failure from taking the next ones' cell."""
+    if RIG.master is None:
+        RIG.start_master()
+        rig_module.reregister_rospy_node()
+    if not RIG.fake_registered():
+        RIG.restart_fake()
+        TRUTH.control(set_joints_deg=where)
+        dead = TRUTH.control(lock=JOINT_3_LOCK)["reading_deg"]
+        # vlink reads the arm where it stands (not the relaunched driver's home) before anything
+        # is planned from its readings; joint 3 reads its dead encoder.
+        expected = list(where[:2]) + [dead] + list(where[3:])
+        VLINK.wait(lambda d: all(q is not None and abs(q - e) < 0.1
+                                 for q, e in zip(d["joints"]["q_measured_deg"], expected)),
+                   30, "vlink reading the relaunched driver where the arm stood")
+
+
+def release_if_estopped():
+    """The e-stop released, if it is set (a test that stopped the arm and failed before its
+    release would leave the next one a cell that refuses everything)."""
+    v = VLINK
+    if not v.state()["joints"]["estopped"]:
+        return
+    v.wait(lambda d: d["link"]["connected"], 30, "connected, to release the e-stop")
+    s, b = v.tech("POST", "/api/estop/release", {})
+    assert s == 200, (s, b)
+
+
+def connected(doc):
+    return doc["link"]["connected"]
+
+
+def driver_stopped(timeout=5.0):
+    """Whether the driver's in/stop was called (and no in/start since), as the fake says, within
+    `timeout` s: vlink calls it in the background of a stop."""
+    deadline = time.monotonic() + timeout
+    while not TRUTH.control(status=True)["stopped"]:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
+    return True
+
+
 class VlinkOnARosCell(unittest.TestCase):
+    def setUp(self):
+        # Each test starts from a connected cell that is not e-stopped, whatever the one before
+        # it left behind (that one's failure is reported there, not again here).
+        VLINK.wait(connected, 30, "connected, before the test")
+        release_if_estopped()
+
     def test_01_the_driver_is_connected_and_a_real_arm_refuses_simulation(self):
         v = VLINK
         doc = v.wait(lambda d: d["link"]["connected"] and d["joints"]["q_measured_deg"][0] is not None,
@@ -234,7 +328,9 @@ class VlinkOnARosCell(unittest.TestCase):
         v = VLINK
         # The first run chooses its poses from one view and the nominal tag mount, which this
         # cell's tag does not follow exactly: a run that sees too few poses stores nothing but
-        # leaves a better guess, and the next run is planned from it. At most four runs.
+        # leaves a better guess, and the next run is planned from it. At most four runs; a run
+        # that ends any other way fails the test at once.
+        too_few_poses = re.compile(r"saw the tag at rest at \d+ of")
         reasons = []
         for attempt in range(4):
             v.wait(lambda d: d["camera"]["frames_without_tag"] == 0, 20, "the camera sees the tag")
@@ -248,12 +344,11 @@ class VlinkOnARosCell(unittest.TestCase):
             doc = v.phase(["normal", "aborted"], timeout=240)
             if doc["workflow"]["phase"] == "normal":
                 break
-            # Too few poses seen (the next run starts from what they showed), or the run
-            # stopped by vlink's watch of the driver: the next run is planned afresh.
-            reasons.append(doc["workflow"]["abort_reason"])
-            if doc["joints"]["estopped"]:
-                s, b = v.tech("POST", "/api/estop/release", {})
-                self.assertEqual(s, 200, b)
+            reason = doc["workflow"]["abort_reason"] or ""
+            reasons.append(reason)
+            if not too_few_poses.search(reason):
+                self.fail("calibration run %d aborted: %s\nearlier: %s\nserver log:\n%s"
+                          % (attempt + 1, reason, reasons[:-1], v.log_tail()))
         self.assertEqual(doc["workflow"]["phase"], "normal", (reasons, v.log_tail()))
         cal = doc["workflow"]["calibration"]
         self.assertIsNotNone(cal)
@@ -263,8 +358,9 @@ class VlinkOnARosCell(unittest.TestCase):
     def test_03_the_papers_fault_is_recovered(self):
         v = VLINK
         # Joint 3 locks at 50 deg, its encoder dead.
-        TRUTH.control(lock={"joint": 3, "at_deg": 50.0})
-        time.sleep(0.5)
+        ack = TRUTH.control(lock=JOINT_3_LOCK)
+        v.wait(lambda d: abs(d["joints"]["q_measured_deg"][2] - ack["reading_deg"]) < 1e-6, 10,
+               "vlink reading joint 3's dead encoder")
         s, b = v.tech("POST", "/api/fault/report", {"joint": 3})
         self.assertEqual(s, 200, b)
         s, b = v.tech("POST", "/api/fault/confirm", {"joint": 3})
@@ -283,7 +379,7 @@ class VlinkOnARosCell(unittest.TestCase):
     def test_04_pick_at_a_place_at_b_is_verified(self):
         v = VLINK
         s, plan = v.tech("POST", "/api/plans", {"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02],
-                                                "place_m": [-0.16, -0.25, 0.02], "speed_scale": 0.5})
+                                                "place_m": PLACE_B_M, "speed_scale": 0.5})
         self.assertEqual(s, 201, plan)
         self.assertTrue(plan["ok"], plan["plans"]["adapted"]["report"]["reasons"])
         approve_and_execute(plan)
@@ -310,25 +406,27 @@ class VlinkOnARosCell(unittest.TestCase):
         s, b = v.tech("POST", "/api/estop", {})
         answered = time.monotonic()
         self.assertEqual(s, 200, b)
-        time.sleep(1.0)
-        after = [q for ts, q in TRUTH.since(sent + 0.1)]
+        after = [q for ts, q in TRUTH.over(sent + 0.1, 1.0)]
         self.assertGreater(len(after), 20)
         moved = max(max(abs(a - b) for a, b in zip(q, after[0])) for q in after)
         self.assertLess(moved, 0.05, "the true arm moved %.3f deg after 100 ms" % moved)
         doc = v.state()
         self.assertEqual(doc["workflow"]["phase"], "aborted")
         self.assertTrue(doc["joints"]["estopped"])
+        self.assertTrue(driver_stopped(), "the driver's in/stop was not called")
         print("\n  e-stop request answered in %.1f ms" % ((answered - sent) * 1e3), file=sys.stderr)
         # Nothing runs until the e-stop is released (the driver's start service).
         s, b = v.tech("POST", "/api/plans", {"task": "point_to_point", "target_m": [0.0, -0.35, 0.15]})
         self.assertEqual(s, 409, b)
         s, b = v.tech("POST", "/api/estop/release", {})
         self.assertEqual(s, 200, b)
+        self.assertEqual(b, {"estopped": False})
 
     def test_06_a_goal_the_driver_rejects_ends_aborted(self):
         v = VLINK
         plan = self._plan_back()
         TRUTH.control(reject_next_goal="the fake refuses")
+        self.addCleanup(TRUTH.control, reject_next_goal=None)   # not left armed by a failure
         approve_and_execute(plan)
         doc = v.phase("aborted", timeout=15)
         self.assertIn("rejected", doc["workflow"]["abort_reason"])
@@ -339,13 +437,15 @@ class VlinkOnARosCell(unittest.TestCase):
         approve_and_execute(plan)
         v.wait(lambda d: d["joints"]["executing"] is not None, 15, "executing")
         TRUTH.control(silence=True)
+        self.addCleanup(TRUTH.control, silence=False)   # the driver speaks again, whatever fails
         doc = v.phase("aborted", timeout=10)
         TRUTH.control(silence=False)
         self.assertTrue("no joint state" in doc["workflow"]["abort_reason"]
                         or "driver was lost" in doc["workflow"]["abort_reason"], doc["workflow"]["abort_reason"])
-        v.wait(lambda d: d["link"]["connected"], 10, "connected again")
+        v.wait(connected, 10, "connected again")
         s, b = v.tech("POST", "/api/estop/release", {})
         self.assertEqual(s, 200, b)
+        self.assertEqual(b, {"estopped": False})
 
     def test_08_a_killed_driver_aborts_and_nothing_approved_before_runs_after(self):
         v = VLINK
@@ -355,23 +455,141 @@ class VlinkOnARosCell(unittest.TestCase):
         where = TRUTH.latest()
         RIG.stop_fake(signal.SIGKILL)
         killed = time.monotonic()
+        self.addCleanup(bring_the_cell_back, where)
         doc = v.wait(lambda d: not d["link"]["connected"], 5, "disconnected")
         lost_after = time.monotonic() - killed
         self.assertLess(lost_after, 1.5)
         doc = v.phase("aborted", timeout=5)
-        self.assertIn("lost", doc["workflow"]["abort_reason"])
-        # A plan approved now waits in vain: nothing can be planned or run while disconnected.
-        s, b = v.tech("POST", "/api/plans", {"task": "point_to_point", "target_m": [0.0, -0.35, 0.15]})
-        self.assertEqual(s, 409, b)
+        # Whichever saw it first: the plan's watch (no joint state) or the link (lost).
+        self.assertTrue("no joint state" in doc["workflow"]["abort_reason"]
+                        or "driver was lost" in doc["workflow"]["abort_reason"], doc["workflow"]["abort_reason"])
+        self.refuses_while_disconnected()
         # The driver comes back (where the arm was, joint 3 still locked).
-        RIG.start_fake()
-        TRUTH.control(set_joints_deg=where)
-        TRUTH.control(lock={"joint": 3, "at_deg": 50.0})
-        v.wait(lambda d: d["link"]["connected"], 15, "reconnected")
-        s, b = v.tech("POST", "/api/plans/%s/execute" % plan["id"])
-        self.assertEqual(s, 409, b)
+        bring_the_cell_back(where)
+        v.wait(connected, 15, "reconnected")
+        self.refuses_the_plan_from_before(plan)
+        # The plan was stopped by the loss, so the arm is e-stopped: its release is taken, by the
+        # new driver's start service.
+        self.assertTrue(v.state()["joints"]["estopped"])
         s, b = v.tech("POST", "/api/estop/release", {})
-        self.assertIn(s, (200, 409), b)
+        self.assertEqual(s, 200, b)
+        self.assertEqual(b, {"estopped": False})
+
+    # -- the master killed and restarted ---------------------------------------------------
+    def refuses_while_disconnected(self):
+        """Nothing can be planned (so nothing approved or run) while the link is down."""
+        s, b = VLINK.tech("POST", "/api/plans", {"task": "point_to_point", "target_m": [0.0, -0.35, 0.15]})
+        self.assertEqual(s, 409, b)
+        self.assertEqual(b["error"], "refused", b)
+        self.assertIn("planning is not possible while the arm's driver is disconnected", b["detail"])
+
+    def refuses_the_plan_from_before(self, plan):
+        """A plan approved (or under way) before the loss was aborted by it: it never runs
+        after, only a new plan approved afresh does."""
+        s, b = VLINK.tech("POST", "/api/plans/%s/execute" % plan["id"])
+        self.assertEqual(s, 409, b)
+        self.assertEqual(b, {"error": "refused", "detail": "%s is not approved (state Aborted)" % plan["id"]})
+
+    def lose_the_master(self):
+        """Kills the master; gives vlink's state once it says disconnected (with the health)."""
+        v = VLINK
+        RIG.kill_master()
+        killed = time.monotonic()
+        doc = v.wait(lambda d: not d["link"]["connected"], 10, "disconnected after the master was killed")
+        lost_after = time.monotonic() - killed
+        self.assertLess(lost_after, 3.0)
+        reason = doc["link"]["reason"]
+        self.assertIn("the ROS master at %s is unreachable" % RIG.master_uri, reason)
+        s, h = v.call("GET", "/api/health")
+        self.assertEqual(s, 200, h)
+        self.assertFalse(h["link"]["connected"], h)
+        self.assertIn("is unreachable", h["link"]["reason"])
+        print("\n  the master's loss seen in %.2f s" % lost_after, file=sys.stderr)
+        return doc
+
+    def test_09_the_master_killed_while_idle_then_restarted(self):
+        v = VLINK
+        v.wait(connected, 15, "connected")
+        # vlink holds a connection to this driver's stop service, as after any stop (here an
+        # e-stop and its release): test_10 shows that a stop without a master reaches the
+        # driver relaunched below, not this one.
+        s, b = v.tech("POST", "/api/estop", {})
+        self.assertEqual(s, 200, b)
+        self.assertTrue(driver_stopped(), "the driver's in/stop was not called")
+        release_if_estopped()
+        self.assertFalse(TRUTH.control(status=True)["stopped"])
+        plan = self._plan_back()
+        s, b = v.tech("POST", "/api/plans/%s/approve" % plan["id"], {"hash": plan["hash"]})
+        self.assertEqual(s, 200, b)
+        epoch = v.state()["link"]["epoch"]
+        where = TRUTH.latest()
+        self.addCleanup(bring_the_cell_back, where)
+        doc = self.lose_the_master()
+        # The plan approved before is aborted by the loss; nothing moved.
+        doc = v.phase("aborted", timeout=5)
+        self.assertIn("the arm's driver was lost: the ROS master", doc["workflow"]["abort_reason"])
+        self.assertFalse(doc["joints"]["estopped"])   # nothing was under way to stop
+        self.refuses_while_disconnected()
+        self.refuses_the_plan_from_before(plan)
+        # The master comes back: vlink registers with it again by itself, and is connected (a
+        # new epoch) over the driver's connections, which outlived the master.
+        RIG.start_master()
+        rig_module.reregister_rospy_node()
+        doc = v.wait(lambda d: connected(d) and d["link"]["epoch"] > epoch, 20,
+                     "connected again once the master is back")
+        epoch = doc["link"]["epoch"]
+        # The driver is relaunched (it registers with the new master); vlink finds it there.
+        bring_the_cell_back(where)
+        doc = v.wait(lambda d: connected(d) and d["link"]["epoch"] > epoch, 20,
+                     "connected to the relaunched driver")
+        self.refuses_the_plan_from_before(plan)
+        self.a_fresh_plan_runs()
+
+    def test_10_the_master_killed_mid_motion_then_restarted(self):
+        v = VLINK
+        v.wait(connected, 15, "connected")
+        plan = self._plan_back()
+        approve_and_execute(plan)
+        v.wait(lambda d: d["joints"]["executing"] is not None and d["joints"]["executing"]["fraction"] > 0.1,
+               30, "a tenth of the plan")
+        self.addCleanup(bring_the_cell_back, TRUTH.latest())   # where it stood, if all else fails
+        self.lose_the_master()
+        seen = time.monotonic()
+        doc = v.phase("aborted", timeout=5)
+        self.assertIn("the arm's driver was lost: the ROS master", doc["workflow"]["abort_reason"])
+        # The plan was stopped over the driver's connections: the true arm stands still.
+        after = [q for ts, q in TRUTH.over(seen + 0.5, 1.0)]
+        self.assertGreater(len(after), 20)
+        moved = max(max(abs(a - b) for a, b in zip(q, after[0])) for q in after)
+        self.assertLess(moved, 0.05, "the true arm moved %.3f deg after the master was lost" % moved)
+        self.assertTrue(v.state()["joints"]["estopped"])
+        # Its stop service was called too, without a master: over the connection vlink keeps to
+        # the driver that runs (the one relaunched in test_09, not the one before it).
+        self.assertTrue(driver_stopped(), "the driver's in/stop was not called")
+        self.refuses_while_disconnected()
+        # The master comes back and the driver is relaunched where the arm stands.
+        bring_the_cell_back(TRUTH.latest())
+        v.wait(connected, 30, "connected again")
+        self.refuses_the_plan_from_before(plan)
+        s, b = v.tech("POST", "/api/estop/release", {})
+        self.assertEqual(s, 200, b)
+        self.assertEqual(b, {"estopped": False})
+        self.a_fresh_plan_runs()
+
+    def a_fresh_plan_runs(self):
+        """A new plan, approved now, runs to the end and is verified: the link is whole again
+        (joint states, the trajectory action, the camera)."""
+        v = VLINK
+        s, plan = v.tech("POST", "/api/plans", {"task": "point_to_point", "target_m": PLACE_B_M,
+                                                "speed_scale": 0.5})
+        self.assertEqual(s, 201, plan)
+        self.assertTrue(plan["ok"], plan["plans"]["adapted"]["report"]["reasons"])
+        before = TRUTH.latest()
+        approve_and_execute(plan)
+        doc = v.phase(["verified", "aborted"], timeout=120)
+        self.assertEqual(doc["workflow"]["phase"], "verified",
+                         (doc["workflow"]["abort_reason"], doc["workflow"]["verification"], v.log_tail()))
+        self.assertGreater(max(abs(a - b) for a, b in zip(TRUTH.latest(), before)), 1.0)   # it moved
 
 
 if __name__ == "__main__":
