@@ -373,6 +373,29 @@ class VlinkOnARosCell(unittest.TestCase):
         self.assertEqual(s, 200, r)
         truth = TRUTH.latest()[2]
         self.assertLess(abs(r["angle_deg"] - truth), 0.5, (r["angle_deg"], r["ci95_deg"], truth))
+        # The look motion, made by the driver: the healthy joints visit 3 more views (approved by
+        # its hash like any plan), joint 3 never commanded to move; the angle is recovered again
+        # over every view held still.
+        s, look = v.tech("POST", "/api/recovery/look", {"speed_scale": 0.3})
+        self.assertEqual(s, 201, look)
+        self.assertTrue(look["ok"], look["plans"]["adapted"]["report"]["reasons"])
+        planned_with = look["plans"]["planned_with_deg"]
+        self.assertAlmostEqual(planned_with, r["angle_deg"], places=9)
+        for w in look["plans"]["adapted"]["waypoints"]:
+            self.assertAlmostEqual(w["q_deg"][2], planned_with, places=9)
+        approve_and_execute(look)
+        doc = v.phase(["angle_recovered", "aborted"], timeout=120)
+        self.assertEqual(doc["workflow"]["phase"], "angle_recovered",
+                         (doc["workflow"]["abort_reason"], v.log_tail()))
+        s, r2 = v.tech("GET", "/api/recovery")
+        self.assertEqual(s, 200, r2)
+        self.assertGreaterEqual(r2["configurations"], 3, r2)
+        self.assertLess(abs(r2["angle_deg"] - truth), 0.5, (r2["angle_deg"], r2["ci95_deg"], truth))
+        print("recovery at rest %.3f +- %.3f deg (%d views), over the look %.3f +- %.3f deg (%d views); "
+              "the fake's truth %.3f deg" % (r["angle_deg"], r["ci95_deg"], r["configurations"],
+                                             r2["angle_deg"], r2["ci95_deg"], r2["configurations"], truth),
+              file=sys.stderr)
+        self.assertLess(abs(TRUTH.latest()[2] - 50.0), 0.05, "joint 3 moved")
         s, b = v.tech("POST", "/api/recovery/accept")
         self.assertEqual(s, 200, b)
 
