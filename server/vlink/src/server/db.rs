@@ -301,13 +301,7 @@ impl Db {
                 "INSERT INTO calibrations (t, json) VALUES (?1, ?2)",
                 params![t, json],
             )?;
-            tx.execute(
-                "INSERT INTO plan_status (plan_id, t, status, reason) VALUES (?1, ?2, 'verified', NULL)",
-                params![plan_id, t],
-            )?;
-            for a in audit {
-                a.insert(&tx, t)?;
-            }
+            verified_in(&tx, plan_id, t, audit)?;
             tx.commit()
         })
     }
@@ -359,22 +353,15 @@ impl Db {
         self.with(|c| {
             let tx = c.unchecked_transaction()?;
             let t = now_unix();
-            let id: i64 = tx.query_row(
-                "SELECT coalesce(max(id), 0) + 1 FROM recoveries",
-                [],
-                |r| r.get(0),
-            )?;
+            let id: i64 =
+                tx.query_row("SELECT coalesce(max(id), 0) + 1 FROM recoveries", [], |r| {
+                    r.get(0)
+                })?;
             tx.execute(
                 "INSERT INTO recoveries (id, t, json) VALUES (?1, ?2, ?3)",
                 params![id, t, json],
             )?;
-            tx.execute(
-                "INSERT INTO plan_status (plan_id, t, status, reason) VALUES (?1, ?2, 'verified', NULL)",
-                params![plan_id, t],
-            )?;
-            for a in audit {
-                a.insert(&tx, t)?;
-            }
+            verified_in(&tx, plan_id, t, audit)?;
             tx.commit()?;
             Ok(id)
         })
@@ -530,6 +517,24 @@ impl AuditEntry {
         )
         .map(|_| ())
     }
+}
+
+/// Within `tx`: plan `plan_id` verified at `t`, with the audit rows (a motion's result and its
+/// plan's end are written together).
+fn verified_in(
+    tx: &rusqlite::Transaction<'_>,
+    plan_id: &str,
+    t: f64,
+    audit: &[AuditEntry],
+) -> rusqlite::Result<()> {
+    tx.execute(
+        "INSERT INTO plan_status (plan_id, t, status, reason) VALUES (?1, ?2, 'verified', NULL)",
+        params![plan_id, t],
+    )?;
+    for a in audit {
+        a.insert(tx, t)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -49,11 +49,68 @@ struct RunOut {
     request: RunRequest,
 }
 
+/// A hold of a motion's plan as the console reads it (the calibration run's and the look's).
 #[derive(Debug, Serialize)]
-struct HoldOut {
+pub(super) struct HoldOut {
     pose: usize,
     from_secs: f64,
     to_secs: f64,
+}
+
+impl HoldOut {
+    pub(super) fn all(holds: &[Hold]) -> Vec<Self> {
+        holds
+            .iter()
+            .map(|h| HoldOut {
+                pose: h.pose,
+                from_secs: h.from_secs,
+                to_secs: h.to_secs,
+            })
+            .collect()
+    }
+}
+
+/// A motion's previewed plan as the API answers it: its content hash over `adapted` (what the
+/// technician approves), the trajectory's times and joints, and the answer.
+pub(super) struct Previewed {
+    pub(super) hash: String,
+    pub(super) text: String,
+    pub(super) times: Vec<f64>,
+    pub(super) qs: Vec<Joints>,
+}
+
+impl Previewed {
+    pub(super) fn of(
+        json: &serde_json::Value,
+        waypoints: &[vlink_engine::plan::Waypoint],
+    ) -> Result<Self, AppError> {
+        Ok(Self {
+            hash: format!(
+                "{:x}",
+                sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
+            ),
+            text: serde_json::to_string(json)?,
+            times: waypoints.iter().map(|w| w.t_secs).collect(),
+            qs: waypoints.iter().map(|w| w.q).collect(),
+        })
+    }
+
+    pub(super) fn answer(
+        id: String,
+        hash: String,
+        ok: bool,
+        json: serde_json::Value,
+    ) -> PlanAnswer {
+        PlanAnswer {
+            id,
+            hash,
+            ok: Some(ok),
+            status: None,
+            status_reason: None,
+            plans: json,
+            offer: None,
+        }
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -186,15 +243,7 @@ pub async fn plan_calibration_run(
         kind: "calibration",
         adapted: crate::wire::PlanOut::motion(&state.robot, &run.waypoints, &run.report),
         poses_deg: run.poses.iter().map(|q| q.map(f64::to_degrees)).collect(),
-        holds: run
-            .holds
-            .iter()
-            .map(|h| HoldOut {
-                pose: h.pose,
-                from_secs: h.from_secs,
-                to_secs: h.to_secs,
-            })
-            .collect(),
+        holds: HoldOut::all(&run.holds),
         rough_base_from_camera: vlink_vision::bundle::to_rows(&rough.base_from_camera),
         request: RunRequest {
             task: "calibration_run",
@@ -204,14 +253,13 @@ pub async fn plan_calibration_run(
         },
     };
     let json = serde_json::to_value(&out)?;
-    let hash = format!(
-        "{:x}",
-        sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
-    );
     let ok = run.report.ok;
-    let text = serde_json::to_string(&json)?;
-    let times: Vec<f64> = run.waypoints.iter().map(|w| w.t_secs).collect();
-    let qs: Vec<Joints> = run.waypoints.iter().map(|w| w.q).collect();
+    let Previewed {
+        hash,
+        text,
+        times,
+        qs,
+    } = Previewed::of(&json, &run.waypoints)?;
     let end = state.robot.fk(&start).translation.vector.into();
     let id = state.lock_workflow()?.preview(epoch, |id| {
         state.db.save_plan(
@@ -244,15 +292,7 @@ pub async fn plan_calibration_run(
     })?;
     Ok((
         StatusCode::CREATED,
-        Json(PlanAnswer {
-            id,
-            hash,
-            ok: Some(ok),
-            status: None,
-            status_reason: None,
-            plans: json,
-            offer: None,
-        }),
+        Json(Previewed::answer(id, hash, ok, json)),
     ))
 }
 

@@ -7,7 +7,7 @@
 //! interfaces: the same motion in the simulated cell and on a real arm.
 
 use super::answers::PlanAnswer;
-use super::calibration_run::frames_at_holds;
+use super::calibration_run::{frames_at_holds, HoldOut, Previewed};
 use super::common::{believed_joints, entry, refuse_unless_arm_ready, S};
 use super::recovery::{frame_of, pipeline_cell, recover_from};
 use crate::server::auth::{Auth, Role};
@@ -19,7 +19,6 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
 use serde::Serialize;
-use sha2::Digest;
 use std::sync::Arc;
 use vlink_engine::calibration_run::Hold;
 use vlink_engine::look::{plan_look, LookOptions};
@@ -86,13 +85,6 @@ fn look_body(body: &[u8]) -> Result<LookBody, AppError> {
     in_range("hold_secs", b.hold_secs, 0.2, 10.0)?;
     in_range("speed_scale", b.speed_scale, 0.05, 1.0)?;
     Ok(b)
-}
-
-#[derive(Debug, Serialize)]
-struct HoldOut {
-    pose: usize,
-    from_secs: f64,
-    to_secs: f64,
 }
 
 /// What the look's plan shows: the trajectory as any plan's (`adapted`: the console previews it
@@ -182,15 +174,7 @@ pub async fn plan_look_motion(
         kind: "look",
         adapted: crate::wire::PlanOut::motion(&state.robot, &run.waypoints, &run.report),
         poses_deg: run.poses.iter().map(|q| q.map(f64::to_degrees)).collect(),
-        holds: run
-            .holds
-            .iter()
-            .map(|h| HoldOut {
-                pose: h.pose,
-                from_secs: h.from_secs,
-                to_secs: h.to_secs,
-            })
-            .collect(),
+        holds: HoldOut::all(&run.holds),
         joint,
         planned_with_deg: center.to_degrees(),
         range_deg: [range.0.to_degrees(), range.1.to_degrees()],
@@ -204,14 +188,13 @@ pub async fn plan_look_motion(
         },
     };
     let json = serde_json::to_value(&out)?;
-    let hash = format!(
-        "{:x}",
-        sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
-    );
     let ok = run.report.ok;
-    let text = serde_json::to_string(&json)?;
-    let times: Vec<f64> = run.waypoints.iter().map(|w| w.t_secs).collect();
-    let qs: Vec<Joints> = run.waypoints.iter().map(|w| w.q).collect();
+    let Previewed {
+        hash,
+        text,
+        times,
+        qs,
+    } = Previewed::of(&json, &run.waypoints)?;
     let end = state.robot.fk(&start).translation.vector.into();
     let id = state.lock_workflow()?.preview(epoch, |id| {
         state.db.save_plan(
@@ -250,15 +233,7 @@ pub async fn plan_look_motion(
     })?;
     Ok((
         StatusCode::CREATED,
-        Json(PlanAnswer {
-            id,
-            hash,
-            ok: Some(ok),
-            status: None,
-            status_reason: None,
-            plans: json,
-            offer: None,
-        }),
+        Json(Previewed::answer(id, hash, ok, json)),
     ))
 }
 

@@ -182,6 +182,16 @@ impl Workflow {
             .is_some_and(|p| matches!(p.kind, PlanKind::Calibration { .. }))
     }
 
+    /// Whether plan `id` is the one executing now (not ended by an e-stop or a stop first).
+    fn executing(&self, id: &str) -> bool {
+        self.phase == Phase::Executing
+            && self.current_plan.as_deref() == Some(id)
+            && self
+                .plans
+                .get(id)
+                .is_some_and(|p| p.status == PlanStatus::Executing)
+    }
+
     fn bump(&mut self) {
         self.epoch += 1;
     }
@@ -479,13 +489,7 @@ impl Workflow {
         outcome: Result<Calibration, String>,
         record: impl FnOnce(&Result<Calibration, String>) -> Result<(), E>,
     ) -> Result<bool, E> {
-        let mine = self.phase == Phase::Executing
-            && self.current_plan.as_deref() == Some(id)
-            && self
-                .plans
-                .get(id)
-                .is_some_and(|p| p.status == PlanStatus::Executing);
-        if !mine {
+        if !self.executing(id) {
             return Ok(false);
         }
         record(&outcome)?;
@@ -530,13 +534,7 @@ impl Workflow {
         outcome: Result<Recovery, String>,
         record: impl FnOnce(&Result<Recovery, String>) -> Result<(), E>,
     ) -> Result<bool, E> {
-        let mine = self.phase == Phase::Executing
-            && self.current_plan.as_deref() == Some(id)
-            && self
-                .plans
-                .get(id)
-                .is_some_and(|p| p.status == PlanStatus::Executing);
-        if !mine {
+        if !self.executing(id) {
             return Ok(false);
         }
         let outcome = match outcome {
