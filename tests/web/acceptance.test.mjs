@@ -6,25 +6,12 @@
 // previews it, holds to approve and taps Execute; the camera verifies the run.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { apiAs, openAs, phase, shot, useCell } from './harness.mjs';
+import { apiAs, fingerHold, openAs, phase, shot, useCell } from './harness.mjs';
 
 const cell = useCell();
 const A = [0.16, -0.25, 0.02];
 const B = [-0.16, -0.25, 0.02];
 const SPEED_PCT = 50;
-
-/** Holds a finger on `selector`'s centre for `ms` (touch start, wait, touch end, through DevTools). */
-async function fingerHold(page, selector, ms) {
-  const target = page.locator(selector);
-  await target.scrollIntoViewIfNeeded();
-  const box = await target.boundingBox();
-  const cdp = await page.context().newCDPSession(page);
-  const touchPoints = [{ x: box.x + box.width / 2, y: box.y + box.height / 2, id: 1 }];
-  await cdp.send('Input.dispatchTouchEvent', { type: 'touchStart', touchPoints });
-  await page.waitForTimeout(ms);
-  await cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: [] });
-  await cdp.detach();
-}
 
 /** A tap on a button once it takes presses (Execute and the calibration run arm after drawing). */
 async function tapWhenArmed(page, selector) {

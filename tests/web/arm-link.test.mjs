@@ -12,7 +12,7 @@
 // is the page, not the server's refusals (those are in the server's and the ROS cell's tests).
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { apiAs, openAs, phase, shot, useCell, waitPhase } from './harness.mjs';
+import { apiAs, fingerHold, openAs, phase, shot, useCell, waitPhase } from './harness.mjs';
 
 const cell = useCell();
 const ok = (r, what) => assert.ok(r.status >= 200 && r.status < 300, `${what}: ${r.status} ${JSON.stringify(r.body)}`);
@@ -76,18 +76,6 @@ async function pressOn(page, selector) {
   await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
   await page.mouse.down();
   return { release: () => page.mouse.up() };
-}
-
-/** Holds a finger on `selector` for `ms` (touch start, wait, touch end, through DevTools). */
-async function fingerHold(page, selector, ms) {
-  await page.locator(selector).scrollIntoViewIfNeeded();
-  const box = await page.locator(selector).boundingBox();
-  const cdp = await page.context().newCDPSession(page);
-  const touchPoints = [{ x: box.x + box.width / 2, y: box.y + box.height / 2, id: 1 }];
-  await cdp.send('Input.dispatchTouchEvent', { type: 'touchStart', touchPoints });
-  await page.waitForTimeout(ms);
-  await cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: [] });
-  await cdp.detach();
 }
 
 test('the arm link lost: ARM DISCONNECTED, #link-lost, no arm-moving button, a hold cut short approves nothing; all back with the link', async () => {

@@ -102,6 +102,19 @@ export async function shot(page, name) {
   await page.screenshot({ path: join(ARTIFACTS, `${name}.png`) });
 }
 
+/** Holds a finger on `selector`'s centre for `ms` (touch start, wait, touch end, through DevTools). */
+export async function fingerHold(page, selector, ms) {
+  const target = page.locator(selector);
+  await target.scrollIntoViewIfNeeded();
+  const box = await target.boundingBox();
+  const cdp = await page.context().newCDPSession(page);
+  const touchPoints = [{ x: box.x + box.width / 2, y: box.y + box.height / 2, id: 1 }];
+  await cdp.send('Input.dispatchTouchEvent', { type: 'touchStart', touchPoints });
+  await page.waitForTimeout(ms);
+  await cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: [] });
+  await cdp.detach();
+}
+
 /** Waits until the page shows the workflow phase `phase` (the server's word, from /ws/state). */
 export async function phase(page, want, timeout = 30000) {
   await page.waitForFunction((p) => window.vlink?.S.state?.workflow?.phase === p, want, { timeout });

@@ -438,7 +438,7 @@ async fn drive(
     loop {
         if stop_thread.load(std::sync::atomic::Ordering::Acquire) {
             if running.is_some() || pending.is_some() {
-                let _ = link.stop().await;
+                log_stop(link.stop().await, "shutdown");
             }
             return;
         }
@@ -454,17 +454,7 @@ async fn drive(
                         let report = link.stop().await;
                         estopped = true;
                         stopped(&mut running, &mut pending, "the e-stop");
-                        if let Err(e) = &report.cancel {
-                            tracing::error!(error = %e, "e-stop: the trajectory cancel");
-                        }
-                        if let Some(service) = report.service {
-                            tokio::spawn(async move {
-                                match service.wait().await {
-                                    Ok(text) => tracing::info!(answer = %text, "e-stop: the driver's stop service"),
-                                    Err(e) => tracing::error!(error = %e, "e-stop: the driver's stop service"),
-                                }
-                            });
-                        }
+                        log_stop(report, "e-stop");
                         publish(&running, estopped, suspected, None);
                     }
                     Command::Release(reply) => {
@@ -547,7 +537,7 @@ async fn drive(
                     // connection still stands), and the workflow told.
                     let reason = reason.unwrap_or_else(|| "lost".into());
                     if running.is_some() || pending.is_some() {
-                        let _ = link.stop().await;
+                        log_stop(link.stop().await, "the link lost");
                         estopped = true;
                         stopped(&mut running, &mut pending, &format!("the arm's driver was lost: {reason}"));
                     }
@@ -566,7 +556,7 @@ async fn drive(
                     r.watch.reading(received_at.saturating_duration_since(r.started).as_secs_f64(), &measured)
                 });
                 if let Some(breach) = breach {
-                    let _ = link.stop().await;
+                    log_stop(link.stop().await, "the path watch");
                     estopped = true;
                     stopped(&mut running, &mut pending, &breach.to_string());
                     if let super::monitor::Breach::Deviation { joint, .. } = breach {
@@ -609,7 +599,7 @@ async fn drive(
                     }
                     Some(End::Stopped { reason, stop }) => {
                         if stop {
-                            let _ = link.stop().await;
+                            log_stop(link.stop().await, "the plan stopped");
                             estopped = true;
                         }
                         stopped(&mut running, &mut pending, &reason);
@@ -670,5 +660,21 @@ fn ending(r: &Running, last_sample_at: Option<Instant>) -> Option<End> {
             stop: true,
         }),
         _ => None,
+    }
+}
+
+/// What a stop did, in the log: a cancel that could not be sent at once, and the driver's stop
+/// service's answer when it comes (awaited off the loop: the loop never waits on it).
+fn log_stop(report: vlink_ros1::StopReport, why: &'static str) {
+    if let Err(e) = &report.cancel {
+        tracing::error!(error = %e, why, "stop: the trajectory cancel");
+    }
+    if let Some(service) = report.service {
+        tokio::spawn(async move {
+            match service.wait().await {
+                Ok(text) => tracing::info!(answer = %text, why, "stop: the driver's stop service"),
+                Err(e) => tracing::error!(error = %e, why, "stop: the driver's stop service"),
+            }
+        });
     }
 }
