@@ -22,6 +22,7 @@ Tolerances (and why):
     way when it went stops: the TRUE joints still (under 0.05 deg) from 0.5 s after vlink said so
     (the stop goes over the driver's connections, which do not need the master).
 """
+import bisect
 import json
 import math
 import os
@@ -41,6 +42,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.abspath(os.path.join(HERE, "..", ".."))
 sys.path.insert(0, HERE)
 import rig as rig_module  # noqa: E402
+import wsclient  # noqa: E402
 
 sys.path.insert(0, rig_module.GENERATED_MSGS)
 
@@ -53,6 +55,7 @@ RIG = None
 VLINK = None
 rospy = None
 TRUTH = None
+WIRE = None
 
 
 class Vlink:
@@ -179,15 +182,21 @@ class Truth:
         from sensor_msgs.msg import JointState
         self.cond = threading.Condition()
         self.items = []
+        self.fingers = []   # (monotonic, the three fingers' TRUE angles, deg)
         rospy.Subscriber("/fake_jaco2/true_joint_state", JointState, self.on_truth, queue_size=100)
         self.fake = rig_module.FakeControl()
 
     def on_truth(self, m):
         names = ["%s_joint_%d" % (ROBOT, i) for i in range(1, 7)]
         q = [math.degrees(m.position[m.name.index(n)]) for n in names]
+        fingers = [math.degrees(m.position[m.name.index("%s_joint_finger_%d" % (ROBOT, i))])
+                   for i in range(1, 4)]
         with self.cond:
-            self.items.append((time.monotonic(), q))
-            del self.items[:-2000]
+            now = time.monotonic()
+            self.items.append((now, q))
+            del self.items[:-20000]
+            self.fingers.append((now, fingers))
+            del self.fingers[:-20000]
             self.cond.notify_all()
 
     def latest(self):
@@ -197,6 +206,10 @@ class Truth:
     def since(self, t):
         with self.cond:
             return [(ts, q) for ts, q in self.items if ts >= t]
+
+    def fingers_since(self, t):
+        with self.cond:
+            return [(ts, f) for ts, f in self.fingers if ts >= t]
 
     def over(self, t0, secs, timeout=10.0):
         """The TRUE joints received from monotonic time t0 for `secs` s, once one came after
@@ -216,8 +229,51 @@ class Truth:
         return self.fake.control_ok(**command)
 
 
+class Wire:
+    """What goes over the wire between vlink and the driver, heard by this test's own rospy node
+    (a second subscriber on the same topics): the goals and cancels vlink sends (arrival,
+    monotonic), and the driver's joint states (their header stamps, Unix s). For the figures
+    only; rospy's reading and dispatch are in them (about 1-4 ms, server/ros1/tests/README.md)."""
+
+    def __init__(self):
+        from actionlib_msgs.msg import GoalID
+        from control_msgs.msg import FollowJointTrajectoryActionGoal
+        from sensor_msgs.msg import JointState
+        self.lock = threading.Lock()
+        self.goals, self.cancels, self.stamps = [], [], []
+        action = "/%s/follow_joint_trajectory" % ROBOT
+        rospy.Subscriber(action + "/goal", FollowJointTrajectoryActionGoal,
+                         lambda m: self._keep(self.goals, (time.monotonic(), m.goal_id.id)), queue_size=20)
+        rospy.Subscriber(action + "/cancel", GoalID,
+                         lambda m: self._keep(self.cancels, (time.monotonic(), m.id)), queue_size=20)
+        rospy.Subscriber("/%s_driver/out/joint_state" % ROBOT, JointState,
+                         lambda m: self._keep(self.stamps, (time.monotonic(), m.header.stamp.to_sec())),
+                         queue_size=100)
+
+    def _keep(self, where, item):
+        with self.lock:
+            where.append(item)
+            del where[:-5000]
+
+    def first_after(self, which, t0, timeout=5.0):
+        """The arrival (monotonic) of the first goal or cancel heard after t0."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                got = [t for t, _ in getattr(self, which) if t >= t0]
+            if got:
+                return got[0]
+            time.sleep(0.002)
+        raise AssertionError("no %s on the wire within %.0f s" % (which, timeout))
+
+    def heard_between(self, t0, t1):
+        """The driver's joint states this node heard from t0 to t1: (arrival, stamp)."""
+        with self.lock:
+            return [(t, st) for t, st in self.stamps if t0 <= t <= t1]
+
+
 def setUpModule():
-    global RIG, VLINK, rospy, TRUTH
+    global RIG, VLINK, rospy, TRUTH, WIRE
     RIG = rig_module.Rig(fake_args=["--camera", "--seed", "11"])
     try:
         RIG.up()
@@ -226,6 +282,7 @@ def setUpModule():
         rospy = _rospy
         rospy.init_node("test_vlink_cell", anonymous=True, disable_signals=True)
         TRUTH = Truth()
+        WIRE = Wire()
         VLINK = Vlink(RIG.master_uri)
     except BaseException:
         tearDownModule()
@@ -405,12 +462,73 @@ class VlinkOnARosCell(unittest.TestCase):
                                                 "place_m": PLACE_B_M, "speed_scale": 0.5})
         self.assertEqual(s, 201, plan)
         self.assertTrue(plan["ok"], plan["plans"]["adapted"]["report"]["reasons"])
-        approve_and_execute(plan)
-        doc = v.phase(["verified", "aborted"], timeout=180)
+        # The state stream read as the console reads it, through the whole motion.
+        host, port = v.url.split("//", 1)[1].split(":")
+        stream = wsclient.StateStream(host, int(port), "/ws/state?token=" + v.tokens["tech"])
+        try:
+            s, b = v.tech("POST", "/api/plans/%s/approve" % plan["id"], {"hash": plan["hash"]})
+            self.assertEqual(s, 200, b)
+            t_request = time.monotonic()
+            s, b = v.tech("POST", "/api/plans/%s/execute" % plan["id"])
+            t_answer = time.monotonic()
+            self.assertEqual(s, 200, (s, b, v.log_tail()))
+            t_goal = WIRE.first_after("goals", t_request)
+            doc = v.phase(["verified", "aborted"], timeout=180)
+            t_end = time.monotonic()
+        finally:
+            stream.close()
         self.assertEqual(doc["workflow"]["phase"], "verified",
                          (doc["workflow"]["abort_reason"], doc["workflow"]["verification"], v.log_tail()))
         # Joint 3 never moved.
         self.assertLess(abs(TRUTH.latest()[2] - 50.0), 0.05)
+        # The fingers closed at A through the driver's finger action (kinova-ros: 6800 units,
+        # 80 deg of its finger joints) and opened at B: the TRUE fingers, and where the arm was.
+        fingers = TRUTH.fingers_since(t_request)
+        closed = [ts for ts, f in fingers if min(f) > 79.0]
+        self.assertTrue(closed, "the fake's fingers never closed: %s" % fingers[-1:])
+        self.assertLess(max(fingers[-1][1]), 1.0, "the fingers did not open again: %s" % fingers[-1:])
+        truth_at = lambda t: min(TRUTH.since(t), key=lambda x: x[0])[1]   # noqa: E731
+        closing_began = next(ts for ts, f in fingers if min(f) > 1.0)
+        opening_began = next(ts for ts, f in fingers if ts > closed[0] and max(f) < 79.0)
+        for when, where in ((closing_began, "A"), (opening_began, "B")):
+            q = truth_at(when)
+            moving = max(abs(a - b) for a, b in zip(truth_at(when - 0.3), q))
+            self.assertLess(moving, 0.05, "the arm moved %.3f deg as the fingers began at %s" % (moving, where))
+        # The state stream says so too.
+        pcts = [d["joints"].get("fingers_closed_pct") for _, _, d in stream.since(t_request)]
+        self.assertGreater(max(p for p in pcts if p is not None), 99.0, "vlink never reported the fingers closed")
+        self.assertLess(pcts[-1], 1.0, "vlink's last report of the fingers")
+        # Every joint state the driver sent during the motion reached /ws/state (the stream sends
+        # each as it comes: none skipped), and the stream carries the driver's own stamp.
+        seen = {}   # stamp -> its first arrival (Unix s, monotonic)
+        for at_unix, at_mono, d in stream.since(t_request):
+            st = d["joints"].get("driver_stamp_unix")
+            if st is not None:
+                seen.setdefault(st, (at_unix, at_mono))
+        seen_stamps = sorted(seen)
+
+        def arrival(st):   # the same stamp, as vlink's f64 of secs and nsecs gives it
+            i = bisect.bisect_left(seen_stamps, st)
+            near = [x for x in seen_stamps[max(i - 1, 0):i + 1] if abs(x - st) < 2e-5]
+            return seen[near[0]] if near else None
+
+        heard = WIRE.heard_between(t_request + 0.5, t_end - 0.5)   # [(arrival here, stamp)]
+        sent = [st for _, st in heard]
+        self.assertGreater(len(sent), 20, "the driver's joint states heard by this node")
+        missing = [st for st in sent if arrival(st) is None]
+        self.assertEqual(len(missing), 0, "%d of %d joint states never reached /ws/state (%s)"
+                         % (len(missing), len(sent), missing[:5]))
+        lat_ms = sorted((arrival(st)[0] - st) * 1e3 for st in sent)
+        # The same joint state through vlink to /ws/state, against this node's own rospy
+        # subscriber (one process, one clock: the Python side's delays mostly cancel).
+        over_ms = sorted((arrival(st)[1] - here) * 1e3 for here, st in heard)
+        pct = lambda v, q: v[min(int(len(v) * q), len(v) - 1)]   # noqa: E731
+        print("\n  execute request to the goal on the wire %.1f ms (answered in %.1f ms); "
+              "joint state (driver's stamp) to /ws/state: median %.2f ms, p95 %.2f ms, max %.2f ms "
+              "over %d states; later than a direct rospy subscriber by median %.2f ms, p95 %.2f ms, "
+              "max %.2f ms" % ((t_goal - t_request) * 1e3, (t_answer - t_request) * 1e3,
+                               pct(lat_ms, 0.5), pct(lat_ms, 0.95), lat_ms[-1], len(lat_ms),
+                               pct(over_ms, 0.5), pct(over_ms, 0.95), over_ms[-1]), file=sys.stderr)
 
     def _plan_back(self):
         s, plan = VLINK.tech("POST", "/api/plans", {"task": "point_to_point", "target_m": [0.0, -0.35, 0.15],
@@ -429,6 +547,7 @@ class VlinkOnARosCell(unittest.TestCase):
         s, b = v.tech("POST", "/api/estop", {})
         answered = time.monotonic()
         self.assertEqual(s, 200, b)
+        cancel_heard = WIRE.first_after("cancels", sent)
         after = [q for ts, q in TRUTH.over(sent + 0.1, 1.0)]
         self.assertGreater(len(after), 20)
         moved = max(max(abs(a - b) for a, b in zip(q, after[0])) for q in after)
@@ -437,7 +556,8 @@ class VlinkOnARosCell(unittest.TestCase):
         self.assertEqual(doc["workflow"]["phase"], "aborted")
         self.assertTrue(doc["joints"]["estopped"])
         self.assertTrue(driver_stopped(), "the driver's in/stop was not called")
-        print("\n  e-stop request answered in %.1f ms" % ((answered - sent) * 1e3), file=sys.stderr)
+        print("\n  e-stop request answered in %.1f ms, its cancel on the wire after %.1f ms"
+              % ((answered - sent) * 1e3, (cancel_heard - sent) * 1e3), file=sys.stderr)
         # Nothing runs until the e-stop is released (the driver's start service).
         s, b = v.tech("POST", "/api/plans", {"task": "point_to_point", "target_m": [0.0, -0.35, 0.15]})
         self.assertEqual(s, 409, b)

@@ -28,6 +28,8 @@ const sentence = (t) => (t ? `${t[0].toUpperCase()}${t.slice(1).replace(/[.\s]*$
 const S = {
   me: null,
   state: null,
+  // The newest /ws/state document not yet shown (shown at the next animation frame).
+  pendingState: null,
   shownKey: null,
   plan: null,
   planId: null,
@@ -314,7 +316,17 @@ function onStateMessage(data) {
   const wasSilent = S.lastStateAt && performance.now() - S.lastStateAt > SILENT_MS;
   S.lastStateAt = performance.now();
   if (wasSilent) showLink();
-  onState(doc, false);
+  // The server sends each joint state as it comes (up to 100 a second): the page shows the
+  // newest once a frame.
+  const scheduled = S.pendingState !== null;
+  S.pendingState = doc;
+  if (!scheduled) {
+    requestAnimationFrame(() => {
+      const newest = S.pendingState;
+      S.pendingState = null;
+      onState(newest, false);
+    });
+  }
 }
 
 /** The joints as the pipeline believes them (the server's rule: the readings, the broken joint at its recovered angle). */

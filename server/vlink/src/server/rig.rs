@@ -25,7 +25,7 @@ pub struct Fault {
     pub offset: Option<f64>,
 }
 
-/// What the arm reports, 100 times a second.
+/// What the arm reports: the simulated arm 100 times a second, a driver at its own rate.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct JointState {
     pub t_secs: f64,
@@ -36,6 +36,12 @@ pub struct JointState {
     /// 1-based joint whose encoder disagrees with its command.
     pub suspected_joint: Option<JointNo>,
     pub executing: Option<Progress>,
+    /// How far the fingers are closed, % (0 open, 100 closed), as the arm reports them; None
+    /// when it reports none (an arm without a gripper, or a driver without finger joints).
+    pub fingers_closed_pct: Option<f64>,
+    /// The driver's own time stamp of the joint state measured (its `header.stamp`, Unix s): how
+    /// old a reading is, end to end. None in simulation (no driver).
+    pub driver_stamp_unix: Option<f64>,
 }
 
 impl JointState {
@@ -43,6 +49,15 @@ impl JointState {
     pub fn measured_rad(&self) -> Joints {
         self.q_measured_deg.map(f64::to_radians)
     }
+}
+
+/// The gripper's step in a motion: at waypoint `waypoint` (where the plan holds still for the
+/// gripper's time, up to the next waypoint) the fingers close (`close`) or open, and the motion
+/// goes on from there once they have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct GripStep {
+    pub waypoint: usize,
+    pub close: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -87,6 +102,49 @@ impl Link {
             epoch,
             reason: None,
         }
+    }
+}
+
+/// A trajectory for [`Arm::execute`]: `qs[i]` (rad) at `times[i]` (s from its start), and the
+/// gripper's steps on the way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Motion {
+    pub times: Vec<f64>,
+    pub qs: Vec<Joints>,
+    pub grips: Vec<GripStep>,
+}
+
+impl Motion {
+    /// Why the motion cannot run, or None: times and waypoints paired, the grips on waypoints
+    /// that hold still until the next one, in order.
+    pub fn problem(&self) -> Option<String> {
+        if self.qs.is_empty() || self.times.len() != self.qs.len() {
+            return Some(format!(
+                "the motion has {} times for {} waypoints",
+                self.times.len(),
+                self.qs.len()
+            ));
+        }
+        let mut after = None;
+        for g in &self.grips {
+            let next = g.waypoint + 1;
+            if next >= self.qs.len() || after.is_some_and(|a| g.waypoint <= a) {
+                return Some(format!(
+                    "a gripper step at waypoint {} is not inside the motion in order",
+                    g.waypoint
+                ));
+            }
+            let still = (0..vlink_engine::N_JOINTS)
+                .all(|i| (self.qs[next][i] - self.qs[g.waypoint][i]).abs() < 1e-9);
+            if !still {
+                return Some(format!(
+                    "the arm does not hold still for the gripper at waypoint {}",
+                    g.waypoint
+                ));
+            }
+            after = Some(g.waypoint);
+        }
+        None
     }
 }
 
@@ -136,14 +194,14 @@ pub trait Arm: Send + Sync {
     /// Runs a trajectory (`qs[i]` in rad at `times[i]` s from its start) as plan `plan_id`,
     /// planned in link epoch `link_epoch` (refused when the link has been lost since); its
     /// progress is in [`Arm::state`], its end an event.
-    /// `dead_joint`: the locked joint whose encoder is dead (not watched).
+    /// `dead_joint`: the locked joint whose encoder is dead (not watched). `grips`: where the
+    /// fingers close or open on the way, in waypoint order (a pick and place's grip and release).
     fn execute(
         &self,
         plan_id: &str,
         link_epoch: u64,
         dead_joint: Option<JointNo>,
-        times: Vec<f64>,
-        qs: Vec<Joints>,
+        motion: Motion,
     ) -> Result<(), RigError>;
     /// Stops now and holds (the e-stop). Never refused.
     fn stop(&self);

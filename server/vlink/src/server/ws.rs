@@ -1,4 +1,5 @@
-//! WebSockets: `/ws/state` (joints and workflow, JSON, 25 Hz) and `/ws/camera` (each frame's
+//! WebSockets: `/ws/state` (joints and workflow, JSON: each joint state as it comes, at most
+//! 100 Hz and at least 25 Hz) and `/ws/camera` (each frame's
 //! overlay as JSON text, then its JPEG as binary). Authenticated (cookie, bearer or `?token=`)
 //! and Origin-checked. A slow client gets the newest frame: the camera is a broadcast that skips
 //! ahead when a reader lags, never a growing queue.
@@ -54,7 +55,7 @@ impl FromRequestParts<Arc<AppState>> for WsAuth {
     get,
     path = "/ws/state",
     tag = "streams",
-    summary = "WebSocket: the joints at 25 Hz and the workflow (JSON text)",
+    summary = "WebSocket: each joint state as the arm reports it (at most 100 Hz, at least 25 Hz) and the workflow (JSON text)",
     params(("token" = Option<String>, Query, description = "the session token, for browsers (which cannot give a WebSocket headers)")),
     responses((status = 101, description = "switching to the WebSocket protocol"), (status = "4XX", description = "refused: {error, detail}", body = super::error::ErrorBody)),
     security(("bearer" = []), ("cookie" = []), ("token" = [])),
@@ -174,16 +175,44 @@ where
     close(tx, end).await;
 }
 
-/// The state document every 40 ms (a tick missed is skipped).
+/// Two state documents are at least this far apart (a driver at up to 100 Hz has every joint
+/// state sent as it comes; a faster one, the newest every 10 ms).
+pub const STATE_MIN_GAP: Duration = Duration::from_millis(10);
+/// And at most this far: the workflow's changes (and a quiet arm) are sent at 25 Hz.
+pub const STATE_MAX_GAP: Duration = Duration::from_millis(40);
+
+/// The state document as each joint state comes from the arm (at most every
+/// [`STATE_MIN_GAP`]), and every [`STATE_MAX_GAP`] when the arm says nothing.
 async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
-    let mut tick = tokio::time::interval(Duration::from_millis(40));
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let arm = state.cell.arm.state();
     let st = state.clone();
-    let source = futures_util::stream::unfold((tick, st), |(mut tick, st)| async move {
-        tick.tick().await;
-        let text = serde_json::to_string(&super::api::state_doc(&st)).unwrap_or_default();
-        Some((vec![Message::Text(text.into())], (tick, st)))
-    });
+    let source = futures_util::stream::unfold(
+        (arm, None::<Instant>, st),
+        |(mut arm, last, st)| async move {
+            if let Some(last) = last {
+                // Not before the minimum gap; a joint state in it is sent at its end.
+                tokio::time::sleep_until((last + STATE_MIN_GAP).into()).await;
+            }
+            let waited = match last {
+                Some(_) if arm.has_changed().unwrap_or(false) => Ok(Ok(())),
+                Some(last) => {
+                    let left = STATE_MAX_GAP.saturating_sub(last.elapsed());
+                    tokio::time::timeout(left, arm.changed()).await
+                }
+                None => Ok(Ok(())),
+            };
+            if let Ok(Err(_)) = waited {
+                // The arm's thread ended: a document every maximum gap still tells the workflow.
+                tokio::time::sleep(STATE_MAX_GAP).await;
+            }
+            arm.borrow_and_update();
+            let text = serde_json::to_string(&super::api::state_doc(&st)).unwrap_or_default();
+            Some((
+                vec![Message::Text(text.into())],
+                (arm, Some(Instant::now()), st),
+            ))
+        },
+    );
     serve_socket(socket, state, digest, Box::pin(source)).await;
 }
 

@@ -284,6 +284,7 @@ pub async fn plan_calibration_run(
             ok,
             times,
             qs,
+            grips: Vec::new(),
             target_m: end,
             epoch,
             link_epoch,

@@ -225,6 +225,7 @@ pub async fn plan_look_motion(
             ok,
             times,
             qs,
+            grips: Vec::new(),
             target_m: end,
             epoch,
             link_epoch,

@@ -5,6 +5,7 @@ use super::common::{believed_joints, entry, refuse_unless_arm_ready, S};
 use super::events::stopped_by_the_arm;
 use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
+use crate::server::rig::{GripStep, Motion};
 use crate::server::workflow::JointNo;
 use crate::server::workflow::Phase;
 use crate::server::workflow::{PlanKind, PlanRecord, PlanStatus, PlanningInputs};
@@ -180,6 +181,7 @@ pub async fn create_plan(
     );
     let times: Vec<f64> = c.adapted.waypoints.iter().map(|w| w.t_secs).collect();
     let qs: Vec<Joints> = c.adapted.waypoints.iter().map(|w| w.q).collect();
+    let grips = grip_steps(&c.adapted.waypoints);
     let target = c
         .adapted
         .waypoints
@@ -211,6 +213,7 @@ pub async fn create_plan(
             ok,
             times,
             qs,
+            grips,
             target_m: target,
             epoch,
             status: PlanStatus::Previewed,
@@ -413,12 +416,16 @@ pub async fn execute(
             .map_err(AppError::from)
     })?;
     state.cell.camera.observations().clear();
-    if let Err(e) =
-        state
-            .cell
-            .arm
-            .execute(&id, p.link_epoch, lock.map(|(j, _)| j), p.times.clone(), qs)
-    {
+    if let Err(e) = state.cell.arm.execute(
+        &id,
+        p.link_epoch,
+        lock.map(|(j, _)| j),
+        Motion {
+            times: p.times.clone(),
+            qs,
+            grips: p.grips.clone(),
+        },
+    ) {
         // The arm did not take it: nothing moves, and the plan is recorded stopped.
         drop(w);
         stopped_by_the_arm(&state, &id, &e.to_string());
@@ -429,4 +436,26 @@ pub async fn execute(
         duration_secs: Some(p.times.last().copied().unwrap_or(0.0)),
         ..PhaseAnswer::plan(Phase::Executing, &id)
     }))
+}
+
+/// Where the plan's fingers close and open: the grip's and the release's waypoints end the
+/// gripper's hold, which starts at the waypoint before (the arm holding still there).
+pub(super) fn grip_steps(waypoints: &[vlink_engine::plan::Waypoint]) -> Vec<GripStep> {
+    use vlink_engine::plan::Segment;
+    waypoints
+        .iter()
+        .enumerate()
+        .skip(1)
+        .filter_map(|(i, w)| match w.segment {
+            Segment::Grip => Some(GripStep {
+                waypoint: i - 1,
+                close: true,
+            }),
+            Segment::Release => Some(GripStep {
+                waypoint: i - 1,
+                close: false,
+            }),
+            _ => None,
+        })
+        .collect()
 }

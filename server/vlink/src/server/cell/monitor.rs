@@ -151,10 +151,6 @@ impl Watch {
         self
     }
 
-    pub fn duration_secs(&self) -> f64 {
-        self.times.last().copied().unwrap_or(0.0)
-    }
-
     /// The plan's position at `t`.
     pub fn reference(&self, t: f64) -> Option<Joints> {
         reference_at(&self.times, &self.qs, t)

@@ -10,16 +10,17 @@
 //! Everything runs on a thread of its own with its own runtime, so that nothing the server's
 //! runtime is doing can delay a stop.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{broadcast, mpsc, watch};
 use vlink_engine::robot::{Joints, N_JOINTS};
-use vlink_ros1::{GoalState, KinovaLink, LinkConfig, LinkState, TrajectoryGoal};
+use vlink_ros1::{FingerGoal, GoalState, KinovaLink, LinkConfig, LinkState, TrajectoryGoal};
 
 use super::monitor::{Tolerance, Watch};
 use crate::server::joint::JointNo;
 use crate::server::rig::{
-    Arm, ArmCapabilities, CellEvent, Fault, JointState, Link, Progress, RigError,
+    Arm, ArmCapabilities, CellEvent, Fault, JointState, Link, Motion, Progress, RigError,
 };
 
 /// How vlink reaches a ROS 1 arm (`[arm]` in the TOML file).
@@ -98,13 +99,27 @@ impl Ros1Settings {
 /// How long a trajectory sent to the driver holds still at its end, s.
 const FINAL_HOLD_SECS: f64 = 1.0;
 
+/// The finger action's goal for closed fingers, Kinova API units (kinova-ros's 0 open to about
+/// 6800 closed; the fingers stop earlier on a part).
+const FINGERS_CLOSED_UNITS: f32 = 6800.0;
+/// And for open fingers.
+const FINGERS_OPEN_UNITS: f32 = 0.0;
+/// A closing finger goal the driver aborts with the fingers at least this far closed (of
+/// [`FINGERS_CLOSED_UNITS`]) has gripped a part: kinova-ros's finger action aborts when the
+/// fingers stall, which is what they do on a part (kinova_fingers_action.cpp).
+const GRIPPED_FRACTION: f32 = 0.1;
+/// The fingers' joint state at [`FINGERS_CLOSED_UNITS`], rad: kinova-ros reports a finger's
+/// position as units * 80 / 6800 deg, in radians (kinova_arm.cpp's joint state).
+const FINGERS_CLOSED_RAD: f64 = 80.0 * std::f64::consts::PI / 180.0;
+/// A finger goal that has not ended after this long stops the arm, s.
+const FINGERS_TIMEOUT_SECS: f64 = 10.0;
+
 enum Command {
     Execute {
         plan_id: String,
         link_epoch: u64,
         dead_joint: Option<JointNo>,
-        times: Vec<f64>,
-        qs: Vec<Joints>,
+        motion: Motion,
     },
     Stop,
     Release(std::sync::mpsc::Sender<Result<(), RigError>>),
@@ -113,6 +128,8 @@ enum Command {
 /// The ROS 1 arm as the server holds it.
 pub struct Ros1Arm {
     name: String,
+    /// The driver has a finger action (kinova-ros's; a UR's driver has none).
+    has_fingers: bool,
     commands: mpsc::UnboundedSender<Command>,
     state: watch::Receiver<JointState>,
     events: broadcast::Sender<CellEvent>,
@@ -143,16 +160,23 @@ impl Arm for Ros1Arm {
         plan_id: &str,
         link_epoch: u64,
         dead_joint: Option<JointNo>,
-        times: Vec<f64>,
-        qs: Vec<Joints>,
+        motion: Motion,
     ) -> Result<(), RigError> {
+        if let Some(problem) = motion.problem() {
+            return Err(RigError::Unsupported(problem));
+        }
+        if !motion.grips.is_empty() && !self.has_fingers {
+            return Err(RigError::Unsupported(format!(
+                "{} has no finger action configured: a plan that grips cannot run on it",
+                self.name
+            )));
+        }
         self.commands
             .send(Command::Execute {
                 plan_id: plan_id.to_string(),
                 link_epoch,
                 dead_joint,
-                times,
-                qs,
+                motion,
             })
             .map_err(|_| RigError::Gone("arm"))
     }
@@ -242,6 +266,7 @@ pub fn start(
         ..Tolerance::default()
     };
     let name = format!("ROS 1 {} at {}", settings.robot, settings.master_uri);
+    let has_fingers = config.finger_action.is_some();
     let (cmd_tx, cmd_rx) = mpsc::unbounded_channel();
     let (state_tx, state_rx) = watch::channel(JointState {
         t_secs: 0.0,
@@ -251,6 +276,8 @@ pub fn start(
         estopped: false,
         suspected_joint: None,
         executing: None,
+        fingers_closed_pct: None,
+        driver_stamp_unix: None,
     });
     let (events_tx, _) = broadcast::channel(64);
     let (link_tx, link_rx) = watch::channel(Link {
@@ -286,6 +313,7 @@ pub fn start(
     Ok((
         Ros1Arm {
             name,
+            has_fingers,
             commands: cmd_tx,
             state: state_rx,
             events: events_tx,
@@ -295,13 +323,79 @@ pub fn start(
     ))
 }
 
+/// A part of a plan on a ROS cell: a trajectory goal, or a finger goal between two (the arm
+/// holding still). `plan_t_secs`: where the part starts in the plan; `plan_part_secs`: how
+/// long the plan gives it.
+#[derive(Debug, Clone, PartialEq)]
+enum Stage {
+    Move {
+        times: Vec<f64>,
+        qs: Vec<Joints>,
+        plan_t_secs: f64,
+    },
+    Fingers {
+        close: bool,
+        at: Joints,
+        plan_t_secs: f64,
+        plan_part_secs: f64,
+    },
+}
+
+/// Splits `motion` (checked: [`Motion::problem`]) at its gripper steps: the trajectory up to
+/// each grip's waypoint, the fingers there, the trajectory on from the end of the plan's hold.
+fn stages(motion: &Motion) -> VecDeque<Stage> {
+    let mut out = VecDeque::new();
+    let last = motion.qs.len().saturating_sub(1);
+    let part = |from: usize, to: usize| {
+        let t0 = motion.times[from];
+        Stage::Move {
+            times: motion.times[from..=to].iter().map(|t| t - t0).collect(),
+            qs: motion.qs[from..=to].to_vec(),
+            plan_t_secs: t0,
+        }
+    };
+    let mut from = 0;
+    for g in &motion.grips {
+        if g.waypoint > from {
+            out.push_back(part(from, g.waypoint));
+        }
+        out.push_back(Stage::Fingers {
+            close: g.close,
+            at: motion.qs[g.waypoint],
+            plan_t_secs: motion.times[g.waypoint],
+            plan_part_secs: motion.times[g.waypoint + 1] - motion.times[g.waypoint],
+        });
+        from = g.waypoint + 1;
+    }
+    if last > from || out.is_empty() {
+        out.push_back(part(from.min(last), last));
+    }
+    out
+}
+
+/// The goal a part of a plan is on the wire as.
+enum Goal_ {
+    Move(TrajectoryGoal),
+    Fingers { goal: FingerGoal, close: bool },
+}
+
+/// Where a part sits in its plan, for the progress: its start, its length, the plan's.
+#[derive(Clone, Copy)]
+struct Place {
+    plan_t_secs: f64,
+    part_secs: f64,
+    plan_secs: f64,
+}
+
 /// A plan on its way.
 struct Running {
     plan_id: String,
     watch: Watch,
-    goal: TrajectoryGoal,
+    goal: Goal_,
     started: Instant,
     end: End_,
+    later: VecDeque<Stage>,
+    place: Place,
 }
 
 /// What a plan's goal needs besides itself: the plan's last waypoint, the dead joint (0-based,
@@ -320,11 +414,14 @@ struct Pending {
     plan_id: String,
     watch: Watch,
     end: End_,
+    later: VecDeque<Stage>,
+    place: Place,
 }
 
 /// What the link's slow calls, made in tasks of their own, answer.
 enum Answer {
     Goal(Result<TrajectoryGoal, vlink_ros1::LinkError>),
+    Fingers(Result<FingerGoal, vlink_ros1::LinkError>, bool),
     Started(
         Result<String, vlink_ros1::LinkError>,
         std::sync::mpsc::Sender<Result<(), RigError>>,
@@ -386,42 +483,123 @@ async fn drive(
             let _ = tx.send(Answer::Goal(r));
         });
     };
-    let publish = |running: &Option<Running>,
-                   estopped: bool,
-                   suspected: Option<JointNo>,
-                   measured: Option<Joints>| {
-        state_tx.send_modify(|s| {
-            let now = Instant::now();
-            s.t_secs = now.duration_since(t0).as_secs_f64();
-            if let Some(m) = measured {
-                s.q_measured_deg = m.map(f64::to_degrees);
-            }
-            s.estopped = estopped;
-            s.suspected_joint = suspected;
-            match running {
-                Some(r) => {
-                    let t = now.duration_since(r.started).as_secs_f64();
-                    let d = r.watch.duration_secs();
-                    if let Some(q) = r.watch.reference(t) {
-                        s.q_cmd_deg = q.map(f64::to_degrees);
-                    }
-                    s.moving = true;
-                    s.executing = Some(Progress {
-                        plan_id: r.plan_id.clone(),
-                        t_secs: t.min(d),
-                        duration_secs: d,
-                        fraction: (t / d.max(1e-9)).min(1.0),
-                    });
-                }
-                None => {
-                    // At rest the arm is commanded to hold where it is.
-                    s.q_cmd_deg = s.q_measured_deg;
-                    s.moving = false;
-                    s.executing = None;
-                }
-            }
+    // Hands a finger goal to the link likewise (its answer: `Answer::Fingers`).
+    let send_fingers = |epoch: u64, close: bool| {
+        let (link, tx) = (link.clone(), answer_tx.clone());
+        tokio::spawn(async move {
+            let units = if close {
+                FINGERS_CLOSED_UNITS
+            } else {
+                FINGERS_OPEN_UNITS
+            };
+            let r = link.grip(epoch, units).await;
+            let _ = tx.send(Answer::Fingers(r, close));
         });
     };
+    // Starts the next part of a plan: its goal on its way, watched (a finger goal's watch holds
+    // the arm where it is). None when nothing is left.
+    let start_stage = |plan_id: String, e: End_, mut later: VecDeque<Stage>, plan_secs: f64| {
+        let stage = later.pop_front()?;
+        Some(match stage {
+            Stage::Move {
+                mut times,
+                mut qs,
+                plan_t_secs,
+            } => {
+                let (t_end, q_end) = (*times.last()?, *qs.last()?);
+                // A final hold: kinova-ros replays velocities open-loop from a queue, so the
+                // arm is still moving at the last point's time; its server aborts a goal whose
+                // joints move at the end. Holding still for a moment ends it at rest
+                // (kinova_joint_trajectory_controller.cpp, tests/ros's fake).
+                times.push(t_end + FINAL_HOLD_SECS);
+                qs.push(q_end);
+                send_goal(e.link_epoch, &times, &qs);
+                Pending {
+                    plan_id,
+                    watch: Watch::new(times, qs, tolerance).ignoring(e.dead),
+                    end: End_ {
+                        end: q_end,
+                        touch_ups: 0,
+                        ..e
+                    },
+                    later,
+                    place: Place {
+                        plan_t_secs,
+                        part_secs: t_end,
+                        plan_secs,
+                    },
+                }
+            }
+            Stage::Fingers {
+                close,
+                at,
+                plan_t_secs,
+                plan_part_secs,
+            } => {
+                send_fingers(e.link_epoch, close);
+                Pending {
+                    plan_id,
+                    watch: Watch::new(vec![0.0], vec![at], tolerance).ignoring(e.dead),
+                    end: End_ {
+                        end: at,
+                        touch_ups: 0,
+                        ..e
+                    },
+                    later,
+                    place: Place {
+                        plan_t_secs,
+                        part_secs: plan_part_secs,
+                        plan_secs,
+                    },
+                }
+            }
+        })
+    };
+    let publish =
+        |running: &Option<Running>,
+         estopped: bool,
+         suspected: Option<JointNo>,
+         measured: Option<(Joints, std::time::SystemTime, Option<f64>)>| {
+            state_tx.send_modify(|s| {
+                let now = Instant::now();
+                s.t_secs = now.duration_since(t0).as_secs_f64();
+                if let Some((m, stamp, fingers_pct)) = measured {
+                    s.q_measured_deg = m.map(f64::to_degrees);
+                    s.fingers_closed_pct = fingers_pct;
+                    s.driver_stamp_unix = stamp
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .ok()
+                        .map(|d| d.as_secs_f64());
+                }
+                s.estopped = estopped;
+                s.suspected_joint = suspected;
+                match running {
+                    Some(r) => {
+                        let t = now.duration_since(r.started).as_secs_f64();
+                        if let Some(q) = r.watch.reference(t) {
+                            s.q_cmd_deg = q.map(f64::to_degrees);
+                        }
+                        // The plan's time: the part's start in it, and how far the part is.
+                        let p = r.place;
+                        let d = p.plan_secs;
+                        let t_plan = (p.plan_t_secs + t.min(p.part_secs)).min(d);
+                        s.moving = true;
+                        s.executing = Some(Progress {
+                            plan_id: r.plan_id.clone(),
+                            t_secs: t_plan,
+                            duration_secs: d,
+                            fraction: (t_plan / d.max(1e-9)).min(1.0),
+                        });
+                    }
+                    None => {
+                        // At rest the arm is commanded to hold where it is.
+                        s.q_cmd_deg = s.q_measured_deg;
+                        s.moving = false;
+                        s.executing = None;
+                    }
+                }
+            });
+        };
     // Ends the plan in progress (or the one whose goal is on its way) with `reason`.
     let stopped = |running: &mut Option<Running>, pending: &mut Option<Pending>, reason: &str| {
         let id = running
@@ -464,29 +642,21 @@ async fn drive(
                             let _ = tx.send(Answer::Started(r, reply));
                         });
                     }
-                    Command::Execute { plan_id, link_epoch, dead_joint, times, qs } => {
+                    Command::Execute { plan_id, link_epoch, dead_joint, motion } => {
                         if running.is_some() || pending.is_some() {
                             let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: "another plan is running".into() });
                             continue;
                         }
-                        // A final hold: kinova-ros replays velocities open-loop from a queue, so
-                        // the arm is still moving at the last point's time; its server aborts a
-                        // goal whose joints move at the end. Holding still for a moment ends it
-                        // at rest (kinova_joint_trajectory_controller.cpp, tests/ros's fake).
-                        let (mut times, mut qs) = (times, qs);
-                        let (Some(&t_end), Some(&q_end)) = (times.last(), qs.last()) else {
-                            let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: "the plan has no waypoints".into() });
-                            continue;
-                        };
-                        times.push(t_end + FINAL_HOLD_SECS);
-                        qs.push(q_end);
-                        send_goal(link_epoch, &times, &qs);
+                        let plan_secs = motion.times.last().copied().unwrap_or(0.0);
                         let dead = dead_joint.map(JointNo::index);
-                        pending = Some(Pending {
-                            plan_id,
-                            watch: Watch::new(times, qs, tolerance).ignoring(dead),
-                            end: End_ { end: q_end, dead, link_epoch, touch_ups: 0 },
-                        });
+                        let e = End_ { end: [0.0; N_JOINTS], dead, link_epoch, touch_ups: 0 };
+                        match start_stage(plan_id.clone(), e, stages(&motion), plan_secs) {
+                            Some(p) => pending = Some(p),
+                            None => {
+                                let _ = events.send(CellEvent::ExecutionStopped { plan_id, reason: "the plan has no waypoints".into() });
+                                continue;
+                            }
+                        }
                         suspected = None;
                     }
                 }
@@ -502,10 +672,23 @@ async fn drive(
                             continue;
                         };
                         match r {
-                            Ok(goal) => running = Some(Running { plan_id: p.plan_id, watch: p.watch, goal, started: Instant::now(), end: p.end }),
+                            Ok(goal) => running = Some(Running { plan_id: p.plan_id, watch: p.watch, goal: Goal_::Move(goal), started: Instant::now(), end: p.end, later: p.later, place: p.place }),
                             Err(e) => {
                                 let what = if p.end.touch_ups > 0 { "the end's touch-up" } else { "it" };
                                 let _ = events.send(CellEvent::ExecutionStopped { plan_id: p.plan_id, reason: format!("the driver did not take {what}: {e}") });
+                            }
+                        }
+                    }
+                    Answer::Fingers(r, close) => {
+                        let Some(p) = pending.take() else {
+                            if let Ok(goal) = r { let _ = goal.cancel().await; }
+                            continue;
+                        };
+                        match r {
+                            Ok(goal) => running = Some(Running { plan_id: p.plan_id, watch: p.watch, goal: Goal_::Fingers { goal, close }, started: Instant::now(), end: p.end, later: p.later, place: p.place }),
+                            Err(e) => {
+                                let what = if close { "closing" } else { "opening" };
+                                let _ = events.send(CellEvent::ExecutionStopped { plan_id: p.plan_id, reason: format!("the driver did not take the fingers' {what}: {e}") });
                             }
                         }
                     }
@@ -550,7 +733,7 @@ async fn drive(
             }
             changed = joints.changed() => {
                 if changed.is_err() { return; }
-                let Some((measured, received_at)) = joints.borrow_and_update().as_ref().and_then(|s| Some((arm_joints(s)?, s.received_at))) else { continue };
+                let Some((measured, received_at, stamp, fingers)) = joints.borrow_and_update().as_ref().and_then(|s| Some((arm_joints(s)?, s.received_at, s.stamp, fingers_pct(s)))) else { continue };
                 last_sample_at = Some(received_at);
                 let breach = running.as_ref().and_then(|r| {
                     r.watch.reading(received_at.saturating_duration_since(r.started).as_secs_f64(), &measured)
@@ -566,18 +749,19 @@ async fn drive(
                         }
                     }
                 }
-                publish(&running, estopped, suspected, Some(measured));
+                publish(&running, estopped, suspected, Some((measured, stamp, fingers)));
             }
             _ = tick.tick() => {
                 match running.as_ref().and_then(|r| ending(r, last_sample_at)) {
                     Some(End::Done) => {
                         let Some(r) = running.take() else { continue };
-                        // Where the arm is, against the plan's end: a touch-up when it is off.
+                        // Where the arm is, against the part's end: a touch-up when it is off.
                         let here = joints.borrow().as_ref().and_then(arm_joints);
                         let e = r.end;
                         let off = here.map(|h| (0..N_JOINTS).filter(|&i| Some(i) != e.dead).map(|i| (h[i] - e.end[i]).abs()).fold(0.0f64, f64::max));
+                        let moved = matches!(r.goal, Goal_::Move(_));
                         match (here, off) {
-                            (Some(here), Some(off)) if off > TOUCH_UP_RAD && e.touch_ups < MAX_TOUCH_UPS => {
+                            (Some(here), Some(off)) if moved && off > TOUCH_UP_RAD && e.touch_ups < MAX_TOUCH_UPS => {
                                 // Straight to the end in 1 s (it is within the watch's 2 deg),
                                 // then a hold; the dead joint stays where it reads.
                                 let mut target = e.end;
@@ -590,10 +774,18 @@ async fn drive(
                                     plan_id: r.plan_id,
                                     watch: Watch::new(times.to_vec(), qs.to_vec(), tolerance).ignoring(e.dead),
                                     end: End_ { touch_ups: e.touch_ups + 1, ..e },
+                                    later: r.later,
+                                    place: Place { plan_t_secs: r.place.plan_t_secs + r.place.part_secs, part_secs: 0.0, ..r.place },
                                 });
                             }
-                            _ => {
+                            _ if r.later.is_empty() => {
                                 let _ = events.send(CellEvent::ExecutionDone(r.plan_id));
+                            }
+                            _ => {
+                                if let Goal_::Fingers { goal, close } = &r.goal {
+                                    tracing::info!(plan = %r.plan_id, close, state = goal.state().name(), "the fingers' part done");
+                                }
+                                pending = start_stage(r.plan_id, e, r.later, r.place.plan_secs);
                             }
                         }
                     }
@@ -624,7 +816,8 @@ enum End {
     },
 }
 
-/// Whether plan `r` has ended: joint states too long silent, or its goal terminal or lost.
+/// Whether plan `r`'s part has ended: joint states too long silent, or its goal terminal or
+/// lost (a finger goal also when it takes too long).
 fn ending(r: &Running, last_sample_at: Option<Instant>) -> Option<End> {
     let silent = last_sample_at.map_or(r.started.elapsed(), |t| {
         t.elapsed().min(r.started.elapsed())
@@ -635,7 +828,53 @@ fn ending(r: &Running, last_sample_at: Option<Instant>) -> Option<End> {
             stop: true,
         });
     }
-    let state = r.goal.state();
+    match &r.goal {
+        Goal_::Move(goal) => goal_ending(goal.state(), "goal", |x| {
+            Some(x.error_string).filter(|s| !s.is_empty())
+        }),
+        Goal_::Fingers { goal, close } => {
+            let state = goal.state();
+            let what = if *close {
+                "closing fingers' goal"
+            } else {
+                "opening fingers' goal"
+            };
+            match &state {
+                // kinova-ros's finger action aborts when the fingers stall: on a part, that is a
+                // grip.
+                GoalState::Aborted { result: Some(f), .. }
+                    if *close
+                        && f.finger_units.iter().sum::<f32>() / 3.0
+                            >= GRIPPED_FRACTION * FINGERS_CLOSED_UNITS =>
+                {
+                    tracing::info!(units = ?f.finger_units, "the fingers stalled closing: gripped");
+                    Some(End::Done)
+                }
+                _ if r.started.elapsed().as_secs_f64() > FINGERS_TIMEOUT_SECS
+                    && !matches!(state, GoalState::Succeeded { .. }) =>
+                {
+                    Some(End::Stopped {
+                        reason: format!(
+                            "the driver's {what} did not end within {FINGERS_TIMEOUT_SECS} s: the arm was stopped"
+                        ),
+                        stop: true,
+                    })
+                }
+                _ => goal_ending(state, what, |f| {
+                    Some(format!("the fingers at {:?} units", f.finger_units))
+                }),
+            }
+        }
+    }
+}
+
+/// How a goal in `state` ends its part, if it has: `said` gives the driver's words from its
+/// result.
+fn goal_ending<R, F>(
+    state: GoalState<R, F>,
+    what: &str,
+    said: impl Fn(R) -> Option<String>,
+) -> Option<End> {
     let name = state.name();
     match state {
         GoalState::Succeeded { .. } => Some(End::Done),
@@ -643,24 +882,30 @@ fn ending(r: &Running, last_sample_at: Option<Instant>) -> Option<End> {
         | GoalState::Rejected { text, result }
         | GoalState::Preempted { text, result }
         | GoalState::Recalled { text, result } => {
-            let said = result
-                .map(|x| x.error_string)
-                .filter(|s| !s.is_empty())
+            let words = result
+                .and_then(&said)
                 .or(Some(text).filter(|s| !s.is_empty()));
             Some(End::Stopped {
-                reason: match said {
-                    Some(s) => format!("the driver {name} the goal: {s}"),
-                    None => format!("the driver {name} the goal (it gave no reason)"),
+                reason: match words {
+                    Some(s) => format!("the driver {name} the {what}: {s}"),
+                    None => format!("the driver {name} the {what} (it gave no reason)"),
                 },
                 stop: false,
             })
         }
         GoalState::Lost { reason } => Some(End::Stopped {
-            reason: format!("the goal was lost ({reason}): the arm was stopped"),
+            reason: format!("the {what} was lost ({reason}): the arm was stopped"),
             stop: true,
         }),
         _ => None,
     }
+}
+
+/// How far the driver's fingers are closed, %, from its finger joints (none: no percentage).
+fn fingers_pct(s: &vlink_ros1::JointSample) -> Option<f64> {
+    let f = s.fingers_rad.as_ref().filter(|f| !f.is_empty())?;
+    let mean = f.iter().sum::<f64>() / f.len() as f64;
+    Some((mean / FINGERS_CLOSED_RAD * 100.0).clamp(0.0, 100.0))
 }
 
 /// What a stop did, in the log: a cancel that could not be sent at once, and the driver's stop
@@ -676,5 +921,163 @@ fn log_stop(report: vlink_ros1::StopReport, why: &'static str) {
                 Err(e) => tracing::error!(error = %e, why, "stop: the driver's stop service"),
             }
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::rig::GripStep;
+
+    fn q(x: f64) -> Joints {
+        [x, 0.1, 0.2, 0.3, 0.4, 0.5]
+    }
+
+    /// A pick and place's shape: down to the pick (waypoint 2), the grip's hold to 3, over to
+    /// the place (5), the release's hold to 6, up (7).
+    fn pick_and_place() -> Motion {
+        Motion {
+            times: vec![0.0, 1.0, 2.0, 2.5, 4.0, 5.0, 5.5, 6.5],
+            qs: vec![
+                q(0.0),
+                q(0.1),
+                q(0.2),
+                q(0.2),
+                q(0.4),
+                q(0.5),
+                q(0.5),
+                q(0.6),
+            ],
+            grips: vec![
+                GripStep {
+                    waypoint: 2,
+                    close: true,
+                },
+                GripStep {
+                    waypoint: 5,
+                    close: false,
+                },
+            ],
+        }
+    }
+
+    #[test]
+    fn a_pick_and_place_is_split_at_its_grip_and_release() {
+        let m = pick_and_place();
+        assert_eq!(m.problem(), None);
+        let s: Vec<Stage> = stages(&m).into();
+        assert_eq!(
+            s,
+            vec![
+                Stage::Move {
+                    times: vec![0.0, 1.0, 2.0],
+                    qs: vec![q(0.0), q(0.1), q(0.2)],
+                    plan_t_secs: 0.0
+                },
+                Stage::Fingers {
+                    close: true,
+                    at: q(0.2),
+                    plan_t_secs: 2.0,
+                    plan_part_secs: 0.5
+                },
+                Stage::Move {
+                    times: vec![0.0, 1.5, 2.5],
+                    qs: vec![q(0.2), q(0.4), q(0.5)],
+                    plan_t_secs: 2.5
+                },
+                Stage::Fingers {
+                    close: false,
+                    at: q(0.5),
+                    plan_t_secs: 5.0,
+                    plan_part_secs: 0.5
+                },
+                Stage::Move {
+                    times: vec![0.0, 1.0],
+                    qs: vec![q(0.5), q(0.6)],
+                    plan_t_secs: 5.5
+                },
+            ]
+        );
+    }
+
+    #[test]
+    fn a_motion_without_grips_is_one_goal_and_a_grip_at_the_start_or_end_makes_no_empty_goal() {
+        let mut m = pick_and_place();
+        m.grips.clear();
+        let s: Vec<Stage> = stages(&m).into();
+        assert_eq!(s.len(), 1);
+        assert!(matches!(&s[0], Stage::Move { times, .. } if times.len() == 8));
+        // One waypoint: one goal of one point (the final hold is added when it is sent).
+        let one = Motion {
+            times: vec![0.0],
+            qs: vec![q(0.0)],
+            grips: vec![],
+        };
+        assert_eq!(stages(&one).len(), 1);
+        // Fingers first, then the rest; fingers last, nothing after.
+        let m = Motion {
+            times: vec![0.0, 0.5, 1.5],
+            qs: vec![q(0.0), q(0.0), q(0.3)],
+            grips: vec![GripStep {
+                waypoint: 0,
+                close: true,
+            }],
+        };
+        let s: Vec<Stage> = stages(&m).into();
+        assert!(matches!(s[0], Stage::Fingers { close: true, .. }), "{s:?}");
+        assert!(
+            matches!(&s[1], Stage::Move { times, .. } if times == &vec![0.0, 1.0]),
+            "{s:?}"
+        );
+        assert_eq!(s.len(), 2);
+        let m = Motion {
+            times: vec![0.0, 1.0, 1.5],
+            qs: vec![q(0.0), q(0.3), q(0.3)],
+            grips: vec![GripStep {
+                waypoint: 1,
+                close: false,
+            }],
+        };
+        let s: Vec<Stage> = stages(&m).into();
+        assert_eq!(s.len(), 2, "{s:?}");
+        assert!(matches!(s[1], Stage::Fingers { close: false, .. }), "{s:?}");
+    }
+
+    #[test]
+    fn a_grip_where_the_arm_does_not_hold_still_or_out_of_order_is_refused() {
+        let mut m = pick_and_place();
+        m.grips[0].waypoint = 1; // the arm moves from waypoint 1 to 2
+        assert!(m.problem().expect("refused").contains("hold still"));
+        let mut m = pick_and_place();
+        m.grips.swap(0, 1);
+        assert!(m.problem().expect("refused").contains("in order"));
+        let mut m = pick_and_place();
+        m.grips[1].waypoint = 7; // the last waypoint: no hold after it
+        assert!(m.problem().expect("refused").contains("inside the motion"));
+        let mut m = pick_and_place();
+        m.times.pop();
+        assert!(m.problem().expect("refused").contains("times for"));
+    }
+
+    #[test]
+    fn the_fingers_percentage_is_read_from_kinovas_finger_joints() {
+        let sample = |fingers: Option<Vec<f64>>| vlink_ros1::JointSample {
+            seq: 1,
+            epoch: 1,
+            header_seq: 0,
+            stamp: std::time::SystemTime::now(),
+            received_at: Instant::now(),
+            positions_rad: vec![0.0; 6],
+            velocities_rad_s: None,
+            efforts_nm: None,
+            fingers_rad: fingers,
+        };
+        // 3400 units = 40 deg of kinova-ros's finger joint: half closed.
+        let half = 40f64.to_radians();
+        let pct = fingers_pct(&sample(Some(vec![half; 3]))).expect("pct");
+        assert!((pct - 50.0).abs() < 1e-9, "{pct}");
+        assert_eq!(fingers_pct(&sample(None)), None);
+        assert_eq!(fingers_pct(&sample(Some(vec![]))), None);
+        assert_eq!(fingers_pct(&sample(Some(vec![2.0; 3]))), Some(100.0));
     }
 }

@@ -17,7 +17,7 @@ use vlink_vision::sim::{SimCell, SimConfig};
 use super::camera::{self, Supply};
 use super::{CellConfig, CellHandle, Prediction};
 use crate::server::rig::{
-    Arm, ArmCapabilities, CellEvent, Fault, JointState, Link, Progress, RigError,
+    Arm, ArmCapabilities, CellEvent, Fault, JointState, Link, Motion, Progress, RigError,
 };
 
 /// While a plan runs, the simulated world runs at most this far (s of simulated time) ahead of
@@ -28,8 +28,7 @@ pub enum Command {
     SetFault(Option<Fault>),
     Execute {
         plan_id: String,
-        times: Vec<f64>,
-        qs: Vec<Joints>,
+        motion: Motion,
     },
     EStop,
     ClearStop,
@@ -77,13 +76,14 @@ impl Arm for SimArm {
         plan_id: &str,
         _link_epoch: u64,
         _dead_joint: Option<crate::server::joint::JointNo>,
-        times: Vec<f64>,
-        qs: Vec<Joints>,
+        motion: Motion,
     ) -> Result<(), RigError> {
+        if let Some(problem) = motion.problem() {
+            return Err(RigError::Unsupported(problem));
+        }
         self.send(Command::Execute {
             plan_id: plan_id.to_string(),
-            times,
-            qs,
+            motion,
         })
     }
     fn stop(&self) {
@@ -98,6 +98,30 @@ impl Arm for SimArm {
     fn reset_home(&self) -> Result<(), RigError> {
         self.send(Command::ResetHome)
     }
+}
+
+/// The simulated fingers' closure (%) at `s` s into `motion`, from `start_pct` when it began:
+/// each gripper step closes (100 %) or opens (0 %) them over the plan's hold at its waypoint.
+fn fingers_at(motion: &Motion, start_pct: f64, s: f64) -> f64 {
+    let mut pct = start_pct;
+    for g in &motion.grips {
+        let (Some(&from), Some(&to)) = (
+            motion.times.get(g.waypoint),
+            motion.times.get(g.waypoint + 1),
+        ) else {
+            break;
+        };
+        let target = if g.close { 100.0 } else { 0.0 };
+        if s >= to {
+            pct = target;
+        } else {
+            if s > from {
+                pct += (target - pct) * (s - from) / (to - from).max(1e-9);
+            }
+            break;
+        }
+    }
+    pct
 }
 
 fn deg(q: &Joints) -> [f64; 6] {
@@ -119,6 +143,8 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
         estopped: false,
         suspected_joint: None,
         executing: None,
+        fingers_closed_pct: Some(0.0),
+        driver_stamp_unix: None,
     };
     let (state_tx, state_rx) = watch::channel(initial);
     let (truth_tx, truth_rx) = watch::channel(robot.home);
@@ -149,7 +175,10 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
             let mut q_cmd = robot.home;
             let mut fault: Option<Fault> = None;
             let mut dead_reading = 0.0;
-            let mut executing: Option<(String, Vec<f64>, Vec<Joints>, f64)> = None;
+            // The plan running, the time it started and the fingers' closure then (%).
+            let mut executing: Option<(String, Motion, f64, f64)> = None;
+            // The simulated gripper: how far its fingers are closed, %.
+            let mut fingers_pct = 0.0f64;
             let mut estopped = false;
             let mut suspected: Option<crate::server::joint::JointNo> = None;
             let mut mismatch_secs = [0.0f64; N_JOINTS];
@@ -176,9 +205,9 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                             dead_reading = rng.range(-std::f64::consts::PI, std::f64::consts::PI);
                             cycle_centre = q_cmd;
                         }
-                        Command::Execute { plan_id, times, qs } => {
-                            if !estopped && !qs.is_empty() {
-                                executing = Some((plan_id, times, qs, t));
+                        Command::Execute { plan_id, motion } => {
+                            if !estopped && !motion.qs.is_empty() {
+                                executing = Some((plan_id, motion, t, fingers_pct));
                             }
                         }
                         Command::EStop => {
@@ -195,6 +224,7 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                             if executing.is_none() {
                                 q_cmd = robot.home;
                                 cycle_centre = q_cmd;
+                                fingers_pct = 0.0;
                             }
                         }
                     }
@@ -224,8 +254,10 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                 let mut progress = None;
                 if estopped {
                     // Hold.
-                } else if let Some((id, times, qs, t0)) = &executing {
+                } else if let Some((id, motion, t0, fingers_at_start)) = &executing {
+                    let (times, qs) = (&motion.times, &motion.qs);
                     let s = t - t0;
+                    fingers_pct = fingers_at(motion, *fingers_at_start, s);
                     let duration = *times.last().unwrap_or(&0.0);
                     let k = times.partition_point(|&x| x <= s);
                     q_cmd = if k == 0 {
@@ -314,6 +346,8 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                     estopped,
                     suspected_joint: suspected,
                     executing: progress,
+                    fingers_closed_pct: Some(fingers_pct),
+                    driver_stamp_unix: None,
                 });
             }
         })
@@ -352,4 +386,41 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
         stop,
         threads: Mutex::new(vec![arm_thread, camera_thread]),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::rig::GripStep;
+
+    #[test]
+    fn the_simulated_fingers_close_over_the_grips_hold_and_open_over_the_releases() {
+        let q = [0.0; N_JOINTS];
+        let m = Motion {
+            times: vec![0.0, 1.0, 1.5, 3.0, 3.5, 4.0],
+            qs: vec![q; 6],
+            grips: vec![
+                GripStep {
+                    waypoint: 1,
+                    close: true,
+                },
+                GripStep {
+                    waypoint: 3,
+                    close: false,
+                },
+            ],
+        };
+        let at = |s| fingers_at(&m, 0.0, s);
+        assert_eq!(at(0.5), 0.0);
+        assert!((at(1.25) - 50.0).abs() < 1e-9, "{}", at(1.25));
+        assert_eq!(at(2.0), 100.0);
+        assert!((at(3.25) - 50.0).abs() < 1e-9, "{}", at(3.25));
+        assert_eq!(at(3.6), 0.0);
+        // A plan without grips leaves them as they were.
+        let none = Motion {
+            grips: vec![],
+            ..m.clone()
+        };
+        assert_eq!(fingers_at(&none, 100.0, 2.0), 100.0);
+    }
 }

@@ -217,6 +217,8 @@ pub struct PlanRecord {
     pub ok: bool,
     pub times: Vec<f64>,
     pub qs: Vec<Joints>,
+    /// Where the fingers close and open on the way (a pick and place; none for other motions).
+    pub grips: Vec<crate::server::rig::GripStep>,
     pub target_m: [f64; 3],
     /// The workflow epoch it was planned in.
     pub epoch: u64,

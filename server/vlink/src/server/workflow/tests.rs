@@ -50,6 +50,7 @@ fn plan(ok: bool) -> PlanRecord {
         ok,
         times: vec![0.0, 1.0],
         qs: vec![[0.0; 6]; 2],
+        grips: Vec::new(),
         target_m: [0.0; 3],
         epoch: 0,
         status: PlanStatus::Previewed,
