@@ -444,7 +444,34 @@ async fn the_papers_fault_recovered_over_a_look_motion_then_a_to_b_verified() {
     assert_eq!(s, 201, "{plan}");
     assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
     approve_and_execute(&tech, &plan).await;
+    // The fingers close at A while the arm carries the part, and open at B.
+    let mut closed = false;
+    for _ in 0..600 {
+        let st = tech.get("/api/state").await.1;
+        closed |= st["joints"]["fingers_closed_pct"].as_f64() == Some(100.0);
+        if st["workflow"]["phase"] != "executing" {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert!(closed, "the fingers never closed");
     expect_verified(&tech).await;
+    let st = tech.get("/api/state").await.1;
+    assert_eq!(st["joints"]["fingers_closed_pct"], 0.0, "{}", st["joints"]);
+    // The grip and the release: the arm held still at each (frames at rest there: the plan's
+    // 0.5 s gripper hold, a few of this cell's frames); this simulated camera does not see the
+    // tag there, and the verification says so.
+    let grips = st["workflow"]["verification"]["grips"]
+        .as_array()
+        .expect("grips")
+        .clone();
+    let at: Vec<&str> = grips.iter().filter_map(|g| g["at"].as_str()).collect();
+    assert_eq!(at, ["grip", "release"], "{grips:?}");
+    for g in &grips {
+        assert!(g["frames_at_rest"].as_u64().expect("n") >= 2, "{g}");
+        assert!(g["camera_error_mm"].is_null(), "{g}");
+    }
+    assert_eq!(st["workflow"]["verification"]["grips_seen"], 0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

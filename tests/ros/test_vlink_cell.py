@@ -494,6 +494,17 @@ class VlinkOnARosCell(unittest.TestCase):
             q = truth_at(when)
             moving = max(abs(a - b) for a, b in zip(truth_at(when - 0.3), q))
             self.assertLess(moving, 0.05, "the arm moved %.3f deg as the fingers began at %s" % (moving, where))
+        ver = doc["workflow"]["verification"]
+        print("\n  verified: %s; at the grip and the release: %s" % (
+            {k: ver.get(k) for k in ("frames", "tool_vs_model_mm", "end_error_mm", "end_camera_frames", "grips_seen")},
+            ver.get("grips")), file=sys.stderr)
+        self.assertEqual([g["at"] for g in ver["grips"]], ["grip", "release"], ver)
+        # This cell's camera sees the tag at A and at B: the grip and the release are verified by
+        # the camera at rest there (within the verification's 10 mm), not only on the way.
+        self.assertEqual(ver["grips_seen"], 2, ver["grips"])
+        for g in ver["grips"]:
+            self.assertGreater(g["frames_at_rest"], 10, ("the arm held still there", g))
+            self.assertLess(g["camera_error_mm"], 10.0, g)
         # The state stream says so too.
         pcts = [d["joints"].get("fingers_closed_pct") for _, _, d in stream.since(t_request)]
         self.assertGreater(max(p for p in pcts if p is not None), 99.0, "vlink never reported the fingers closed")
@@ -515,9 +526,17 @@ class VlinkOnARosCell(unittest.TestCase):
         heard = WIRE.heard_between(t_request + 0.5, t_end - 0.5)   # [(arrival here, stamp)]
         sent = [st for _, st in heard]
         self.assertGreater(len(sent), 20, "the driver's joint states heard by this node")
+        # The stream sends at most every 10 ms (ws.rs), and the link keeps only the newest joint
+        # state: one followed within 15 ms by the next (the fake publishing a late one and its
+        # successor back to back on a loaded machine) may be superseded. None other may be lost.
         missing = [st for st in sent if arrival(st) is None]
-        self.assertEqual(len(missing), 0, "%d of %d joint states never reached /ws/state (%s)"
-                         % (len(missing), len(sent), missing[:5]))
+        later = {a: b for a, b in zip(sent, sent[1:])}
+        lost = [st for st in missing if not (st in later and later[st] - st < 0.015)]
+        self.assertEqual(len(lost), 0, "%d of %d joint states never reached /ws/state and were not superseded "
+                         "within 15 ms (%s)" % (len(lost), len(sent), lost[:5]))
+        self.assertLess(len(missing), max(3, len(sent) // 20), "%d of %d superseded" % (len(missing), len(sent)))
+        sent = [st for st in sent if arrival(st) is not None]
+        heard = [(here, st) for here, st in heard if arrival(st) is not None]
         lat_ms = sorted((arrival(st)[0] - st) * 1e3 for st in sent)
         # The same joint state through vlink to /ws/state, against this node's own rospy
         # subscriber (one process, one clock: the Python side's delays mostly cancel).
@@ -525,9 +544,9 @@ class VlinkOnARosCell(unittest.TestCase):
         pct = lambda v, q: v[min(int(len(v) * q), len(v) - 1)]   # noqa: E731
         print("\n  execute request to the goal on the wire %.1f ms (answered in %.1f ms); "
               "joint state (driver's stamp) to /ws/state: median %.2f ms, p95 %.2f ms, max %.2f ms "
-              "over %d states; later than a direct rospy subscriber by median %.2f ms, p95 %.2f ms, "
+              "over %d states (%d superseded in a burst); later than a direct rospy subscriber by median %.2f ms, p95 %.2f ms, "
               "max %.2f ms" % ((t_goal - t_request) * 1e3, (t_answer - t_request) * 1e3,
-                               pct(lat_ms, 0.5), pct(lat_ms, 0.95), lat_ms[-1], len(lat_ms),
+                               pct(lat_ms, 0.5), pct(lat_ms, 0.95), lat_ms[-1], len(lat_ms), len(missing),
                                pct(over_ms, 0.5), pct(over_ms, 0.95), over_ms[-1]), file=sys.stderr)
 
     def _plan_back(self):

@@ -124,6 +124,8 @@ test('the paper\'s acceptance case on a phone: joint 3 locked at 50 deg, A to B,
 
   await approveAndExecute(page);
   await shot(page, 'acceptance-phone-a-to-b-executing');
+  // The fingers close at A (the page's state stream says so while the arm carries the part).
+  await page.waitForFunction(() => window.vlink.S.state.joints.fingers_closed_pct > 99, null, { timeout: 120000 });
   await page.waitForFunction(() => ['verified', 'aborted'].includes(window.vlink.S.state.workflow.phase), null, { timeout: 180000 });
   const wf = await page.evaluate(() => window.vlink.S.state.workflow);
   assert.equal(wf.phase, 'verified', `aborted: ${wf.abort_reason} ${JSON.stringify(wf.verification)}`);
@@ -132,6 +134,13 @@ test('the paper\'s acceptance case on a phone: joint 3 locked at 50 deg, A to B,
   assert.ok(v.tool_vs_model_mm <= v.tolerance_mm && v.end_error_mm <= 1, JSON.stringify(v));
   await page.waitForSelector('#verified-end');
   assert.match(await page.textContent('#action h2'), /Verified/);
+  // Opened again at B; the grip and the release each have their line, and this simulated
+  // camera, placed for the tag at home, does not see them: the card says so, not "seen".
+  assert.ok((await page.evaluate(() => window.vlink.S.state.joints.fingers_closed_pct)) < 1, 'the fingers did not open at B');
+  assert.deepEqual(v.grips.map((g) => g.at), ['grip', 'release'], JSON.stringify(v.grips));
+  for (const at of ['grip', 'release']) {
+    assert.match(await page.textContent(`.verified-grip[data-at="${at}"]`), /not seen by the camera/);
+  }
   await shot(page, 'acceptance-phone-a-to-b-verified');
 
   // The audit: the technician did each step, and the plan that ran is the one approved.

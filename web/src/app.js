@@ -458,6 +458,11 @@ function renderJoints(doc) {
     );
     jointRowsBuilt = true;
   }
+  // The gripper, as the arm reports it (none: the arm reports no fingers).
+  const f = j.fingers_closed_pct;
+  $('#fingers').textContent = Number.isFinite(f)
+    ? `Fingers: ${f < 1 ? 'open' : f > 99 ? 'closed' : 'moving'} (${fmt(f, 0)} % closed)`
+    : 'Fingers: not reported by this arm';
   [...tbody.children].forEach((tr, i) => {
     const c = tr.children;
     const diff = j.q_cmd_deg[i] - j.q_measured_deg[i];
@@ -627,7 +632,12 @@ function renderAction(doc) {
       parts.push(el('h2', { class: 'good' }, 'Verified: the camera agrees the arm ran the plan to its end'), tagWatch(),
         el('p', {}, `The camera saw the tag in ${v.frames} frames of the execution; it was ${fmt(v.median_px, 1)} px (median, worst ${fmt(v.max_px, 1)} px) from where the calibration and the recovered angle put it, and the tool ${fmt(v.tool_vs_model_mm, 1)} mm (median) from where the model does (tolerance ${fmt(v.tolerance_mm, 0)} mm).`),
         el('p', { id: 'verified-end' }, `The arm ended on the plan's last waypoint (${fmt(v.end_joint_error_deg, 3)}°), the tool ${fmt(v.end_error_mm, 1)} mm from that waypoint's target by the model`
-          + (Number.isFinite(v.end_camera_error_mm) ? `; the camera puts it ${fmt(v.end_camera_error_mm, 1)} mm from it.` : '; the camera does not see the tag there.')));
+          + (Number.isFinite(v.end_camera_error_mm) ? `; the camera puts it ${fmt(v.end_camera_error_mm, 1)} mm from it.` : '; the camera does not see the tag there.')),
+        ...(v.grips || []).map((g) => el('p', { class: 'verified-grip', dataset: { at: g.at } },
+          `${g.at === 'grip' ? 'The grip at the pick point' : 'The release at the place point'}: `
+          + (Number.isFinite(g.camera_error_mm)
+            ? `the camera saw the tag in ${g.camera_frames} frames at rest there and puts the tool ${fmt(g.camera_error_mm, 1)} mm from the point.`
+            : `not seen by the camera (${g.camera_frames} frames with the tag at rest there, 5 needed): the encoders and the model vouch for it.`))));
       parts.push(...nextMove());
       break;
     }

@@ -54,10 +54,13 @@ impl JointState {
 /// The gripper's step in a motion: at waypoint `waypoint` (where the plan holds still for the
 /// gripper's time, up to the next waypoint) the fingers close (`close`) or open, and the motion
 /// goes on from there once they have.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct GripStep {
     pub waypoint: usize,
     pub close: bool,
+    /// Where the plan puts the tool point there (the pick or the place point), m: for the
+    /// camera's verification; the arm does not need it.
+    pub target_m: [f64; 3],
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]

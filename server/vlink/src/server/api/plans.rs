@@ -450,10 +450,12 @@ pub(super) fn grip_steps(waypoints: &[vlink_engine::plan::Waypoint]) -> Vec<Grip
             Segment::Grip => Some(GripStep {
                 waypoint: i - 1,
                 close: true,
+                target_m: w.target_position_m.into(),
             }),
             Segment::Release => Some(GripStep {
                 waypoint: i - 1,
                 close: false,
+                target_m: w.target_position_m.into(),
             }),
             _ => None,
         })

@@ -164,6 +164,17 @@ fn verify(state: &AppState, id: &str) -> Value {
     let target = nalgebra::Vector3::from(plan.target_m);
     // The encoders now, the arm at rest: where it ended (the camera's frames may lag behind).
     let end_reading = state.cell.arm.state().borrow().measured_rad();
+    let grips: Vec<GripPoint> = plan
+        .grips
+        .iter()
+        .filter_map(|g| {
+            Some(GripPoint {
+                q: *plan.qs.get(g.waypoint)?,
+                target_m: nalgebra::Vector3::from(g.target_m),
+                close: g.close,
+            })
+        })
+        .collect();
     judge(
         &state.robot,
         &cell,
@@ -172,12 +183,22 @@ fn verify(state: &AppState, id: &str) -> Value {
         (&last_q, &target),
         &end_reading,
         &obs,
+        &grips,
     )
+}
+
+/// A grip or a release on the way: the plan's joints there (rad), where it puts the tool point
+/// (m), and whether the fingers close.
+struct GripPoint {
+    q: Joints,
+    target_m: nalgebra::Vector3<f64>,
+    close: bool,
 }
 
 /// The verdict of [`verify`] on what the camera and the encoders saw (`obs`, oldest first) for a
 /// plan ending on `last_q` at `target` (m), the arm's `joint` believed stuck at `angle` (rad),
-/// the encoders reading `end_reading` (rad) at the end.
+/// the encoders reading `end_reading` (rad) at the end, gripping and releasing at `grips`.
+#[allow(clippy::too_many_arguments)]
 fn judge(
     robot: &vlink_engine::Robot,
     cell: &Cell,
@@ -186,6 +207,7 @@ fn judge(
     (last_q, target): (&Joints, &nalgebra::Vector3<f64>),
     end_reading: &Joints,
     obs: &[vlink_vision::pipeline::Observed],
+    grips: &[GripPoint],
 ) -> Value {
     // The joints as the pipeline believes them: the readings, the broken joint at its angle.
     let believed =
@@ -251,12 +273,40 @@ fn judge(
         .map(|(_, p)| (p - target).norm() * 1e3)
         .collect();
     let end_camera = (!end_camera_mm.is_empty()).then(|| median(&mut end_camera_mm));
+    // At each grip and release: the frames at rest there (the arm holds still while the fingers
+    // move), and the tool by the camera in those that showed the tag, against the pick or place
+    // point.
+    let mut grip_camera_mm = Vec::new();
+    let grip_rows: Vec<Value> = grips
+        .iter()
+        .map(|g| {
+            let at_rest = obs
+                .iter()
+                .filter(|o| healthy_deviation(&o.q_reading, &g.q, joint) < 2e-3)
+                .count();
+            let mut mm: Vec<f64> = seen
+                .iter()
+                .filter(|(reading, _)| healthy_deviation(reading, &g.q, joint) < 2e-3)
+                .map(|(_, p)| (p - g.target_m).norm() * 1e3)
+                .collect();
+            let camera_frames = mm.len();
+            let camera_mm = (camera_frames >= MIN_TAG_FRAMES).then(|| median(&mut mm));
+            let at = if g.close { "grip" } else { "release" };
+            if let Some(e) = camera_mm {
+                grip_camera_mm.push((at, e));
+            }
+            json!({"at": at, "target_m": [g.target_m.x, g.target_m.y, g.target_m.z],
+                   "frames_at_rest": at_rest, "camera_frames": camera_frames,
+                   "camera_error_mm": camera_mm})
+        })
+        .collect();
     let figures = Figures {
         median_px,
         median_tool_mm,
         end_dev_rad,
         end_model_mm,
         end_camera_mm: end_camera,
+        grip_camera_mm: grip_camera_mm.clone(),
     };
     let reason = refusal(&figures);
     json!({"verified": reason.is_none(), "frames": px.len(), "pose_frames": tool_mm.len(), "frames_total": obs.len(),
@@ -264,10 +314,12 @@ fn judge(
            "tool_vs_model_mm": median_tool_mm, "tool_vs_model_max_mm": max_tool_mm,
            "end_joint_error_deg": end_dev_rad.to_degrees(), "end_error_mm": end_model_mm,
            "end_camera_error_mm": end_camera, "end_camera_frames": end_camera_mm.len(),
+           "grips": grip_rows, "grips_seen": grip_camera_mm.len(),
            "tolerance_mm": TOOL_TOLERANCE_MM, "target_m": [target.x, target.y, target.z], "reason": reason})
 }
 
 /// What [`judge`] measured.
+#[derive(Clone)]
 struct Figures {
     /// The tag against the model, px (median over the frames).
     median_px: f64,
@@ -279,6 +331,9 @@ struct Figures {
     end_model_mm: f64,
     /// The tool by the camera at rest at the end against that target, mm (None: not seen).
     end_camera_mm: Option<f64>,
+    /// At each grip or release the camera saw (the tag in enough frames at rest there): which,
+    /// and the tool by the camera against the pick or place point, mm (median).
+    grip_camera_mm: Vec<(&'static str, f64)>,
 }
 
 /// `x < limit`, false when `x` is not a number.
@@ -316,10 +371,16 @@ fn refusal(f: &Figures) -> Option<String> {
             f.end_model_mm
         ));
     }
-    match f.end_camera_mm {
-        Some(e) if !at_most(e, TOOL_TOLERANCE_MM) => Some(format!("at the end the camera puts the tool {e:.1} mm from the plan's last waypoint (tolerance {TOOL_TOLERANCE_MM} mm)")),
-        _ => None,
+    if let Some(e) = f.end_camera_mm.filter(|&e| !at_most(e, TOOL_TOLERANCE_MM)) {
+        return Some(format!("at the end the camera puts the tool {e:.1} mm from the plan's last waypoint (tolerance {TOOL_TOLERANCE_MM} mm)"));
     }
+    f.grip_camera_mm
+        .iter()
+        .find(|(_, e)| !at_most(*e, TOOL_TOLERANCE_MM))
+        .map(|(at, e)| {
+            let point = if *at == "grip" { "pick" } else { "place" };
+            format!("at the {at} the camera puts the tool {e:.1} mm from the {point} point (tolerance {TOOL_TOLERANCE_MM} mm)")
+        })
 }
 
 /// How far the camera may put the tool from where the model does (and, when it sees the end,
@@ -407,6 +468,7 @@ mod tests {
             (&plan_end, &target),
             end_reading,
             obs,
+            &[],
         )
     }
 
@@ -434,49 +496,64 @@ mod tests {
             end_dev_rad: 1e-4,
             end_model_mm: 0.2,
             end_camera_mm: Some(3.0),
+            grip_camera_mm: vec![("grip", 2.0), ("release", 4.0)],
         };
         assert_eq!(refusal(&good), None);
         assert_eq!(
             refusal(&Figures {
                 end_camera_mm: None,
-                ..good
+                ..good.clone()
             }),
             None,
             "the camera need not see the end"
         );
-        let cases: [(Figures, &str); 5] = [
+        let cases: [(Figures, &str); 7] = [
+            (
+                Figures {
+                    grip_camera_mm: vec![("grip", 10.5)],
+                    ..good.clone()
+                },
+                "at the grip the camera puts the tool 10.5 mm from the pick point",
+            ),
+            (
+                Figures {
+                    grip_camera_mm: vec![("grip", 1.0), ("release", f64::NAN)],
+                    ..good.clone()
+                },
+                "at the release the camera puts the tool",
+            ),
             (
                 Figures {
                     median_px: 3.0,
-                    ..good
+                    ..good.clone()
                 },
                 "px",
             ),
             (
                 Figures {
                     median_tool_mm: 10.5,
-                    ..good
+                    ..good.clone()
                 },
                 "from where the model does",
             ),
             (
                 Figures {
                     end_dev_rad: 2e-3,
-                    ..good
+                    ..good.clone()
                 },
                 "deg from the plan's last waypoint",
             ),
             (
                 Figures {
                     end_model_mm: 1.2,
-                    ..good
+                    ..good.clone()
                 },
                 "mm from the plan's last waypoint",
             ),
             (
                 Figures {
                     end_camera_mm: Some(10.5),
-                    ..good
+                    ..good.clone()
                 },
                 "the camera puts the tool",
             ),
@@ -488,27 +565,84 @@ mod tests {
         for nan in [
             Figures {
                 median_px: f64::NAN,
-                ..good
+                ..good.clone()
             },
             Figures {
                 median_tool_mm: f64::NAN,
-                ..good
+                ..good.clone()
             },
             Figures {
                 end_dev_rad: f64::NAN,
-                ..good
+                ..good.clone()
             },
             Figures {
                 end_model_mm: f64::NAN,
-                ..good
+                ..good.clone()
             },
             Figures {
                 end_camera_mm: Some(f64::NAN),
-                ..good
+                ..good.clone()
             },
         ] {
             assert!(refusal(&nan).is_some());
         }
+    }
+
+    #[test]
+    fn the_camera_judges_a_grip_it_saw_at_rest_and_says_so_of_one_it_did_not() {
+        let (robot, cell, end, obs) = seen(200.0, 10);
+        let mut plan_end = end;
+        plan_end[3] = 200f64.to_radians();
+        let at_end = robot.fk(&plan_end).translation.vector;
+        let judge_with = |grips: &[GripPoint]| {
+            judge(
+                &robot,
+                &cell,
+                JointNo::new(4).expect("joint 4"),
+                200f64.to_radians(),
+                (&plan_end, &at_end),
+                &last_reading(&obs),
+                &obs,
+                grips,
+            )
+        };
+        // The release at the end's hold, where the camera sees the tag at rest: verified by it.
+        let v = judge_with(&[GripPoint {
+            q: plan_end,
+            target_m: at_end,
+            close: false,
+        }]);
+        assert_eq!(v["verified"], true, "{v}");
+        assert_eq!(v["grips_seen"], 1, "{v}");
+        let row = &v["grips"][0];
+        assert_eq!(row["at"], "release", "{v}");
+        assert!(row["camera_frames"].as_u64().expect("n") >= 10, "{v}");
+        assert!(row["camera_error_mm"].as_f64().expect("mm") < 0.01, "{v}");
+        // The same hold, the plan's place point 15 mm away: the camera refuses it.
+        let v = judge_with(&[GripPoint {
+            q: plan_end,
+            target_m: at_end + nalgebra::Vector3::new(0.015, 0.0, 0.0),
+            close: false,
+        }]);
+        assert_eq!(v["verified"], false, "{v}");
+        assert!(
+            v["reason"]
+                .as_str()
+                .unwrap_or("")
+                .contains("at the release the camera puts the tool 15.0 mm from the place point"),
+            "{v}"
+        );
+        // A grip where the arm never held: no frames at rest, not seen, said so.
+        let mut elsewhere = plan_end;
+        elsewhere[0] += 0.2;
+        let v = judge_with(&[GripPoint {
+            q: elsewhere,
+            target_m: at_end,
+            close: true,
+        }]);
+        assert_eq!(v["grips_seen"], 0, "{v}");
+        assert_eq!(v["grips"][0]["frames_at_rest"], 0, "{v}");
+        assert!(v["grips"][0]["camera_error_mm"].is_null(), "{v}");
     }
 
     #[test]

@@ -952,10 +952,12 @@ mod tests {
                 GripStep {
                     waypoint: 2,
                     close: true,
+                    target_m: [0.0; 3],
                 },
                 GripStep {
                     waypoint: 5,
                     close: false,
+                    target_m: [0.0; 3],
                 },
             ],
         }
@@ -1021,6 +1023,7 @@ mod tests {
             grips: vec![GripStep {
                 waypoint: 0,
                 close: true,
+                target_m: [0.0; 3],
             }],
         };
         let s: Vec<Stage> = stages(&m).into();
@@ -1036,6 +1039,7 @@ mod tests {
             grips: vec![GripStep {
                 waypoint: 1,
                 close: false,
+                target_m: [0.0; 3],
             }],
         };
         let s: Vec<Stage> = stages(&m).into();

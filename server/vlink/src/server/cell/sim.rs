@@ -403,10 +403,12 @@ mod tests {
                 GripStep {
                     waypoint: 1,
                     close: true,
+                    target_m: [0.0; 3],
                 },
                 GripStep {
                     waypoint: 3,
                     close: false,
+                    target_m: [0.0; 3],
                 },
             ],
         };
