@@ -175,41 +175,61 @@ where
     close(tx, end).await;
 }
 
-/// Two state documents are at least this far apart (a driver at up to 100 Hz has every joint
-/// state sent as it comes; a faster one, the newest every 10 ms).
+/// Two state documents are at least this far apart, unless the second brings a new reading
+/// from the arm's driver (those are sent as they come).
 pub const STATE_MIN_GAP: Duration = Duration::from_millis(10);
 /// And at most this far: the workflow's changes (and a quiet arm) are sent at 25 Hz.
 pub const STATE_MAX_GAP: Duration = Duration::from_millis(40);
 
-/// The state document as each joint state comes from the arm (at most every
-/// [`STATE_MIN_GAP`]), and every [`STATE_MAX_GAP`] when the arm says nothing.
+/// Waits until the next state document is due after one sent at `last` with the driver's stamp
+/// `last_stamp`: at once for a new driver reading; for any other change of the arm's state
+/// (its progress, the simulated arm's 100 Hz), not before [`STATE_MIN_GAP`]; at the latest at
+/// [`STATE_MAX_GAP`].
+async fn next_due(
+    arm: &mut tokio::sync::watch::Receiver<super::rig::JointState>,
+    last: Instant,
+    last_stamp: Option<f64>,
+) {
+    let mut changed = arm.has_changed().unwrap_or(false);
+    loop {
+        if changed {
+            let stamp = arm.borrow().driver_stamp_unix;
+            if (stamp.is_some() && stamp != last_stamp) || last.elapsed() >= STATE_MIN_GAP {
+                return;
+            }
+            tokio::select! {
+                _ = tokio::time::sleep_until((last + STATE_MIN_GAP).into()) => return,
+                r = arm.changed() => if r.is_err() { return },
+            }
+            continue;
+        }
+        match tokio::time::timeout_at((last + STATE_MAX_GAP).into(), arm.changed()).await {
+            Err(_) => return,
+            Ok(Err(_)) => {
+                // The arm's thread ended: a document every maximum gap still tells the workflow.
+                tokio::time::sleep(STATE_MAX_GAP).await;
+                return;
+            }
+            Ok(Ok(())) => changed = true,
+        }
+    }
+}
+
+/// The state document as each joint state comes from the arm (see [`next_due`]).
 async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
     let arm = state.cell.arm.state();
     let st = state.clone();
     let source = futures_util::stream::unfold(
-        (arm, None::<Instant>, st),
+        (arm, None::<(Instant, Option<f64>)>, st),
         |(mut arm, last, st)| async move {
-            if let Some(last) = last {
-                // Not before the minimum gap; a joint state in it is sent at its end.
-                tokio::time::sleep_until((last + STATE_MIN_GAP).into()).await;
+            if let Some((at, stamp)) = last {
+                next_due(&mut arm, at, stamp).await;
             }
-            let waited = match last {
-                Some(_) if arm.has_changed().unwrap_or(false) => Ok(Ok(())),
-                Some(last) => {
-                    let left = STATE_MAX_GAP.saturating_sub(last.elapsed());
-                    tokio::time::timeout(left, arm.changed()).await
-                }
-                None => Ok(Ok(())),
-            };
-            if let Ok(Err(_)) = waited {
-                // The arm's thread ended: a document every maximum gap still tells the workflow.
-                tokio::time::sleep(STATE_MAX_GAP).await;
-            }
-            arm.borrow_and_update();
+            let stamp = arm.borrow_and_update().driver_stamp_unix;
             let text = serde_json::to_string(&super::api::state_doc(&st)).unwrap_or_default();
             Some((
                 vec![Message::Text(text.into())],
-                (arm, Some(Instant::now()), st),
+                (arm, Some((Instant::now(), stamp)), st),
             ))
         },
     );

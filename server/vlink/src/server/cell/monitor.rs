@@ -95,31 +95,44 @@ pub fn deviation(
     tol: &Tolerance,
 ) -> (usize, f64) {
     let mut best = [f64::INFINITY; N_JOINTS];
-    // The window's waypoints and its two ends.
+    // The path over the window: its two ends and the waypoints between (times rise: found by
+    // bisection, not by a scan of a plan of thousands of waypoints at every joint state).
     let (lo, hi) = (t - tol.lag_secs, t + tol.lead_secs);
-    let mut probe = |q: Joints| {
-        for i in 0..N_JOINTS {
-            let d = (nearest_turn(reading[i], q[i]) - q[i]).abs();
-            best[i] = best[i].min(d);
-        }
-    };
-    for end in [lo, hi] {
-        if let Some(q) = reference_at(times, qs, end) {
-            probe(q);
-        }
-    }
-    // The waypoints inside the window (times rise: found by bisection, not by a scan of a plan
-    // of thousands of waypoints at every joint state).
     let (first, last) = (
         times.partition_point(|&x| x < lo),
         times.partition_point(|&x| x <= hi),
     );
-    for q in qs.iter().take(last).skip(first) {
-        probe(*q);
+    let mut path: Vec<Joints> = Vec::with_capacity(last.saturating_sub(first) + 2);
+    path.extend(reference_at(times, qs, lo));
+    path.extend(qs.iter().take(last).skip(first).copied());
+    path.extend(reference_at(times, qs, hi));
+    // Joint by joint, the distance to the path: between two of its points a joint sweeps the
+    // interval between its two values (the path is straight there), so a reading anywhere on a
+    // long segment is on the path, however sparse the plan's waypoints.
+    let mut probe = |a: &Joints, b: &Joints| {
+        for i in 0..N_JOINTS {
+            let r = nearest_turn(reading[i], a[i]);
+            let (low, high) = (a[i].min(b[i]), a[i].max(b[i]));
+            let d = if !r.is_finite() {
+                f64::INFINITY
+            } else if r < low {
+                low - r
+            } else if r > high {
+                r - high
+            } else {
+                0.0
+            };
+            best[i] = best[i].min(d);
+        }
+    };
+    match path.as_slice() {
+        [one] => probe(one, one),
+        many => {
+            for pair in many.windows(2) {
+                probe(&pair[0], &pair[1]);
+            }
+        }
     }
-    // Between waypoints the path is straight: the distance to each segment within the window
-    // is at most the distance to its ends, which are probed; dense plans (5 mm steps) make that
-    // bound tight.
     (0..N_JOINTS)
         .map(|i| (i, best[i]))
         .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a })
@@ -250,6 +263,37 @@ mod tests {
             .map(|b| b.to_string())
             .unwrap_or_default()
             .contains("joint"));
+    }
+
+    #[test]
+    fn a_reading_on_a_long_segment_between_sparse_waypoints_is_on_the_path() {
+        // Two waypoints 10 s apart (a calibration run's leg): joint 6 sweeps 0 to 1 rad. At
+        // 5 s the arm, 1 s behind, reads 0.4: on the path (the old watch probed only the
+        // window's ends, 0.3 and 0.52, and called it 0.1 rad off).
+        let w = Watch::new(
+            vec![0.0, 10.0],
+            vec![[0.0; N_JOINTS], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]],
+            Tolerance::default(),
+        );
+        let mut q = [0.0; N_JOINTS];
+        q[5] = 0.4;
+        assert_eq!(w.reading(5.0, &q), None);
+        // Off the path on another joint, or beyond the window on this one, it is a breach.
+        q[4] = 0.1;
+        assert!(matches!(
+            w.reading(5.0, &q),
+            Some(Breach::Deviation { joint: 4, .. })
+        ));
+        q[4] = 0.0;
+        q[5] = 0.6;
+        match w.reading(5.0, &q) {
+            Some(Breach::Deviation {
+                joint: 5,
+                deviation_rad,
+                ..
+            }) => assert!((deviation_rad - 0.08).abs() < 1e-9, "{deviation_rad}"),
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]
