@@ -130,7 +130,8 @@ pub fn average(ts: &[Isometry3<f64>]) -> Isometry3<f64> {
 }
 
 /// A prior on the intrinsics for the joint refinement: the nominal values and their standard
-/// deviations (px). Distortion stays at its nominal value.
+/// deviations. The refinement weighs it against the corner pixels' own noise, which it estimates
+/// from its residuals (see [`refine`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IntrinsicsPrior {
     /// Nominal intrinsics.
@@ -141,6 +142,8 @@ pub struct IntrinsicsPrior {
     pub center_sigma_px: f64,
     /// Standard deviation of the radial coefficients k1 and k2 (0: keep them nominal).
     pub radial_sigma: f64,
+    /// Standard deviation of the tangential coefficients p1 and p2 (0: keep them nominal).
+    pub tangential_sigma: f64,
 }
 
 fn exp6(v: &[f64]) -> Isometry3<f64> {
@@ -199,14 +202,29 @@ pub struct Refined {
     pub rms_px: f64,
     /// Iterations used.
     pub iterations: usize,
+    /// The corners' noise the pixels were weighed by, px (estimated from the residuals with a
+    /// prior; 1 without one, where it changes nothing).
+    pub pixel_sigma_px: f64,
     /// Its uncertainty, from the final Jacobian and the pixel residuals.
     pub uncertainty: Uncertainty,
 }
 
+/// The smallest corner noise the refinement assumes, px: detections are never better than this,
+/// and exact (synthetic) pixels must not make the prior weightless.
+pub const MIN_PIXEL_SIGMA_PX: f64 = 0.01;
+
 /// Refines `init` by Levenberg-Marquardt on every sample's corner pixels: both transforms (12
 /// parameters, as corrections on the left of each), and with a prior the four pinhole
-/// intrinsics and optionally k1, k2 too (a MAP estimate). Pixel residuals make the metres and the radians commensurate
-/// by what the camera actually measures, which the closed-form solvers cannot.
+/// intrinsics, optionally k1, k2 and p1, p2 too (a MAP estimate). Pixel residuals make the metres
+/// and the radians commensurate by what the camera actually measures, which the closed-form
+/// solvers cannot.
+///
+/// With a prior, the pixels are weighed by their noise, estimated from the residuals (pass after
+/// pass, each from the last one's answer, until it settles): the prior's standard deviations are
+/// in pixels or coefficients, the pixels' residuals in units of that noise. Weighing the pixels as
+/// if they had 1 px of noise, when averaged corners have a few hundredths, let the prior hold the
+/// principal point and the distortion near their nominal values and the camera's rotation took
+/// up the difference (0.1-0.2 deg in the simulated cell).
 pub fn refine(
     robot: &Robot,
     samples: &[Sample],
@@ -216,131 +234,172 @@ pub fn refine(
     prior: Option<&IntrinsicsPrior>,
 ) -> Refined {
     let radial = prior.is_some_and(|p| p.radial_sigma > 0.0);
-    let n_params = match (prior.is_some(), radial) {
-        (false, _) => 12,
-        (true, false) => 16,
-        (true, true) => 18,
-    };
+    let tangential = prior.is_some_and(|p| p.tangential_sigma > 0.0);
+    // Parameters: 12 for the transforms, then fx, fy, cx, cy, then k1, k2, then p1, p2.
+    let pinhole = prior.is_some().then_some(12);
+    let radial_at = radial.then_some(16);
+    let tangential_at = tangential.then_some(if radial { 18 } else { 16 });
+    let n_params = 12
+        + 4 * usize::from(prior.is_some())
+        + 2 * usize::from(radial)
+        + 2 * usize::from(tangential);
+    let n_px = samples.len() * 8;
     let build = |p: &DVector<f64>| -> (HandEye, Intrinsics) {
         let he = HandEye {
             base_from_camera: exp6(&p.as_slice()[0..6]) * init.base_from_camera,
             tool_from_tag: init.tool_from_tag * exp6(&p.as_slice()[6..12]),
         };
         let mut kk = *k;
-        if prior.is_some() {
-            kk.fx += p[12];
-            kk.fy += p[13];
-            kk.cx += p[14];
-            kk.cy += p[15];
+        if let Some(i) = pinhole {
+            kk.fx += p[i];
+            kk.fy += p[i + 1];
+            kk.cx += p[i + 2];
+            kk.cy += p[i + 3];
         }
-        if radial {
-            kk.dist[0] += p[16];
-            kk.dist[1] += p[17];
+        if let Some(i) = radial_at {
+            kk.dist[0] += p[i];
+            kk.dist[1] += p[i + 1];
+        }
+        if let Some(i) = tangential_at {
+            kk.dist[2] += p[i];
+            kk.dist[3] += p[i + 1];
         }
         (he, kk)
     };
-    let residual = |p: &DVector<f64>| -> DVector<f64> {
+    // Pixel residuals in units of `pixel_sigma_px`, then the prior's in units of its sigmas.
+    let residual = |p: &DVector<f64>, pixel_sigma_px: f64| -> DVector<f64> {
         let (he, kk) = build(p);
-        let extra = n_params - 12;
-        let mut r = DVector::zeros(samples.len() * 8 + extra);
+        let mut r = DVector::zeros(n_px + n_params - 12);
         for (i, s) in samples.iter().enumerate() {
             let predicted = he.camera_from_tag(robot, &s.q);
             match project_tag(&kk, &predicted, tag_size_m) {
                 Some(px) => {
                     for c in 0..4 {
-                        r[i * 8 + 2 * c] = px[c].x - s.corners_px[c].x;
-                        r[i * 8 + 2 * c + 1] = px[c].y - s.corners_px[c].y;
+                        r[i * 8 + 2 * c] = (px[c].x - s.corners_px[c].x) / pixel_sigma_px;
+                        r[i * 8 + 2 * c + 1] = (px[c].y - s.corners_px[c].y) / pixel_sigma_px;
                     }
                 }
                 None => {
                     for c in 0..8 {
-                        r[i * 8 + c] = 1e3;
+                        r[i * 8 + c] = 1e3 / pixel_sigma_px;
                     }
                 }
             }
         }
         if let Some(pr) = prior {
-            let base = samples.len() * 8;
-            r[base] = (kk.fx - pr.nominal.fx) / pr.focal_sigma_px;
-            r[base + 1] = (kk.fy - pr.nominal.fy) / pr.focal_sigma_px;
-            r[base + 2] = (kk.cx - pr.nominal.cx) / pr.center_sigma_px;
-            r[base + 3] = (kk.cy - pr.nominal.cy) / pr.center_sigma_px;
+            let mut at = n_px;
+            let mut push = |v: f64| {
+                r[at] = v;
+                at += 1;
+            };
+            push((kk.fx - pr.nominal.fx) / pr.focal_sigma_px);
+            push((kk.fy - pr.nominal.fy) / pr.focal_sigma_px);
+            push((kk.cx - pr.nominal.cx) / pr.center_sigma_px);
+            push((kk.cy - pr.nominal.cy) / pr.center_sigma_px);
             if radial {
-                r[base + 4] = (kk.dist[0] - pr.nominal.dist[0]) / pr.radial_sigma;
-                r[base + 5] = (kk.dist[1] - pr.nominal.dist[1]) / pr.radial_sigma;
+                push((kk.dist[0] - pr.nominal.dist[0]) / pr.radial_sigma);
+                push((kk.dist[1] - pr.nominal.dist[1]) / pr.radial_sigma);
+            }
+            if tangential {
+                push((kk.dist[2] - pr.nominal.dist[2]) / pr.tangential_sigma);
+                push((kk.dist[3] - pr.nominal.dist[3]) / pr.tangential_sigma);
             }
         }
         r
     };
-    // Forward differences: 1e-7 for the transforms (rad, m) and k1, k2; 1e-4 px for fx..cy.
-    let jacobian = |p: &DVector<f64>, r: &DVector<f64>| -> DMatrix<f64> {
+    // Forward differences: 1e-4 px for fx..cy; 1e-7 for the rest (rad, m, coefficients).
+    let jacobian = |p: &DVector<f64>, r: &DVector<f64>, sigma: f64| -> DMatrix<f64> {
         let mut jac = DMatrix::zeros(r.len(), n_params);
         for c in 0..n_params {
-            let h = if (12..16).contains(&c) { 1e-4 } else { 1e-7 };
+            let h = if pinhole.is_some_and(|i| (i..i + 4).contains(&c)) {
+                1e-4
+            } else {
+                1e-7
+            };
             let mut pp = p.clone();
             pp[c] += h;
-            jac.set_column(c, &((residual(&pp) - r) / h));
+            jac.set_column(c, &((residual(&pp, sigma) - r) / h));
         }
         jac
     };
+    let pixels_sq = |r: &DVector<f64>, sigma: f64| -> f64 {
+        r.iter().take(n_px).map(|v| v * v).sum::<f64>() * sigma * sigma
+    };
+    let dof = (n_px as f64 - n_params as f64).max(1.0);
     let mut p = DVector::zeros(n_params);
-    let mut r = residual(&p);
-    let mut cost = r.norm_squared();
-    let mut lambda = 1e-3;
+    let mut sigma = 1.0;
     let mut iterations = 0;
-    for _ in 0..50 {
-        iterations += 1;
-        let jac = jacobian(&p, &r);
-        let jtj = jac.transpose() * &jac;
-        let g = jac.transpose() * &r;
-        let mut improved = false;
-        for _ in 0..8 {
-            let mut a = jtj.clone();
-            for d in 0..n_params {
-                a[(d, d)] += lambda * (jtj[(d, d)] + 1e-9);
-            }
-            let Some(step) = a.cholesky().map(|c| c.solve(&(-&g))) else {
+    // Without a prior the weight changes nothing: one pass.
+    let passes = if prior.is_some() { 6 } else { 1 };
+    for _ in 0..passes {
+        let mut r = residual(&p, sigma);
+        let mut cost = r.norm_squared();
+        let mut lambda = 1e-3;
+        for _ in 0..50 {
+            iterations += 1;
+            let jac = jacobian(&p, &r, sigma);
+            let jtj = jac.transpose() * &jac;
+            let g = jac.transpose() * &r;
+            let mut improved = false;
+            for _ in 0..8 {
+                let mut a = jtj.clone();
+                for d in 0..n_params {
+                    a[(d, d)] += lambda * (jtj[(d, d)] + 1e-9);
+                }
+                let Some(step) = a.cholesky().map(|c| c.solve(&(-&g))) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let p_try = &p + &step;
+                let r_try = residual(&p_try, sigma);
+                let cost_try = r_try.norm_squared();
+                if cost_try < cost {
+                    let rel = (cost - cost_try) / cost.max(1e-300);
+                    p = p_try;
+                    r = r_try;
+                    cost = cost_try;
+                    lambda = (lambda * 0.3).max(1e-12);
+                    improved = rel > 1e-12;
+                    break;
+                }
                 lambda *= 10.0;
-                continue;
-            };
-            let p_try = &p + &step;
-            let r_try = residual(&p_try);
-            let cost_try = r_try.norm_squared();
-            if cost_try < cost {
-                let rel = (cost - cost_try) / cost.max(1e-300);
-                p = p_try;
-                r = r_try;
-                cost = cost_try;
-                lambda = (lambda * 0.3).max(1e-12);
-                improved = rel > 1e-12;
+            }
+            if !improved {
                 break;
             }
-            lambda *= 10.0;
         }
-        if !improved {
+        let estimated = (pixels_sq(&r, sigma) / dof).sqrt().max(MIN_PIXEL_SIGMA_PX);
+        let settled = (estimated / sigma - 1.0).abs() < 0.02;
+        if passes > 1 {
+            sigma = estimated;
+        }
+        if settled {
             break;
         }
     }
     let (hand_eye, intrinsics) = build(&p);
-    let n_px = (samples.len() * 8).max(1) as f64;
-    let px_sq: f64 = r.iter().take(samples.len() * 8).map(|v| v * v).sum();
-    // Covariance: sigma^2 (J^T J)^-1 at the solution, sigma^2 from the pixel residuals.
-    let jac = jacobian(&p, &r);
-    let dof = (n_px - n_params as f64).max(1.0);
-    let sigma2 = px_sq / dof;
+    let r = residual(&p, sigma);
+    let px_sq = pixels_sq(&r, sigma);
+    // Covariance: (J^T J)^-1 of the weighed residuals at the solution, scaled by the pixels'
+    // reduced chi-square (1 once the noise estimate has settled; sigma^2 (J^T J)^-1 without a
+    // prior). Of p1, p2 only their share in the others is kept: an [`Uncertainty`] has 18 entries.
+    let jac = jacobian(&p, &r, sigma);
+    let chi2 = px_sq / (sigma * sigma) / dof;
     let mut covariance = vec![0.0; CALIBRATION_PARAMS * CALIBRATION_PARAMS];
     if let Some(inv) = (jac.transpose() * &jac).try_inverse() {
-        for i in 0..n_params {
-            for j in 0..n_params {
-                covariance[i * CALIBRATION_PARAMS + j] = inv[(i, j)] * sigma2;
+        let kept = n_params.min(tangential_at.unwrap_or(n_params));
+        for i in 0..kept {
+            for j in 0..kept {
+                covariance[i * CALIBRATION_PARAMS + j] = inv[(i, j)] * chi2;
             }
         }
     }
     Refined {
         hand_eye,
         intrinsics,
-        rms_px: (px_sq / n_px).sqrt(),
+        rms_px: (px_sq / n_px.max(1) as f64).sqrt(),
         iterations,
+        pixel_sigma_px: sigma,
         uncertainty: Uncertainty { covariance },
     }
 }
@@ -444,10 +503,20 @@ pub fn tag_visible(
     }
 }
 
+/// How far apart two calibration poses are for [`choose_poses`]: the tool's rotation between
+/// them in units of [`SPREAD_ROTATION_RAD`] and the distance between the tag's centres in the
+/// image in units of [`SPREAD_IMAGE_PX`], combined as a Euclidean distance.
+pub const SPREAD_ROTATION_RAD: f64 = 0.35; // 20 deg
+/// See [`SPREAD_ROTATION_RAD`].
+pub const SPREAD_IMAGE_PX: f64 = 120.0;
+
 /// Chooses `n` calibration poses around `center` for good conditioning: each joint perturbed
 /// (up to 20 deg for joints 1-3, 45 deg for the wrist), kept when the nominal model sees the tag
 /// tilted 15-55 deg from frontal, within the joint limits and 5 cm above the table, then picked
-/// greedily to spread the tool's orientations (no near-duplicates).
+/// greedily, each the farthest from those chosen in the tool's orientation and in where the tag
+/// is in the image (no near-duplicates). The orientations pin the hand-eye rotation; the tag
+/// spread to the image's edges and corners tells the principal point and the distortion from the
+/// camera's rotation (they move the tag alike near the image's centre only).
 pub fn choose_poses(
     robot: &Robot,
     k: &Intrinsics,
@@ -459,10 +528,12 @@ pub fn choose_poses(
 ) -> Vec<Joints> {
     let mut rng = SplitMix64::new(seed);
     let spread: [f64; N_JOINTS] = [20f64, 20.0, 20.0, 45.0, 45.0, 45.0].map(f64::to_radians);
-    let mut candidates: Vec<Joints> = Vec::new();
+    // Each candidate with its tool orientation and its tag centre's pixel.
+    let mut candidates: Vec<(Joints, UnitQuaternion<f64>, Vector2<f64>)> = Vec::new();
     for _ in 0..4000 {
         let q: Joints = std::array::from_fn(|i| center[i] + rng.range(-spread[i], spread[i]));
-        if robot.check_joints(&q).is_err() || robot.fk(&q).translation.vector.z < 0.05 {
+        let tool = robot.fk(&q);
+        if robot.check_joints(&q).is_err() || tool.translation.vector.z < 0.05 {
             continue;
         }
         let ct = nominal.camera_from_tag(robot, &q);
@@ -474,31 +545,45 @@ pub fn choose_poses(
         if !(15f64.to_radians()..55f64.to_radians()).contains(&tilt) {
             continue;
         }
-        if tag_visible(robot, k, nominal, tag_size_m, &q, 40.0, 55f64.to_radians()) {
-            candidates.push(q);
+        if !tag_visible(robot, k, nominal, tag_size_m, &q, 40.0, 55f64.to_radians()) {
+            continue;
+        }
+        if let Some(px) = k.project(&ct.translation.vector) {
+            candidates.push((q, tool.rotation, px));
         }
     }
-    let mut chosen: Vec<Joints> = Vec::new();
+    let apart = |a: &(Joints, UnitQuaternion<f64>, Vector2<f64>),
+                 b: &(Joints, UnitQuaternion<f64>, Vector2<f64>)| {
+        let r = a.1.angle_to(&b.1) / SPREAD_ROTATION_RAD;
+        let i = (a.2 - b.2).norm() / SPREAD_IMAGE_PX;
+        (r * r + i * i).sqrt()
+    };
+    // The first: the candidate whose tag is farthest from the image's centre.
+    let middle = Vector2::new(k.cx, k.cy);
+    let mut chosen: Vec<(Joints, UnitQuaternion<f64>, Vector2<f64>)> = Vec::new();
+    let mut accepted: Vec<Joints> = Vec::new();
     while chosen.len() < n && !candidates.is_empty() {
-        // The candidate whose tool orientation is farthest from every chosen one.
         let mut best = (f64::NEG_INFINITY, 0usize);
         for (ci, c) in candidates.iter().enumerate() {
-            let tc = robot.fk(c);
-            let d = chosen
-                .iter()
-                .map(|s| tc.rotation.angle_to(&robot.fk(s).rotation))
-                .fold(f64::INFINITY, f64::min);
-            let d = if chosen.is_empty() { 0.0 } else { d };
+            let d = if chosen.is_empty() {
+                (c.2 - middle).norm()
+            } else {
+                chosen
+                    .iter()
+                    .map(|s| apart(c, s))
+                    .fold(f64::INFINITY, f64::min)
+            };
             if d > best.0 {
                 best = (d, ci);
             }
         }
-        let q = candidates.swap_remove(best.1);
-        if check_new_sample(robot, &chosen, &q).is_ok() {
-            chosen.push(q);
+        let c = candidates.swap_remove(best.1);
+        if check_new_sample(robot, &accepted, &c.0).is_ok() {
+            accepted.push(c.0);
+            chosen.push(c);
         }
     }
-    chosen
+    accepted
 }
 
 /// A 6-vector `[rotation vector; translation]` of the difference `a^-1 b`.

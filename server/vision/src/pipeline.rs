@@ -199,13 +199,14 @@ pub fn samples(observed: &[Observed]) -> Vec<Sample> {
 }
 
 /// The default prior on the intrinsics: 1 % of the focal length, 5 px for the principal point,
-/// 0.02 for k1 and k2 (what a checkerboard calibration of a webcam leaves).
+/// 0.02 for k1 and k2, 0.002 for p1 and p2 (what a checkerboard calibration of a webcam leaves).
 pub fn default_prior(nominal: &Intrinsics) -> IntrinsicsPrior {
     IntrinsicsPrior {
         nominal: *nominal,
         focal_sigma_px: 0.01 * nominal.fx,
         center_sigma_px: 5.0,
         radial_sigma: 0.02,
+        tangential_sigma: 0.002,
     }
 }
 
