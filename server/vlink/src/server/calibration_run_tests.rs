@@ -108,9 +108,11 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
         "calibration run: {poses} poses, {:.1} s of motion; camera {camera_mm:.3} mm, {camera_deg:.4} deg from the truth; rms {:.3} px",
         duration, found.rms_px
     );
-    assert!(camera_mm < 3.0, "camera {camera_mm:.3} mm from the truth");
+    // Issue 12's goal is 1 mm and 0.1 deg: 0.19-0.26 mm and 0.023-0.099 deg over four runs,
+    // too near 0.1 deg to assert it (docs/BENCHMARKS.md).
+    assert!(camera_mm < 1.0, "camera {camera_mm:.3} mm from the truth");
     assert!(
-        camera_deg < 0.5,
+        camera_deg < 0.15,
         "camera {camera_deg:.4} deg from the truth"
     );
     s.state.cell.shutdown();

@@ -23,6 +23,10 @@ use crate::server::rig::{
 /// While a plan runs, the simulated world runs at most this far (s of simulated time) ahead of
 /// the simulated camera's last frame.
 pub const MAX_UNSEEN_SIM_SECS: f64 = 0.25;
+/// The same while the plan holds the arm still (a calibration run's or a look's hold): the
+/// camera's frames there are the samples, and a real camera takes 30 a second; a time-scaled
+/// simulation would otherwise give a 1.5 s hold 2 frames after the settling ones.
+pub const MAX_UNSEEN_SIM_SECS_HOLDING: f64 = 0.1;
 
 pub enum Command {
     SetFault(Option<Fault>),
@@ -156,6 +160,8 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
             // The production cycle the line runs until something is wrong: a gentle motion about
             // the pose it stopped in, enough to expose a joint that does not follow.
             let mut cycle_centre = robot.home;
+            // Whether the last tick's command left the arm where it was (a plan's hold).
+            let mut holding = false;
             loop {
                 if arm_stop.load(Ordering::Acquire) {
                     break;
@@ -212,8 +218,12 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                 let camera_alive = camera_moved_at.elapsed() < Duration::from_secs(1);
                 if simulated_camera && camera_alive && executing.is_some() && !estopped {
                     let give_up = std::time::Instant::now() + Duration::from_secs(1);
-                    while t - f64::from_bits(arm_camera_t.load(Ordering::Acquire))
-                        > MAX_UNSEEN_SIM_SECS
+                    let unseen = if holding {
+                        MAX_UNSEEN_SIM_SECS_HOLDING
+                    } else {
+                        MAX_UNSEEN_SIM_SECS
+                    };
+                    while t - f64::from_bits(arm_camera_t.load(Ordering::Acquire)) > unseen
                         && std::time::Instant::now() < give_up
                         && cmd_rx.is_empty()
                     {
@@ -222,6 +232,7 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                 }
                 t += dt;
                 let mut progress = None;
+                let q_before = q_cmd;
                 if estopped {
                     // Hold.
                 } else if let Some((id, times, qs, t0)) = &executing {
@@ -253,6 +264,7 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                                 * (2.0 * std::f64::consts::PI * 0.25 * t + i as f64).sin();
                     }
                 }
+                holding = executing.is_some() && q_cmd == q_before;
                 // The true joints: healthy ones follow their commands; a locked one stays.
                 let mut q_true = q_cmd;
                 if let Some(Fault {
