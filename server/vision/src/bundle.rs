@@ -78,6 +78,10 @@ pub struct RefinedIntrinsics {
     pub cx: f64,
     /// px.
     pub cy: f64,
+    /// Distortion `[k1, k2, p1, p2, k3]` as refined (absent in files written before it was kept:
+    /// then the nominal one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dist: Option<[f64; 5]>,
 }
 
 /// `handeye.json`.
@@ -149,6 +153,7 @@ impl HandEyeFile {
                 fy: k.fy,
                 cx: k.cx,
                 cy: k.cy,
+                dist: Some(k.dist),
             }),
         }
     }
@@ -200,7 +205,8 @@ impl HandEyeFile {
             })
     }
 
-    /// The intrinsics to use with it: the nominal ones with the refined pinhole values applied.
+    /// The intrinsics to use with it: the nominal ones with the refined values applied (the
+    /// pinhole's, and the distortion when the file keeps it).
     pub fn intrinsics(&self, nominal: &Intrinsics) -> Intrinsics {
         match self.intrinsics {
             Some(r) => Intrinsics {
@@ -208,6 +214,10 @@ impl HandEyeFile {
                 fy: r.fy,
                 cx: r.cx,
                 cy: r.cy,
+                dist: r
+                    .dist
+                    .filter(|d| d.iter().all(|v| v.is_finite()))
+                    .unwrap_or(nominal.dist),
                 ..*nominal
             },
             None => *nominal,
@@ -384,5 +394,58 @@ impl BundleWriter {
             path: self.dir.join("samples.jsonl").to_string_lossy().into(),
             detail: e.to_string(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn refined() -> Intrinsics {
+        Intrinsics {
+            width: 640,
+            height: 480,
+            fx: 601.5,
+            fy: 599.0,
+            cx: 322.0,
+            cy: 238.5,
+            dist: [-0.045, 0.07, 0.0004, -0.0003, 0.0],
+        }
+    }
+
+    #[test]
+    fn a_calibration_read_back_keeps_its_refined_distortion_and_an_older_file_the_nominal() {
+        let nominal = Intrinsics {
+            fx: 600.0,
+            fy: 600.0,
+            cx: 320.0,
+            cy: 240.0,
+            dist: [-0.04, 0.06, 0.0, 0.0, 0.0],
+            ..refined()
+        };
+        let he = HandEye {
+            base_from_camera: Isometry3::translation(0.1, -0.2, 0.5),
+            tool_from_tag: Isometry3::translation(0.0, 0.0, 0.1),
+        };
+        let dir = std::env::temp_dir().join(format!("vlink-handeye-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("handeye.json");
+        HandEyeFile::new(&he, Some("park".into()), Some(&refined()), None)
+            .write(&path)
+            .expect("written");
+        let back = HandEyeFile::read(&path).expect("read");
+        assert_eq!(back.intrinsics(&nominal), refined());
+        // A file from before the distortion was kept: the pinhole refined, the nominal distortion.
+        let mut old: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("text")).expect("json");
+        old["intrinsics"]
+            .as_object_mut()
+            .expect("intrinsics")
+            .remove("dist");
+        let old: HandEyeFile = serde_json::from_value(old).expect("an older file");
+        let k = old.intrinsics(&nominal);
+        assert_eq!((k.fx, k.cy), (601.5, 238.5));
+        assert_eq!(k.dist, nominal.dist);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
