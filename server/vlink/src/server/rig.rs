@@ -130,7 +130,7 @@ impl Motion {
         }
         let mut after = None;
         for g in &self.grips {
-            let next = g.waypoint + 1;
+            let next = g.waypoint.saturating_add(1);
             if next >= self.qs.len() || after.is_some_and(|a| g.waypoint <= a) {
                 return Some(format!(
                     "a gripper step at waypoint {} is not inside the motion in order",

@@ -379,6 +379,15 @@ enum Goal_ {
     Fingers { goal: FingerGoal, close: bool },
 }
 
+impl Goal_ {
+    async fn cancel(&self) {
+        let _ = match self {
+            Self::Move(g) => g.cancel().await,
+            Self::Fingers { goal, .. } => goal.cancel().await,
+        };
+    }
+}
+
 /// Where a part sits in its plan, for the progress: its start, its length, the plan's.
 #[derive(Clone, Copy)]
 struct Place {
@@ -420,8 +429,9 @@ struct Pending {
 
 /// What the link's slow calls, made in tasks of their own, answer.
 enum Answer {
-    Goal(Result<TrajectoryGoal, vlink_ros1::LinkError>),
-    Fingers(Result<FingerGoal, vlink_ros1::LinkError>, bool),
+    /// A goal on the wire, or why not; `what` it was, for the refusal ("it", "the end's
+    /// touch-up", "the fingers' closing").
+    Goal(Result<Goal_, vlink_ros1::LinkError>, &'static str),
     Started(
         Result<String, vlink_ros1::LinkError>,
         std::sync::mpsc::Sender<Result<(), RigError>>,
@@ -473,34 +483,38 @@ async fn drive(
     let mut suspected: Option<JointNo> = None;
     let mut last_sample_at: Option<Instant> = None;
     let mut was_connected = false;
-    // Hands a goal to the link in a task of its own (the answer comes as `Answer::Goal`).
-    let send_goal = |epoch: u64, times: &[f64], qs: &[Joints]| {
+    // Hands a trajectory goal to the link in a task of its own (the answer comes as
+    // `Answer::Goal`).
+    let send_goal = |epoch: u64, times: &[f64], qs: &[Joints], what: &'static str| {
         let (link, tx) = (link.clone(), answer_tx.clone());
         let times = times.to_vec();
         let positions: Vec<Vec<f64>> = qs.iter().map(|q| q.to_vec()).collect();
         tokio::spawn(async move {
             let r = link.execute(epoch, &times, &positions, None).await;
-            let _ = tx.send(Answer::Goal(r));
+            let _ = tx.send(Answer::Goal(r.map(Goal_::Move), what));
         });
     };
-    // Hands a finger goal to the link likewise (its answer: `Answer::Fingers`).
+    // And a finger goal, likewise.
     let send_fingers = |epoch: u64, close: bool| {
         let (link, tx) = (link.clone(), answer_tx.clone());
         tokio::spawn(async move {
-            let units = if close {
-                FINGERS_CLOSED_UNITS
+            let (units, what) = if close {
+                (FINGERS_CLOSED_UNITS, "the fingers' closing")
             } else {
-                FINGERS_OPEN_UNITS
+                (FINGERS_OPEN_UNITS, "the fingers' opening")
             };
             let r = link.grip(epoch, units).await;
-            let _ = tx.send(Answer::Fingers(r, close));
+            let _ = tx.send(Answer::Goal(
+                r.map(|goal| Goal_::Fingers { goal, close }),
+                what,
+            ));
         });
     };
     // Starts the next part of a plan: its goal on its way, watched (a finger goal's watch holds
     // the arm where it is). None when nothing is left.
     let start_stage = |plan_id: String, e: End_, mut later: VecDeque<Stage>, plan_secs: f64| {
-        let stage = later.pop_front()?;
-        Some(match stage {
+        // The part's watch, where it ends, its start in the plan and its length there.
+        let (watch, end, plan_t_secs, part_secs) = match later.pop_front()? {
             Stage::Move {
                 mut times,
                 mut qs,
@@ -513,22 +527,8 @@ async fn drive(
                 // (kinova_joint_trajectory_controller.cpp, tests/ros's fake).
                 times.push(t_end + FINAL_HOLD_SECS);
                 qs.push(q_end);
-                send_goal(e.link_epoch, &times, &qs);
-                Pending {
-                    plan_id,
-                    watch: Watch::new(times, qs, tolerance).ignoring(e.dead),
-                    end: End_ {
-                        end: q_end,
-                        touch_ups: 0,
-                        ..e
-                    },
-                    later,
-                    place: Place {
-                        plan_t_secs,
-                        part_secs: t_end,
-                        plan_secs,
-                    },
-                }
+                send_goal(e.link_epoch, &times, &qs, "it");
+                (Watch::new(times, qs, tolerance), q_end, plan_t_secs, t_end)
             }
             Stage::Fingers {
                 close,
@@ -537,22 +537,28 @@ async fn drive(
                 plan_part_secs,
             } => {
                 send_fingers(e.link_epoch, close);
-                Pending {
-                    plan_id,
-                    watch: Watch::new(vec![0.0], vec![at], tolerance).ignoring(e.dead),
-                    end: End_ {
-                        end: at,
-                        touch_ups: 0,
-                        ..e
-                    },
-                    later,
-                    place: Place {
-                        plan_t_secs,
-                        part_secs: plan_part_secs,
-                        plan_secs,
-                    },
-                }
+                (
+                    Watch::new(vec![0.0], vec![at], tolerance),
+                    at,
+                    plan_t_secs,
+                    plan_part_secs,
+                )
             }
+        };
+        Some(Pending {
+            plan_id,
+            watch: watch.ignoring(e.dead),
+            end: End_ {
+                end,
+                touch_ups: 0,
+                ..e
+            },
+            later,
+            place: Place {
+                plan_t_secs,
+                part_secs,
+                plan_secs,
+            },
         })
     };
     let publish =
@@ -664,31 +670,17 @@ async fn drive(
             a = answers.recv() => {
                 let Some(a) = a else { return };
                 match a {
-                    Answer::Goal(r) => {
+                    Answer::Goal(r, what) => {
                         let Some(p) = pending.take() else {
                             // Its plan was stopped while the goal was on its way: the link
                             // cancelled it (its stop latch), or it is cancelled here.
-                            if let Ok(goal) = r { let _ = goal.cancel().await; }
+                            if let Ok(goal) = r { goal.cancel().await; }
                             continue;
                         };
                         match r {
-                            Ok(goal) => running = Some(Running { plan_id: p.plan_id, watch: p.watch, goal: Goal_::Move(goal), started: Instant::now(), end: p.end, later: p.later, place: p.place }),
+                            Ok(goal) => running = Some(Running { plan_id: p.plan_id, watch: p.watch, goal, started: Instant::now(), end: p.end, later: p.later, place: p.place }),
                             Err(e) => {
-                                let what = if p.end.touch_ups > 0 { "the end's touch-up" } else { "it" };
                                 let _ = events.send(CellEvent::ExecutionStopped { plan_id: p.plan_id, reason: format!("the driver did not take {what}: {e}") });
-                            }
-                        }
-                    }
-                    Answer::Fingers(r, close) => {
-                        let Some(p) = pending.take() else {
-                            if let Ok(goal) = r { let _ = goal.cancel().await; }
-                            continue;
-                        };
-                        match r {
-                            Ok(goal) => running = Some(Running { plan_id: p.plan_id, watch: p.watch, goal: Goal_::Fingers { goal, close }, started: Instant::now(), end: p.end, later: p.later, place: p.place }),
-                            Err(e) => {
-                                let what = if close { "closing" } else { "opening" };
-                                let _ = events.send(CellEvent::ExecutionStopped { plan_id: p.plan_id, reason: format!("the driver did not take the fingers' {what}: {e}") });
                             }
                         }
                     }
@@ -769,7 +761,7 @@ async fn drive(
                                 let times = [0.0, 1.0, 1.0 + FINAL_HOLD_SECS];
                                 let qs = [here, target, target];
                                 tracing::info!(plan = %r.plan_id, off_deg = off.to_degrees(), "the arm ended off the plan's end: a touch-up");
-                                send_goal(e.link_epoch, &times, &qs);
+                                send_goal(e.link_epoch, &times, &qs, "the end's touch-up");
                                 pending = Some(Pending {
                                     plan_id: r.plan_id,
                                     watch: Watch::new(times.to_vec(), qs.to_vec(), tolerance).ignoring(e.dead),
@@ -834,36 +826,34 @@ fn ending(r: &Running, last_sample_at: Option<Instant>) -> Option<End> {
         }),
         Goal_::Fingers { goal, close } => {
             let state = goal.state();
+            // kinova-ros's finger action aborts when the fingers stall: on a part, that is a
+            // grip.
+            if let GoalState::Aborted {
+                result: Some(f), ..
+            } = &state
+            {
+                let mean_units = f.finger_units.iter().sum::<f32>() / 3.0;
+                if *close && mean_units >= GRIPPED_FRACTION * FINGERS_CLOSED_UNITS {
+                    tracing::info!(units = ?f.finger_units, "the fingers stalled closing: gripped");
+                    return Some(End::Done);
+                }
+            }
             let what = if *close {
                 "closing fingers' goal"
             } else {
                 "opening fingers' goal"
             };
-            match &state {
-                // kinova-ros's finger action aborts when the fingers stall: on a part, that is a
-                // grip.
-                GoalState::Aborted { result: Some(f), .. }
-                    if *close
-                        && f.finger_units.iter().sum::<f32>() / 3.0
-                            >= GRIPPED_FRACTION * FINGERS_CLOSED_UNITS =>
-                {
-                    tracing::info!(units = ?f.finger_units, "the fingers stalled closing: gripped");
-                    Some(End::Done)
-                }
-                _ if r.started.elapsed().as_secs_f64() > FINGERS_TIMEOUT_SECS
-                    && !matches!(state, GoalState::Succeeded { .. }) =>
-                {
-                    Some(End::Stopped {
-                        reason: format!(
-                            "the driver's {what} did not end within {FINGERS_TIMEOUT_SECS} s: the arm was stopped"
-                        ),
-                        stop: true,
-                    })
-                }
-                _ => goal_ending(state, what, |f| {
-                    Some(format!("the fingers at {:?} units", f.finger_units))
-                }),
-            }
+            goal_ending(state, what, |f| {
+                Some(format!("the fingers at {:?} units", f.finger_units))
+            })
+            .or_else(|| {
+                (r.started.elapsed().as_secs_f64() > FINGERS_TIMEOUT_SECS).then(|| End::Stopped {
+                    reason: format!(
+                        "the driver's {what} did not end within {FINGERS_TIMEOUT_SECS} s: the arm was stopped"
+                    ),
+                    stop: true,
+                })
+            })
         }
     }
 }
@@ -1057,6 +1047,8 @@ mod tests {
         assert!(m.problem().expect("refused").contains("in order"));
         let mut m = pick_and_place();
         m.grips[1].waypoint = 7; // the last waypoint: no hold after it
+        assert!(m.problem().expect("refused").contains("inside the motion"));
+        m.grips[1].waypoint = usize::MAX;
         assert!(m.problem().expect("refused").contains("inside the motion"));
         let mut m = pick_and_place();
         m.times.pop();
