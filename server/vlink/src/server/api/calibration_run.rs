@@ -5,17 +5,16 @@
 //! real arm.
 
 use super::answers::PlanAnswer;
-use super::common::{believed_joints, entry, refuse_unless_arm_ready, S};
+use super::common::{believed_joints, refuse_unless_arm_ready, Previewed, ToStore, S};
 use crate::server::auth::{Auth, Role};
 use crate::server::db::AuditEntry;
 use crate::server::error::AppError;
 use crate::server::state::AppState;
-use crate::server::workflow::{Calibration, PlanKind, PlanRecord, PlanStatus};
+use crate::server::workflow::{Calibration, PlanKind, PlanStatus};
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
 use serde::Serialize;
-use sha2::Digest;
 use std::sync::Arc;
 use vlink_engine::calibration_run::{plan_run, rough_hand_eye, Hold, RunOptions, MIN_POSES};
 use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
@@ -67,49 +66,6 @@ impl HoldOut {
                 to_secs: h.to_secs,
             })
             .collect()
-    }
-}
-
-/// A motion's previewed plan as the API answers it: its content hash over `adapted` (what the
-/// technician approves), the trajectory's times and joints, and the answer.
-pub(super) struct Previewed {
-    pub(super) hash: String,
-    pub(super) text: String,
-    pub(super) times: Vec<f64>,
-    pub(super) qs: Vec<Joints>,
-}
-
-impl Previewed {
-    pub(super) fn of(
-        json: &serde_json::Value,
-        waypoints: &[vlink_engine::plan::Waypoint],
-    ) -> Result<Self, AppError> {
-        Ok(Self {
-            hash: format!(
-                "{:x}",
-                sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
-            ),
-            text: serde_json::to_string(json)?,
-            times: waypoints.iter().map(|w| w.t_secs).collect(),
-            qs: waypoints.iter().map(|w| w.q).collect(),
-        })
-    }
-
-    pub(super) fn answer(
-        id: String,
-        hash: String,
-        ok: bool,
-        json: serde_json::Value,
-    ) -> PlanAnswer {
-        PlanAnswer {
-            id,
-            hash,
-            ok: Some(ok),
-            status: None,
-            status_reason: None,
-            plans: json,
-            offer: None,
-        }
     }
 }
 
@@ -254,43 +210,24 @@ pub async fn plan_calibration_run(
     };
     let json = serde_json::to_value(&out)?;
     let ok = run.report.ok;
-    let Previewed {
-        hash,
-        text,
-        times,
-        qs,
-    } = Previewed::of(&json, &run.waypoints)?;
-    let end = state.robot.fk(&start).translation.vector.into();
-    let id = state.lock_workflow()?.preview(epoch, |id| {
-        state.db.save_plan(
-            id,
-            &hash,
-            &text,
-            &entry(
-                &who,
-                "calibration_run_previewed",
-                &format!("{id} {} poses ok={ok}", run.poses.len()),
-                Some(&hash),
-            ),
-        )?;
-        Ok::<_, AppError>(PlanRecord {
-            id: id.to_string(),
+    let (id, hash) = Previewed::of(&json, &run.waypoints)?.store(
+        &state,
+        &who,
+        ToStore {
             kind: PlanKind::Calibration {
                 poses: run.poses.clone(),
                 holds: run.holds.clone(),
             },
-            hash: hash.clone(),
-            json: json.clone(),
+            json: &json,
             ok,
-            times,
-            qs,
             grips: Vec::new(),
-            target_m: end,
+            target_m: state.robot.fk(&start).translation.vector.into(),
             epoch,
             link_epoch,
-            status: PlanStatus::Previewed,
-        })
-    })?;
+            action: "calibration_run_previewed",
+            detail: format!("{} poses ok={ok}", run.poses.len()),
+        },
+    )?;
     Ok((
         StatusCode::CREATED,
         Json(Previewed::answer(id, hash, ok, json)),

@@ -86,3 +86,102 @@ impl From<crate::server::workflow::Refused> for AppError {
         }
     }
 }
+
+/// A previewed plan as it is stored and answered: its content hash over `adapted` (what the
+/// technician approves), its text, the trajectory's times and joints.
+pub(super) struct Previewed {
+    hash: String,
+    text: String,
+    times: Vec<f64>,
+    qs: Vec<Joints>,
+}
+
+/// What a previewed plan is stored with besides [`Previewed`]: its kind, the answer's JSON,
+/// whether it validated, its gripper steps and end point, the epochs it was planned in, and its
+/// audit entry (the detail follows the plan's id).
+pub(super) struct ToStore<'a> {
+    pub(super) kind: crate::server::workflow::PlanKind,
+    pub(super) json: &'a serde_json::Value,
+    pub(super) ok: bool,
+    pub(super) grips: Vec<crate::server::rig::GripStep>,
+    pub(super) target_m: [f64; 3],
+    pub(super) epoch: u64,
+    pub(super) link_epoch: u64,
+    pub(super) action: &'static str,
+    pub(super) detail: String,
+}
+
+impl Previewed {
+    pub(super) fn of(
+        json: &serde_json::Value,
+        waypoints: &[vlink_engine::plan::Waypoint],
+    ) -> Result<Self, AppError> {
+        use sha2::Digest;
+        Ok(Self {
+            hash: format!(
+                "{:x}",
+                sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
+            ),
+            text: serde_json::to_string(json)?,
+            times: waypoints.iter().map(|w| w.t_secs).collect(),
+            qs: waypoints.iter().map(|w| w.q).collect(),
+        })
+    }
+
+    /// Stores the plan, with its audit row, before it exists for anyone (a plan that is not in
+    /// the database cannot be approved), and makes it the workflow's preview: its id and hash.
+    pub(super) fn store(
+        self,
+        state: &AppState,
+        who: &Auth,
+        s: ToStore<'_>,
+    ) -> Result<(String, String), AppError> {
+        let Self {
+            hash,
+            text,
+            times,
+            qs,
+        } = self;
+        let id = state.lock_workflow()?.preview(s.epoch, |id| {
+            state.db.save_plan(
+                id,
+                &hash,
+                &text,
+                &entry(who, s.action, &format!("{id} {}", s.detail), Some(&hash)),
+            )?;
+            Ok::<_, AppError>(crate::server::workflow::PlanRecord {
+                id: id.to_string(),
+                kind: s.kind,
+                hash: hash.clone(),
+                json: s.json.clone(),
+                ok: s.ok,
+                times,
+                qs,
+                grips: s.grips,
+                target_m: s.target_m,
+                epoch: s.epoch,
+                link_epoch: s.link_epoch,
+                status: crate::server::workflow::PlanStatus::Previewed,
+            })
+        })?;
+        Ok((id, hash))
+    }
+
+    /// The API's answer for it.
+    pub(super) fn answer(
+        id: String,
+        hash: String,
+        ok: bool,
+        json: serde_json::Value,
+    ) -> super::answers::PlanAnswer {
+        super::answers::PlanAnswer {
+            id,
+            hash,
+            ok: Some(ok),
+            status: None,
+            status_reason: None,
+            plans: json,
+            offer: None,
+        }
+    }
+}

@@ -7,14 +7,14 @@
 //! interfaces: the same motion in the simulated cell and on a real arm.
 
 use super::answers::PlanAnswer;
-use super::calibration_run::{frames_at_holds, HoldOut, Previewed};
-use super::common::{believed_joints, entry, refuse_unless_arm_ready, S};
+use super::calibration_run::{frames_at_holds, HoldOut};
+use super::common::{believed_joints, refuse_unless_arm_ready, Previewed, ToStore, S};
 use super::recovery::{frame_of, pipeline_cell, recover_from};
 use crate::server::auth::{Auth, Role};
 use crate::server::db::AuditEntry;
 use crate::server::error::AppError;
 use crate::server::state::AppState;
-use crate::server::workflow::{JointNo, PlanKind, PlanRecord, PlanStatus, Recovery};
+use crate::server::workflow::{JointNo, PlanKind, PlanStatus, Recovery};
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
@@ -189,49 +189,30 @@ pub async fn plan_look_motion(
     };
     let json = serde_json::to_value(&out)?;
     let ok = run.report.ok;
-    let Previewed {
-        hash,
-        text,
-        times,
-        qs,
-    } = Previewed::of(&json, &run.waypoints)?;
-    let end = state.robot.fk(&start).translation.vector.into();
-    let id = state.lock_workflow()?.preview(epoch, |id| {
-        state.db.save_plan(
-            id,
-            &hash,
-            &text,
-            &entry(
-                &who,
-                "look_previewed",
-                &format!(
-                    "{id} joint {joint} at {:.2} deg, {} configurations ok={ok}",
-                    center.to_degrees(),
-                    run.poses.len()
-                ),
-                Some(&hash),
-            ),
-        )?;
-        Ok::<_, AppError>(PlanRecord {
-            id: id.to_string(),
+    let (id, hash) = Previewed::of(&json, &run.waypoints)?.store(
+        &state,
+        &who,
+        ToStore {
             kind: PlanKind::Look {
                 joint,
                 estimate_rad: center,
                 poses: run.poses.clone(),
                 holds: run.holds.clone(),
             },
-            hash: hash.clone(),
-            json: json.clone(),
+            json: &json,
             ok,
-            times,
-            qs,
             grips: Vec::new(),
-            target_m: end,
+            target_m: state.robot.fk(&start).translation.vector.into(),
             epoch,
             link_epoch,
-            status: PlanStatus::Previewed,
-        })
-    })?;
+            action: "look_previewed",
+            detail: format!(
+                "joint {joint} at {:.2} deg, {} configurations ok={ok}",
+                center.to_degrees(),
+                run.poses.len()
+            ),
+        },
+    )?;
     Ok((
         StatusCode::CREATED,
         Json(Previewed::answer(id, hash, ok, json)),

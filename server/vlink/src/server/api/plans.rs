@@ -1,20 +1,19 @@
 //! Plans: preview (bounded before any work), read, approve by hash, withdraw, execute.
 
 use super::answers::{PhaseAnswer, PlanAnswer};
-use super::common::{believed_joints, entry, refuse_unless_arm_ready, S};
+use super::common::{believed_joints, entry, refuse_unless_arm_ready, Previewed, ToStore, S};
 use super::events::stopped_by_the_arm;
 use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
 use crate::server::rig::{GripStep, Motion};
 use crate::server::workflow::JointNo;
 use crate::server::workflow::Phase;
-use crate::server::workflow::{PlanKind, PlanRecord, PlanStatus, PlanningInputs};
+use crate::server::workflow::{PlanKind, PlanStatus, PlanningInputs};
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
 use serde::Deserialize;
 use serde_json::Value;
-use sha2::Digest;
 use vlink_engine::plan::{compare_with_offer, PlanOptions, Task};
 use vlink_engine::robot::{nearest_turn, Joints, N_JOINTS};
 use vlink_engine::Locks;
@@ -175,54 +174,31 @@ pub async fn create_plan(
     .map_err(|e| AppError::bad_request("invalid_task", e.to_string()))?;
     let wire = crate::wire::Comparison::new(&state.robot, &task, &c, offer.as_ref(), speed_scale);
     let json = serde_json::to_value(&wire)?;
-    let hash = format!(
-        "{:x}",
-        sha2::Sha256::digest(serde_json::to_vec(&json["adapted"])?)
-    );
-    let times: Vec<f64> = c.adapted.waypoints.iter().map(|w| w.t_secs).collect();
-    let qs: Vec<Joints> = c.adapted.waypoints.iter().map(|w| w.q).collect();
-    let grips = grip_steps(&c.adapted.waypoints);
-    let target = c
-        .adapted
-        .waypoints
-        .last()
-        .map(|w| w.target_position_m.into())
-        .unwrap_or([0.0; 3]);
     let ok = c.adapted.report.ok;
-    let plan_json = serde_json::to_string(&json)?;
-    let id = state.lock_workflow()?.preview(epoch, |id| {
-        // Stored (with its audit row) before it exists for anyone: a plan that is not in the
-        // database cannot be approved.
-        state.db.save_plan(
-            id,
-            &hash,
-            &plan_json,
-            &entry(
-                &who,
-                "plan_previewed",
-                &format!("{id} ok={ok}"),
-                Some(&hash),
-            ),
-        )?;
-        Ok::<_, AppError>(PlanRecord {
-            id: id.to_string(),
+    let (id, hash) = Previewed::of(&json, &c.adapted.waypoints)?.store(
+        &state,
+        &who,
+        ToStore {
             kind: PlanKind::Task,
-            link_epoch,
-            hash: hash.clone(),
-            json: json.clone(),
+            json: &json,
             ok,
-            times,
-            qs,
-            grips,
-            target_m: target,
+            grips: grip_steps(&c.adapted.waypoints),
+            target_m: c
+                .adapted
+                .waypoints
+                .last()
+                .map(|w| w.target_position_m.into())
+                .unwrap_or([0.0; 3]),
             epoch,
-            status: PlanStatus::Previewed,
-        })
-    })?;
+            link_epoch,
+            action: "plan_previewed",
+            detail: format!("ok={ok}"),
+        },
+    )?;
     Ok((
         StatusCode::CREATED,
         Json(PlanAnswer {
-            id: id.to_string(),
+            id,
             hash,
             ok: Some(ok),
             status: None,
