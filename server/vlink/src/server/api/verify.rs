@@ -114,12 +114,33 @@ fn settled_counts(
     for o in obs {
         let seen = o.detection.is_some();
         c.with_tag += usize::from(seen);
-        if healthy_deviation(&o.q_reading, last_q, joint) < 2e-3 {
+        if at_rest_on(&o.q_reading, last_q, joint) {
             c.settled += 1;
             c.settled_with_tag += usize::from(seen);
         }
     }
     c
+}
+
+/// A reading at rest on a waypoint: every healthy joint within this of it, rad.
+const AT_REST_RAD: f64 = 2e-3;
+
+/// Whether `reading` is at rest on `q`, the broken `joint` aside (false when not a number).
+fn at_rest_on(reading: &Joints, q: &Joints, joint: JointNo) -> bool {
+    healthy_deviation(reading, q, joint) < AT_REST_RAD
+}
+
+/// The tool by the camera against `target` (mm) in each frame of `seen` at rest on `q`.
+fn camera_mm_at_rest(
+    seen: &[(&Joints, nalgebra::Vector3<f64>)],
+    q: &Joints,
+    joint: JointNo,
+    target: &nalgebra::Vector3<f64>,
+) -> Vec<f64> {
+    seen.iter()
+        .filter(|(reading, _)| at_rest_on(reading, q, joint))
+        .map(|(_, p)| (p - target).norm() * 1e3)
+        .collect()
 }
 
 /// The largest distance of a healthy joint (not the 1-based `joint`) of `reading` from
@@ -264,14 +285,9 @@ fn judge(
     let (median_tool_mm, max_tool_mm) = (median(&mut tool_mm), tool_mm[tool_mm.len() - 1]);
     // The end: the frames at rest on the last waypoint (every healthy joint within 0.002 rad).
     // A reading that is not a number makes the deviation not a number, which fails.
-    let healthy_dev = |reading: &Joints| healthy_deviation(reading, last_q, joint);
-    let end_dev_rad = healthy_dev(end_reading);
+    let end_dev_rad = healthy_deviation(end_reading, last_q, joint);
     let end_model_mm = (robot.fk(&believed(end_reading)).translation.vector - target).norm() * 1e3;
-    let mut end_camera_mm: Vec<f64> = seen
-        .iter()
-        .filter(|(reading, _)| healthy_dev(reading) < 2e-3)
-        .map(|(_, p)| (p - target).norm() * 1e3)
-        .collect();
+    let mut end_camera_mm = camera_mm_at_rest(&seen, last_q, joint, target);
     let end_camera = (!end_camera_mm.is_empty()).then(|| median(&mut end_camera_mm));
     // At each grip and release: the frames at rest there (the arm holds still while the fingers
     // move), and the tool by the camera in those that showed the tag, against the pick or place
@@ -282,13 +298,9 @@ fn judge(
         .map(|g| {
             let at_rest = obs
                 .iter()
-                .filter(|o| healthy_deviation(&o.q_reading, &g.q, joint) < 2e-3)
+                .filter(|o| at_rest_on(&o.q_reading, &g.q, joint))
                 .count();
-            let mut mm: Vec<f64> = seen
-                .iter()
-                .filter(|(reading, _)| healthy_deviation(reading, &g.q, joint) < 2e-3)
-                .map(|(_, p)| (p - g.target_m).norm() * 1e3)
-                .collect();
+            let mut mm = camera_mm_at_rest(&seen, &g.q, joint, &g.target_m);
             let camera_frames = mm.len();
             let camera_mm = (camera_frames >= MIN_TAG_FRAMES).then(|| median(&mut mm));
             let at = if g.close { "grip" } else { "release" };
@@ -359,7 +371,7 @@ fn refusal(f: &Figures) -> Option<String> {
     if !at_most(f.median_tool_mm, TOOL_TOLERANCE_MM) {
         return Some(format!("the camera put the tool {:.1} mm (median) from where the model does (tolerance {TOOL_TOLERANCE_MM} mm)", f.median_tool_mm));
     }
-    if !under(f.end_dev_rad, 2e-3) {
+    if !under(f.end_dev_rad, AT_REST_RAD) {
         return Some(format!(
             "the arm ended {:.2} deg from the plan's last waypoint",
             f.end_dev_rad.to_degrees()
