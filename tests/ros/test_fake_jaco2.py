@@ -576,7 +576,10 @@ class FakeJaco2Test(unittest.TestCase):
         c.wait_moved(5, 5.0, start)
         t_stop = time.monotonic()
         c.call("in/stop", "Stop")
-        held = c.true_over(50)   # stopped for 0.5 s of the replay (the stimulus, not a wait)
+        # stopped for 0.5 s of the replay (the stimulus, not a wait), counted from 0.1 s after
+        # the call, the stop's contract: a state the fake published just before the stop can
+        # reach this subscriber after the service's reply (seen twice in a loaded full run)
+        held = c.true_over(50, after=t_stop + 0.1)
         self.assertLess(np.ptp(np.array(held)[:, 5]), 1e-9)
         t_start = time.monotonic()
         c.call("in/start", "Start")

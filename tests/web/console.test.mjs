@@ -165,14 +165,33 @@ async function expectVerified(page, timeout = 90000) {
 }
 
 /** Presses the approve button for `ms` milliseconds (the mouse stays on it). */
-async function holdApprove(page, ms) {
+async function pressApprove(page) {
   // Where the card is taller than its panel (other fonts, say) the button is scrolled to first.
   await page.locator('#do-approve').scrollIntoViewIfNeeded();
   const box = await page.locator('#do-approve').boundingBox();
   await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
   await page.mouse.down();
+}
+
+/** A press on approve let go after `ms` (a short one approves nothing). */
+async function holdApprove(page, ms) {
+  await pressApprove(page);
   await page.waitForTimeout(ms);
   await page.mouse.up();
+}
+
+/**
+ * Approve held as a technician holds it: until the server says approved, and never sooner than
+ * the 1.5 s hold. (A fixed 1.8 s hold once approved nothing on a loaded machine: the press
+ * reached the page late, and the page's own clock counted less than 1.5 s.)
+ */
+async function holdToApprove(page) {
+  const pressed = Date.now();
+  await pressApprove(page);
+  await phase(page, 'approved', 15000);
+  const held = Date.now() - pressed;
+  await page.mouse.up();
+  assert.ok(held >= 1500, `approved after ${held} ms of pressure, sooner than the 1.5 s hold`);
 }
 
 async function stage(scenarioId) {
@@ -198,8 +217,7 @@ test('the paper scenario (joint 3 at 50 deg, A to C): recovered, planned, and re
   await tech.waitForFunction(() => /calibration run previewed/.test(document.querySelector('#action h2')?.textContent || ''), null, { timeout: 10000 });
   assert.match(await tech.textContent('#action'), /visits \d+ poses/);
   assert.match(await tech.textContent('#do-approve'), /calibration run/);
-  await holdApprove(tech, 1800);
-  await phase(tech, 'approved');
+  await holdToApprove(tech);
   await tech.waitForSelector('#do-execute:not([disabled])');
   await tech.click('#do-execute');
   await phase(tech, 'executing');
@@ -277,8 +295,7 @@ test('joint 4 locked at 200 deg: recover, preview, hold to approve, execute, ver
   await tech.waitForTimeout(1500);
   assert.equal((await stateOf(tech)).workflow.phase, 'plan_previewed', 'a short press approved');
   assert.match(await tech.textContent('#do-approve'), new RegExp(`Hold to approve ${id} .*${hash.slice(0, 12)}`));
-  await holdApprove(tech, 1800);
-  await phase(tech, 'approved');
+  await holdToApprove(tech);
   await tech.click('#do-execute');
   await phase(tech, 'executing');
   await shot(tech, '05-executing');
@@ -320,8 +337,7 @@ test('a place beyond the reach: refused, and the offered nearest place clicked t
   assert.equal(near.ok, true);
   assert.deepEqual(near.plans.adapted.waypoints.at(-1).target_position_m.slice(0, 2), refused.plans.offer.place_m.slice(0, 2));
   await tech.waitForSelector('#do-approve');
-  await holdApprove(tech, 1800);
-  await phase(tech, 'approved');
+  await holdToApprove(tech);
   await tech.click('#do-execute');
   await expectVerified(tech);
   assert.equal((await stateOf(tech)).workflow.verification.verified, true);
@@ -331,8 +347,7 @@ test('a place beyond the reach: refused, and the offered nearest place clicked t
 test('e-stop halts a running plan', async () => {
   await stage('j4');
   await recoverAndPlan(tech, 4, 200, 10, 'j4'); // the form keeps the last task asked: A to C again
-  await holdApprove(tech, 1800);
-  await phase(tech, 'approved');
+  await holdToApprove(tech);
   await tech.click('#do-execute');
   await phase(tech, 'executing');
   await tech.waitForFunction(() => (window.vlink.S.state.joints.executing?.fraction ?? 0) > 0.05);

@@ -1,6 +1,7 @@
 //! `vlink bench serve`: the real server (this binary, as a child process on a random port) under
-//! 20 camera viewers, with one stalled viewer beside them, and `GET /api/state` under 200
-//! concurrent requests. Reports frame age at the client, the server's CPU and RSS.
+//! 20 camera viewers, with one stalled viewer beside them (and, when asked, `/ws/state` readers),
+//! and `GET /api/state` under 200 concurrent requests. Reports frame age at the client, the state
+//! documents each reader got, the server's CPU and RSS.
 
 use futures_util::StreamExt;
 use serde::Serialize;
@@ -15,6 +16,9 @@ pub struct ServeBench {
     pub secs: f64,
     pub frames_received: usize,
     pub fps_per_viewer: f64,
+    /// `/ws/state` readers beside the camera viewers, and the documents each got per second.
+    pub state_viewers: usize,
+    pub state_docs_per_viewer_per_s: f64,
     pub frame_age_p50_ms: f64,
     pub frame_age_p95_ms: f64,
     pub frame_age_max_ms: f64,
@@ -141,7 +145,12 @@ async fn login(http: &reqwest::Client, base: &str, user: &str) -> Result<String,
     Ok(v["token"].as_str().ok_or("no token")?.to_string())
 }
 
-pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, String> {
+pub fn run(
+    viewers: usize,
+    state_viewers: usize,
+    secs: f64,
+    concurrency: usize,
+) -> Result<ServeBench, String> {
     // One machine plays every viewer and the 200 concurrent requests: from one address, over
     // the per-client connection limit that protects a real server.
     let (mut child, base, data) = spawn_server(
@@ -203,6 +212,25 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
                 ages
             }));
         }
+        let mut readers = Vec::new();
+        for _ in 0..state_viewers {
+            let url = format!("{ws}/ws/state?token={token}");
+            readers.push(tokio::spawn(async move {
+                let Ok((mut sock, _)) = tokio_tungstenite::connect_async(url).await else {
+                    return 0usize;
+                };
+                let end = Instant::now() + Duration::from_secs_f64(secs);
+                let mut docs = 0;
+                while Instant::now() < end {
+                    match tokio::time::timeout(Duration::from_secs(2), sock.next()).await {
+                        Ok(Some(Ok(Message::Text(_)))) => docs += 1,
+                        Ok(Some(Ok(_))) => {}
+                        _ => break,
+                    }
+                }
+                docs
+            }));
+        }
         let mut rss_max = rss0;
         let mut series = vec![rss0];
         let sampler_end = Instant::now() + Duration::from_secs_f64(secs);
@@ -219,6 +247,10 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
         let mut ages = Vec::new();
         for t in tasks {
             ages.extend(t.await.unwrap_or_default());
+        }
+        let mut docs = 0;
+        for r in readers {
+            docs += r.await.unwrap_or_default();
         }
         let elapsed = started.elapsed().as_secs_f64();
         let cpu = (proc_cpu_secs(pid) - cpu0) / elapsed * 100.0;
@@ -256,6 +288,8 @@ pub fn run(viewers: usize, secs: f64, concurrency: usize) -> Result<ServeBench, 
             secs: elapsed,
             frames_received: frames,
             fps_per_viewer: frames as f64 / viewers.max(1) as f64 / elapsed,
+            state_viewers,
+            state_docs_per_viewer_per_s: docs as f64 / state_viewers.max(1) as f64 / elapsed,
             frame_age_p50_ms: pct(&mut ages.clone(), 0.5),
             frame_age_p95_ms: pct(&mut ages.clone(), 0.95),
             frame_age_max_ms: pct(&mut ages, 1.0),

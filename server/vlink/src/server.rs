@@ -298,8 +298,10 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
         throttle: sessions::LoginThrottle::default(),
         hashing: tokio::sync::Semaphore::new(1),
         started_unix: db::now_unix(),
+        state_feed: tokio::sync::watch::channel(Arc::from("")).0,
     });
     tokio::spawn(api::watch_cell(state.clone()));
+    tokio::spawn(ws::feed_state(state.clone()));
     tokio::spawn(sync_prediction(state.clone()));
     tokio::spawn(prune_sessions(state.clone()));
     Ok(state)

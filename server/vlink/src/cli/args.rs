@@ -233,6 +233,9 @@ pub(crate) struct BenchArgs {
     /// Serve: camera viewers.
     #[arg(long, default_value_t = 20)]
     pub(crate) viewers: usize,
+    /// Serve: `/ws/state` readers beside the camera viewers (a console opens one of each).
+    #[arg(long, default_value_t = 0)]
+    pub(crate) state_viewers: usize,
     /// Print JSON.
     #[arg(long)]
     pub(crate) json: bool,

@@ -24,6 +24,7 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
         cells,
         secs,
         viewers,
+        state_viewers,
         json,
         arm,
     } = cmd;
@@ -81,14 +82,24 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
             if !(secs.is_finite() && (1.0..=3600.0).contains(&secs))
                 || viewers == 0
                 || viewers > 500
+                || state_viewers > 500
             {
-                return Err("--secs must be in [1, 3600] and --viewers in [1, 500]"
-                    .to_string()
-                    .into());
+                return Err(
+                    "--secs must be in [1, 3600], --viewers in [1, 500] and --state-viewers in [0, 500]"
+                        .to_string()
+                        .into(),
+                );
             }
-            let b = bench_serve::run(viewers, secs, 200)?;
+            let b = bench_serve::run(viewers, state_viewers, secs, 200)?;
             output::emit(json, &b, |w| {
                 writeln!(w, "{} camera viewers (and one stalled) for {:.0} s: {:.1} fps each; frame age at the client p50 {:.1} ms, p95 {:.1} ms, max {:.1} ms", b.viewers, b.secs, b.fps_per_viewer, b.frame_age_p50_ms, b.frame_age_p95_ms, b.frame_age_max_ms)?;
+                if b.state_viewers > 0 {
+                    writeln!(
+                        w,
+                        "{} /ws/state readers beside them: {:.1} documents/s each",
+                        b.state_viewers, b.state_docs_per_viewer_per_s
+                    )?;
+                }
                 writeln!(w, "server: {:.0} % CPU (of one core), RSS {:.1} MB at start, {:.1} MB at the end, {:.1} MB at most", b.server_cpu_pct, b.rss_start_mb, b.rss_end_mb, b.rss_max_mb)?;
                 writeln!(
                     w,

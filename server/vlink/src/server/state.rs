@@ -21,6 +21,9 @@ pub struct AppState {
     /// When this server process started (Unix s): a page that sees it change knows the server
     /// restarted, and that the fault, the angle and the plan it showed are gone.
     pub started_unix: f64,
+    /// The state document's text for `/ws/state`, made once for all its sockets (ws.rs,
+    /// `feed_state`): each socket sends the newest.
+    pub state_feed: tokio::sync::watch::Sender<Arc<str>>,
 }
 
 impl AppState {

@@ -215,24 +215,43 @@ async fn next_due(
     }
 }
 
-/// The state document as each joint state comes from the arm (see [`next_due`]).
+/// The state document's text.
+fn state_text(state: &AppState) -> Arc<str> {
+    Arc::from(serde_json::to_string(&super::api::state_doc(state)).unwrap_or_default())
+}
+
+/// Makes the state document once for every `/ws/state` socket, as each joint state comes from
+/// the arm (see [`next_due`]), into [`AppState::state_feed`]; nothing while no socket reads it.
+pub async fn feed_state(state: Arc<AppState>) {
+    let mut arm = state.cell.arm.state();
+    let mut last = (Instant::now(), None);
+    loop {
+        next_due(&mut arm, last.0, last.1).await;
+        let stamp = arm.borrow_and_update().driver_stamp_unix;
+        last = (Instant::now(), stamp);
+        if state.state_feed.receiver_count() > 0 {
+            state.state_feed.send_replace(state_text(&state));
+        }
+    }
+}
+
+/// The state document at once, then the newest the feed made each time it makes one (a slow
+/// client skips to the newest: the feed is a watch, never a queue).
 async fn stream_state(socket: WebSocket, state: Arc<AppState>, digest: String) {
-    let arm = state.cell.arm.state();
-    let st = state.clone();
-    let source = futures_util::stream::unfold(
-        (arm, None::<(Instant, Option<f64>)>, st),
-        |(mut arm, last, st)| async move {
-            if let Some((at, stamp)) = last {
-                next_due(&mut arm, at, stamp).await;
-            }
-            let stamp = arm.borrow_and_update().driver_stamp_unix;
-            let text = serde_json::to_string(&super::api::state_doc(&st)).unwrap_or_default();
-            Some((
-                vec![Message::Text(text.into())],
-                (arm, Some((Instant::now(), stamp)), st),
-            ))
-        },
-    );
+    let mut feed = state.state_feed.subscribe();
+    feed.mark_unchanged();
+    let first = state_text(&state);
+    let source =
+        futures_util::stream::unfold((feed, Some(first)), |(mut feed, first)| async move {
+            let text = match first {
+                Some(t) => t,
+                None => {
+                    feed.changed().await.ok()?;
+                    feed.borrow_and_update().clone()
+                }
+            };
+            Some((vec![Message::Text(text.as_ref().into())], (feed, None)))
+        });
     serve_socket(socket, state, digest, Box::pin(source)).await;
 }
 
