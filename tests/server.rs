@@ -474,6 +474,71 @@ async fn the_papers_fault_recovered_over_a_look_motion_then_a_to_b_verified() {
     assert_eq!(st["workflow"]["verification"]["grips_seen"], 0);
 }
 
+/// The front layout (`--sim-layout front`): the camera on a stand in front of the arm, the tag
+/// on the side of the hand. The paper's fault, A to B, verified, and this time the camera sees
+/// the tag at the grip and the release: the tool within 10 mm of the pick and place points by the
+/// camera, not only by the encoders and the model.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_the_front_layout_the_grip_and_release_are_verified_by_the_camera() {
+    let _one = ONE_AT_A_TIME.lock().await;
+    let (_, data) = users("front");
+    let server = start_with(&data, &["--time-scale", "5", "--sim-layout", "front"]);
+    let tech = Client::login(&server.base, "tech").await;
+    let train = Client::login(&server.base, "train").await;
+    let (s, v) = tech.post("/api/calibration/hand-eye", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    lock_until_suspected(&tech, &train, 3, 50.0).await;
+    confirm_and_recover(&tech, 3, 50.0).await;
+    let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let (s, plan) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.25, 0.02], "speed_scale": 1.0}),
+        )
+        .await;
+    assert_eq!(s, 201, "{plan}");
+    assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
+    approve_and_execute(&tech, &plan).await;
+    expect_verified(&tech).await;
+    let st = tech.get("/api/state").await.1;
+    let ver = &st["workflow"]["verification"];
+    assert_eq!(ver["grips_seen"], 2, "{ver}");
+    let grips = ver["grips"].as_array().expect("grips");
+    for (g, at) in grips.iter().zip(["grip", "release"]) {
+        assert_eq!(g["at"], at, "{g}");
+        let mm = g["camera_error_mm"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{g}"));
+        assert!(
+            mm <= 10.0,
+            "{at}: the tool {mm} mm from its point by the camera: {g}"
+        );
+        eprintln!("{at}: {g}");
+    }
+    // The layout is the simulated camera's: with another camera it is refused at the start.
+    let out = Command::new(BIN)
+        .args(["serve", "--camera", "device:0", "--sim-layout", "front"])
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--sim-layout is the simulated camera's"),
+        "{err}"
+    );
+    let out = Command::new(BIN)
+        .args(["serve", "--sim-layout", "sideways"])
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("unknown simulated cell layout \"sideways\""),
+        "{err}"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn estop_halts_a_running_plan_for_any_role_and_stale_plans_are_refused() {
     let _one = ONE_AT_A_TIME.lock().await;

@@ -22,6 +22,25 @@ pub fn default_tool_from_tag() -> Isometry3<f64> {
     )
 }
 
+/// Another mounting, for a camera on a stand in front of the arm (the ROS test cell's, and the
+/// simulated cell's `front` layout): on the side of the hand, its centre 4.5 cm out along the
+/// tool's -x and 10 cm back from the tool point, its face turned to the tool's -x and tilted
+/// 30 deg back (towards the tool's -z), its top edge along the tool's y. Such a camera sees it at
+/// home and with the tool pointing down at the table. The face's outward normal is the tag's -z
+/// (AprilTag's convention).
+pub fn side_tool_from_tag() -> Isometry3<f64> {
+    let tilt = 30f64.to_radians();
+    let z = nalgebra::Vector3::new(tilt.cos(), 0.0, tilt.sin());
+    let x = nalgebra::Vector3::new(0.0, 1.0, 0.0);
+    let y = z.cross(&x);
+    Isometry3::from_parts(
+        nalgebra::Translation3::new(-0.045, 0.0, -0.10),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_basis_unchecked(
+            &[x, y, z],
+        )),
+    )
+}
+
 /// Where the camera roughly is, from one view of the tag: the arm's forward kinematics at the
 /// readings `q`, the tag's nominal mounting on the tool, and the tag's pose as the camera saw it.
 /// Good to a few millimetres and degrees (the mounting's error): enough to choose poses that keep

@@ -46,10 +46,76 @@ pub struct SimConfig {
     pub tag_id: u32,
     /// A tag cube: four more tags (ids `tag_id + 1 ..`) on the sides around the first one.
     pub cube: bool,
-    /// Distance from the camera to the tag at the reference pose, m.
-    pub camera_distance_m: f64,
-    /// How far the camera looks at the tag from off its normal at the reference pose, rad.
-    pub camera_offset_rad: f64,
+    /// Where the camera stands and where the tag is mounted.
+    pub layout: Layout,
+}
+
+/// The cell's layout: where the camera stands (its nominal place; the true one is off by a
+/// stand's errors) and where the tag is mounted on the hand (nominally; the true mount is off by
+/// a hand's errors).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Layout {
+    /// The camera faces the tag at the arm's home from 0.6 m, turned 25 deg about the vertical
+    /// from the tag's normal; the tag on the back of the hand (engine's
+    /// `default_tool_from_tag`). For any arm. With the Jaco2 at the paper's pick A and place B the
+    /// tool points down and the tag faces the ceiling: the camera does not see the grip and
+    /// release.
+    #[default]
+    Behind,
+    /// The Jaco2 only: the camera on a stand in front of the arm, on the side of the pick and
+    /// place points, at (-0.05, -0.95, 0.35) m looking at (0, -0.25, 0.31) m; the tag on the side
+    /// of the hand (engine's `side_tool_from_tag`). It sees the tag at home and at A and B, 0.6 to
+    /// 0.75 m away, so the grip and release are verified by the camera; some faults turn the tag
+    /// out of its view (joint 4 at 200 deg, joint 3 at 70 deg), where a look motion helps.
+    Front,
+}
+
+impl Layout {
+    /// The layout named `name` ("behind" or "front").
+    pub fn parse(name: &str) -> Result<Self, String> {
+        match name {
+            "behind" => Ok(Self::Behind),
+            "front" => Ok(Self::Front),
+            other => Err(format!(
+                "unknown simulated cell layout {other:?}: \"behind\" or \"front\""
+            )),
+        }
+    }
+
+    /// Its name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Behind => "behind",
+            Self::Front => "front",
+        }
+    }
+
+    /// The tag's nominal mounting on the tool.
+    pub fn tool_from_tag(&self) -> Isometry3<f64> {
+        match self {
+            Self::Behind => vlink_engine::calibration_run::default_tool_from_tag(),
+            Self::Front => vlink_engine::calibration_run::side_tool_from_tag(),
+        }
+    }
+
+    /// The camera's nominal `base_from_camera` for `robot`.
+    fn base_from_camera(&self, robot: &Robot) -> Isometry3<f64> {
+        match self {
+            Self::Behind => {
+                let reference = robot.fk(&robot.home) * self.tool_from_tag();
+                let centre = reference.translation.vector;
+                let outward = reference.rotation * -Vector3::z();
+                let eye_dir =
+                    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 25f64.to_radians())
+                        * outward;
+                look_at(&(centre + eye_dir * 0.6), &centre)
+            }
+            Self::Front => look_at(
+                &Vector3::new(-0.05, -0.95, 0.35),
+                &Vector3::new(0.0, -0.25, 0.31),
+            ),
+        }
+    }
 }
 
 impl Default for SimConfig {
@@ -68,8 +134,7 @@ impl Default for SimConfig {
             family: "tag36h11".into(),
             tag_id: 0,
             cube: false,
-            camera_distance_m: 0.6,
-            camera_offset_rad: 25f64.to_radians(),
+            layout: Layout::Behind,
         }
     }
 }
@@ -146,6 +211,12 @@ impl SimCell {
     /// by 10 mm and 2 deg (camera stand), 3 mm and 2 deg (tag), 0.4 % focal, 2.5 px principal
     /// point and some distortion.
     pub fn new(robot: Robot, config: SimConfig) -> Result<Self, VisionError> {
+        if config.layout == Layout::Front && robot.name != vlink_engine::arms::jaco2().name {
+            return Err(VisionError::Camera(format!(
+                "the simulated cell's front layout is the Jaco2's; {} has only \"behind\"",
+                robot.name
+            )));
+        }
         let mut rng = SplitMix64::new(config.seed ^ 0x51_u64);
         let layout = if config.cube {
             cube_layout(config.tag_size_m)
@@ -173,16 +244,8 @@ impl SimCell {
             dist: [-0.045, 0.07, 0.0004, -0.0003, 0.0],
             ..nominal_k
         };
-        // The tag on the back of the hand, facing back towards the base at home; 10 cm behind
-        // the tool point and 4.5 cm to its side.
-        let nominal_tag = vlink_engine::calibration_run::default_tool_from_tag();
-        let reference = robot.fk(&robot.home) * nominal_tag;
-        let centre = reference.translation.vector;
-        let outward = reference.rotation * -Vector3::z();
-        let eye_dir =
-            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), config.camera_offset_rad) * outward;
-        let eye = centre + eye_dir * config.camera_distance_m;
-        let nominal_camera = look_at(&eye, &centre);
+        let nominal_tag = config.layout.tool_from_tag();
+        let nominal_camera = config.layout.base_from_camera(&robot);
         let nominal = CellModel {
             intrinsics: nominal_k,
             hand_eye: HandEye {

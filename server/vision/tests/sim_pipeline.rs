@@ -379,3 +379,110 @@ fn a_tag_cube_shows_several_tags_and_all_of_them_feed_the_fit() {
     let err = (r.fit.params[0] - 60f64.to_radians()).abs().to_degrees();
     assert!(err < 0.15, "{err}");
 }
+
+/// In the front layout the camera stands where it sees the tag at home and at the paper's pick
+/// A and place B (the tool pointing down at the table), for the healthy arm and with joint 3 or
+/// 4 locked, so that the grip and release are verified by the camera (issue 12). Judged on the
+/// true camera and mounting (seeds 1 to 8: the stand and the mount each off by their errors),
+/// with the tag's whole black square at least 20 px inside the image, its face turned at most
+/// 60 deg from the camera, 0.4 to 0.8 m away. The behind layout sees neither.
+#[test]
+fn the_front_layouts_camera_sees_the_tag_at_home_and_at_the_grip_and_release() {
+    use vlink_vision::sim::Layout;
+    for seed in 1..=8 {
+        let front = SimCell::new(
+            arms::jaco2(),
+            SimConfig {
+                seed,
+                layout: Layout::Front,
+                ..SimConfig::default()
+            },
+        )
+        .expect("cell");
+        grips_seen_or_not(&front, true);
+    }
+    grips_seen_or_not(&cell(), false);
+    let refused = SimCell::new(
+        arms::ur5e(),
+        SimConfig {
+            layout: Layout::Front,
+            ..SimConfig::default()
+        },
+    );
+    assert!(
+        refused
+            .err()
+            .is_some_and(|e| e.to_string().contains("front layout is the Jaco2's")),
+        "a UR5e in the Jaco2's front layout is refused"
+    );
+}
+
+fn grips_seen_or_not(cell: &SimCell, front: bool) {
+    use vlink_engine::plan::{plan, Segment};
+    use vlink_engine::{scenario, Locks, PlanOptions, Task};
+    let robot = cell.robot.clone();
+    let truth = *cell.truth();
+    let task = Task::PickAndPlace {
+        pick_m: scenario::POINT_A,
+        place_m: scenario::POINT_B,
+    };
+    let seen = |q: &vlink_engine::robot::Joints, what: &str| {
+        let ct = cell.true_camera_from_tag(q);
+        if !front {
+            assert!(!cell.truly_visible(q), "behind: {what} is not seen");
+            return;
+        }
+        let px = project_tag(&truth.intrinsics, &ct, cell.config.tag_size_m)
+            .unwrap_or_else(|| panic!("{what}: the tag is behind the camera"));
+        for p in &px {
+            assert!(
+                truth.intrinsics.contains(p, 20.0),
+                "{what}: a corner at {p:?} px is within 20 px of the edge"
+            );
+        }
+        assert!(
+            vlink_engine::camera::tag_faces_camera(&ct, 60f64.to_radians().cos()),
+            "{what}: the tag turns more than 60 deg from the camera"
+        );
+        let distance_m = ct.translation.vector.norm();
+        assert!((0.4..0.8).contains(&distance_m), "{what}: {distance_m} m");
+    };
+    if front {
+        seen(&robot.home, "home");
+    } else {
+        assert!(cell.truly_visible(&robot.home), "behind: home is seen");
+    }
+    for (joint, angle_deg) in [(0, 0.0), (3, 50.0), (4, 200.0)] {
+        let locks = if joint == 0 {
+            Locks::none()
+        } else {
+            Locks::one(&robot, joint, f64::to_radians(angle_deg)).expect("lock")
+        };
+        let p = plan(
+            &robot,
+            &locks.apply(robot.home),
+            &task,
+            &locks,
+            &PlanOptions::default(),
+        )
+        .expect("plan");
+        assert!(
+            p.report.ok,
+            "joint {joint} at {angle_deg}: {:?}",
+            p.report.reasons
+        );
+        let mut n = 0;
+        for w in p
+            .waypoints
+            .iter()
+            .filter(|w| matches!(w.segment, Segment::Grip | Segment::Release))
+        {
+            seen(
+                &w.q_actual,
+                &format!("joint {joint} at {angle_deg} deg, {:?}", w.segment),
+            );
+            n += 1;
+        }
+        assert_eq!(n, 2, "one grip and one release");
+    }
+}

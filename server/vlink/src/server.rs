@@ -261,6 +261,7 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
             ros1: config.ros1.clone(),
             camera: config.camera.clone(),
             time_scale: config.time_scale,
+            sim_layout: config.sim_layout,
             real: cell::RealCamera {
                 intrinsics: config.camera_info,
                 tag_id: config.tag_id,

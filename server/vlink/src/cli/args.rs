@@ -267,6 +267,11 @@ pub(crate) struct ServeArgs {
     /// Simulated time per wall-clock second (env VLINK_TIME_SCALE; default 1).
     #[arg(long)]
     pub(crate) time_scale: Option<String>,
+    /// The simulated cell's layout (env VLINK_SIM_LAYOUT): behind (default: the camera behind
+    /// the arm, the tag on the back of the hand) or front (the Jaco2 only: the camera on a stand
+    /// in front, the tag on the side of the hand; it sees the grip and release).
+    #[arg(long)]
+    pub(crate) sim_layout: Option<String>,
     /// The built web console (env VLINK_WEB_DIR; default ./web/dist).
     #[arg(long)]
     pub(crate) web_dir: Option<PathBuf>,
@@ -298,7 +303,8 @@ pub(crate) struct ServeArgs {
     /// default 64).
     #[arg(long)]
     pub(crate) max_connections_per_client: Option<String>,
-    /// A TOML file with any of: addr, data_dir, urdf, [arm] kind, camera, time_scale, web_dir,
+    /// A TOML file with any of: addr, data_dir, urdf, [arm] kind, camera, time_scale, sim_layout,
+    /// web_dir,
     /// camera_info, tag_id, tag_size_m, allowed_origins, session_idle_secs,
     /// session_max_secs, header_timeout_secs, idle_timeout_secs, max_connections_per_client.
     #[arg(long)]

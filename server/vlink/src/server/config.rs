@@ -22,6 +22,9 @@ pub struct ServeConfig {
     pub camera: String,
     /// Simulated time runs this many times faster than the wall clock (tests, demos).
     pub time_scale: f64,
+    /// The simulated cell's layout (`--sim-layout`, `VLINK_SIM_LAYOUT`, `sim_layout`):
+    /// "behind" (default) or "front" (the camera sees the grip and release).
+    pub sim_layout: vlink_vision::sim::Layout,
     /// Extra Origins allowed to open WebSockets (the server's own is always allowed).
     pub allowed_origins: Vec<String>,
     /// The built web console (`web/dist`), served at `/`.
@@ -56,6 +59,7 @@ struct FileConfig {
     arm: Option<ArmSection>,
     camera: Option<String>,
     time_scale: Option<f64>,
+    sim_layout: Option<String>,
     allowed_origins: Option<Vec<String>>,
     web_dir: Option<PathBuf>,
     camera_info: Option<PathBuf>,
@@ -93,6 +97,7 @@ pub struct ServeFlags {
     pub ros_master_uri: Option<String>,
     pub camera: Option<String>,
     pub time_scale: Option<f64>,
+    pub sim_layout: Option<String>,
     pub web_dir: Option<PathBuf>,
     pub camera_info: Option<PathBuf>,
     pub tag_id: Option<u32>,
@@ -208,6 +213,22 @@ impl ServeConfig {
             Some(t) => return Err(format!("time scale {t} must be in [0.1, 100]")),
             None => 1.0,
         };
+        let sim_layout = match flags
+            .sim_layout
+            .clone()
+            .or_else(|| env("VLINK_SIM_LAYOUT"))
+            .or(file.sim_layout)
+        {
+            Some(_) if camera != "sim" => {
+                return Err(format!(
+                    "--sim-layout is the simulated camera's: the camera is '{camera}'"
+                ))
+            }
+            Some(name) => {
+                vlink_vision::sim::Layout::parse(&name).map_err(|e| format!("--sim-layout: {e}"))?
+            }
+            None => vlink_vision::sim::Layout::default(),
+        };
         let web_dir = flags
             .web_dir
             .clone()
@@ -296,7 +317,9 @@ impl ServeConfig {
             idle_timeout_secs,
             max_connections_per_client,
             camera_info,
-            tool_from_tag_nominal: vlink_engine::calibration_run::default_tool_from_tag(),
+            // The simulated camera's cell has its layout's mount; a real tag is mounted as
+            // docs/CELL.md says (the calibration measures how it really is).
+            tool_from_tag_nominal: sim_layout.tool_from_tag(),
             tag_id,
             tag_size_m,
             web_dir,
@@ -307,6 +330,7 @@ impl ServeConfig {
             ros1,
             camera,
             time_scale,
+            sim_layout,
             allowed_origins: file.allowed_origins.unwrap_or_default(),
         })
     }

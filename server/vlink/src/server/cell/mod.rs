@@ -48,6 +48,8 @@ pub struct CellConfig {
     pub camera: String,
     /// The simulated arm's time runs this many times faster than the wall clock.
     pub time_scale: f64,
+    /// The simulated cell's layout (camera stand and tag mount).
+    pub sim_layout: vlink_vision::sim::Layout,
     /// A real camera source's intrinsics and tag.
     pub real: RealCamera,
     /// How to reach a ROS 1 arm.

@@ -135,8 +135,11 @@ fn deg(q: &Joints) -> [f64; 6] {
 /// Starts the simulated arm's thread and the camera's (the simulated camera, rendered from the
 /// arm's true joints, or the real source the configuration names).
 pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
-    let sim =
-        Arc::new(SimCell::new(robot.clone(), SimConfig::default()).map_err(|e| e.to_string())?);
+    let sim_config = SimConfig {
+        layout: config.sim_layout,
+        ..SimConfig::default()
+    };
+    let sim = Arc::new(SimCell::new(robot.clone(), sim_config).map_err(|e| e.to_string())?);
     let time_scale = config.time_scale;
     let (cmd_tx, mut cmd_rx) = mpsc::unbounded_channel::<Command>();
     let initial = JointState {
