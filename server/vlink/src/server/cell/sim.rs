@@ -27,6 +27,10 @@ pub const MAX_UNSEEN_SIM_SECS: f64 = 0.25;
 /// camera's frames there are the samples, and a real camera takes 30 a second; a time-scaled
 /// simulation would otherwise give a 1.5 s hold 2 frames after the settling ones.
 pub const MAX_UNSEEN_SIM_SECS_HOLDING: f64 = 0.1;
+/// The same while the fingers close or open (the arm holds still for the plan's gripper hold):
+/// a real camera's rate, so that the grip and the release get the frames at rest the
+/// verification judges them by (in the server tests 9 of them, where 0.1 s gave 5 to 8).
+pub const MAX_UNSEEN_SIM_SECS_GRIPPING: f64 = 1.0 / 30.0;
 
 pub enum Command {
     SetFault(Option<Fault>),
@@ -194,6 +198,8 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
             let mut cycle_centre = robot.home;
             // Whether the last tick's command left the arm where it was (a plan's hold).
             let mut holding = false;
+            // Whether the fingers moved in the last tick (a grip or a release).
+            let mut gripping = false;
             loop {
                 if arm_stop.load(Ordering::Acquire) {
                     break;
@@ -251,7 +257,9 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                 let camera_alive = camera_moved_at.elapsed() < Duration::from_secs(1);
                 if simulated_camera && camera_alive && executing.is_some() && !estopped {
                     let give_up = std::time::Instant::now() + Duration::from_secs(1);
-                    let unseen = if holding {
+                    let unseen = if gripping {
+                        MAX_UNSEEN_SIM_SECS_GRIPPING
+                    } else if holding {
                         MAX_UNSEEN_SIM_SECS_HOLDING
                     } else {
                         MAX_UNSEEN_SIM_SECS
@@ -266,6 +274,7 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                 t += dt;
                 let mut progress = None;
                 let q_before = q_cmd;
+                let fingers_before = fingers_pct;
                 if estopped {
                     // Hold.
                 } else if let Some((id, motion, t0, fingers_at_start)) = &executing {
@@ -300,6 +309,7 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                     }
                 }
                 holding = executing.is_some() && q_cmd == q_before;
+                gripping = holding && fingers_pct != fingers_before;
                 // The true joints: healthy ones follow their commands; a locked one stays.
                 let mut q_true = q_cmd;
                 if let Some(Fault {
