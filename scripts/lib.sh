@@ -158,6 +158,26 @@ ensure_schemathesis() {
   [ -x "$SCHEMATHESIS" ] || { say "schemathesis did not install"; exit 1; }
 }
 
+# Python's MCAP reader with its Foxglove (protobuf) decoder, pinned, for tests/recordings: the
+# reader a robotics engineer's own scripts use, not vlink's.
+MCAP_PY_PACKAGES=(mcap==1.6.0 mcap-protobuf-support==0.6.0 protobuf==7.37.1 lz4==4.4.5 zstandard==0.26.0)
+ensure_mcap_python() {
+  local venv="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/mcap-py-1"
+  MCAP_PYTHON="$venv/bin/python"
+  if [ -x "$MCAP_PYTHON" ] && "$MCAP_PYTHON" -c 'import mcap_protobuf.decoder' >/dev/null 2>&1; then return 0; fi
+  local py=/usr/bin/python3
+  [ -x "$py" ] || py="$(command -v python3 || true)"
+  if [ -z "$py" ] || ! "$py" -c 'import ensurepip, venv' >/dev/null 2>&1; then
+    apt_install python3 python3-venv
+    py=/usr/bin/python3
+  fi
+  say "installing Python's MCAP reader (${MCAP_PY_PACKAGES[*]}) into $venv"
+  rm -rf "$venv"
+  "$py" -m venv "$venv"
+  "$venv/bin/pip" install --quiet --disable-pip-version-check "${MCAP_PY_PACKAGES[@]}"
+  "$MCAP_PYTHON" -c 'import mcap_protobuf.decoder' || { say "the MCAP reader did not install"; exit 1; }
+}
+
 setup() {
   ensure_apt_packages "${APT_PACKAGES[@]}"
   ensure_rust

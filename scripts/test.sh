@@ -13,7 +13,8 @@ say "cargo test"
 log="$(mktemp)"
 weblog="$(mktemp)"
 rosl="$(mktemp)"
-trap 'rm -f "$log" "$weblog" "$rosl"' EXIT
+mcapl="$(mktemp)"
+trap 'rm -f "$log" "$weblog" "$rosl" "$mcapl"' EXIT
 set +e
 cargo test --release --locked --workspace --no-fail-fast 2>&1 | tee "$log"
 status="${PIPESTATUS[0]}"
@@ -27,6 +28,13 @@ webstatus="${PIPESTATUS[0]}"
 say "ROS 1 tests (tests/ros: setup, a real roscore, the fake Jaco2 driver, the real binary)"
 VLINK_BIN="$PWD/target/release/vlink" bash tests/ros/run_tests.sh 2>&1 | tee "$rosl"
 rosstatus="${PIPESTATUS[0]}"
+# A recovery's MCAP recording from the same binary, read by Python's own MCAP reader.
+say "MCAP recordings (tests/recordings: Python's MCAP reader on the real server's recording)"
+ensure_mcap_python
+VLINK_BIN="$PWD/target/release/vlink" "$MCAP_PYTHON" -m unittest -v tests/recordings/test_mcap_recording.py 2>&1 | tee "$mcapl"
+mcapstatus="${PIPESTATUS[0]}"
+read -r mcap_p mcap_f < <(awk -v status="$mcapstatus" '/ \.\.\. ok$/ { p++ } / \.\.\. (FAIL|ERROR)$/ { f++ }
+  END { if (status != 0 && f == 0) f = 1; print p + 0, f + 0 }' "$mcapl")
 # The API fuzzer against the same binary: one test, passed or failed.
 say "API fuzzing (scripts/api-fuzz.sh: schemathesis against the real binary)"
 bash scripts/api-fuzz.sh target/release/vlink
@@ -43,11 +51,13 @@ awk 'NF == 3 && $2 == "pass" { p += $3 } NF == 3 && $2 == "fail" { f += $3 }
 # least one failure when the runner failed (see tests/ros/count_results.awk).
 read -r ros_p ros_f < <(awk -v status="$rosstatus" -f tests/ros/count_results.awk "$rosl" || echo 0 1)
 printf 'ros: %d passed, %d failed\n' "$ros_p" "$ros_f" >&2
+printf 'mcap recordings: %d passed, %d failed\n' "$mcap_p" "$mcap_f" >&2
 printf 'api fuzzing: %d passed, %d failed\n' "$fuzz_p" "$fuzz_f" >&2
-awk -v out="$weblog" -v fp="$fuzz_p" -v ff="$fuzz_f" -v rp="$ros_p" -v rf="$ros_f" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
+awk -v out="$weblog" -v fp="$(( fuzz_p + mcap_p ))" -v ff="$(( fuzz_f + mcap_f ))" -v rp="$ros_p" -v rf="$ros_f" '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }
      END { while ((getline line < out) > 0) { n = split(line, w, " "); if (n == 3 && w[2] == "pass") p += w[3]; if (n == 3 && w[2] == "fail") f += w[3] }
            printf "tests: %d passed, %d failed\n", p + fp + rp, f + ff + rf }' "$log"
 if [ "$status" -ne 0 ]; then exit "$status"; fi
 if [ "$webstatus" -ne 0 ]; then exit "$webstatus"; fi
 if [ "$rosstatus" -ne 0 ]; then exit "$rosstatus"; fi
+if [ "$mcapstatus" -ne 0 ]; then exit "$mcapstatus"; fi
 exit "$fuzzstatus"

@@ -214,3 +214,90 @@ fn bad_vision_input_is_refused_in_one_line() {
     assert_refused(&["calibrate", &b, "--method", "magic"], "camera.yaml");
     let _ = std::fs::remove_dir_all(&bad);
 }
+
+/// `vlink export`: a recovery bundle to MCAP and back; `vlink recover` and `vlink calibrate` read
+/// the MCAP recordings as they read the bundles; nothing is overwritten, junk is refused by name.
+#[test]
+fn export_round_trips_a_bundle_through_mcap_and_recover_reads_either() {
+    let out = scratch("mcap");
+    let o = out.to_string_lossy().to_string();
+    let s = vlink(&[
+        "simulate", "--joint", "3", "--angle", "50", "--frames", "12", "--seed", "7", &o,
+    ]);
+    assert!(s.status.success(), "{}", String::from_utf8_lossy(&s.stderr));
+    // The calibration from its MCAP recording (written beside it) is the bundle's.
+    let cal_mcap = format!("{o}/calibration.mcap");
+    let e = json(&["export", &format!("{o}/calibration"), &cal_mcap, "--json"]);
+    assert_eq!(
+        (e["format"].as_str(), e["frames"].as_u64()),
+        (Some("mcap"), Some(25)),
+        "{e}"
+    );
+    assert_eq!(e["with_calibration"], false, "{e}");
+    let from_mcap = json(&["calibrate", &cal_mcap, "--json"]);
+    assert!(out.join("calibration.handeye.json").is_file());
+    let from_bundle = json(&["calibrate", &format!("{o}/calibration"), "--json"]);
+    assert_eq!(from_mcap["residuals"], from_bundle["residuals"]);
+    let he = format!("{o}/calibration/handeye.json");
+    // The recovery: bundle -> MCAP (with the calibration inside) -> bundle.
+    let rec_mcap = format!("{o}/recovery.mcap");
+    let e = json(&[
+        "export",
+        &format!("{o}/recovery"),
+        &rec_mcap,
+        "--handeye",
+        &he,
+        "--json",
+    ]);
+    assert_eq!(e["frames"], 12, "{e}");
+    assert_eq!(e["with_calibration"], true, "{e}");
+    let back = format!("{o}/back");
+    let b = json(&["export", &rec_mcap, &back, "--json"]);
+    assert_eq!(
+        (b["format"].as_str(), b["frames"].as_u64()),
+        (Some("bundle"), Some(12)),
+        "{b}"
+    );
+    assert_eq!(b["with_calibration"], true, "{b}");
+    let r_bundle = json(&[
+        "recover",
+        &format!("{o}/recovery"),
+        "--joint",
+        "3",
+        "--handeye",
+        &he,
+        "--json",
+    ]);
+    let r_mcap = json(&["recover", &rec_mcap, "--joint", "3", "--json"]);
+    let r_back = json(&["recover", &back, "--joint", "3", "--json"]);
+    assert_eq!(
+        r_mcap["angle_deg"], r_bundle["angle_deg"],
+        "{r_mcap} vs {r_bundle}"
+    );
+    assert_eq!(r_back["angle_deg"], r_bundle["angle_deg"]);
+    assert!((f(&r_mcap["angle_deg"]) - 50.0).abs() < 0.15, "{r_mcap}");
+    // Nothing is overwritten; a wrong name, junk and a missing file are refused in one line.
+    assert_refused(
+        &["export", &format!("{o}/recovery"), &rec_mcap],
+        "already exists",
+    );
+    assert_refused(&["export", &rec_mcap, &back], "already holds a bundle");
+    assert_refused(
+        &["export", &format!("{o}/recovery"), &format!("{o}/x.tar")],
+        "ends in .mcap",
+    );
+    let junk = format!("{o}/junk.mcap");
+    std::fs::write(&junk, b"not mcap").expect("junk");
+    assert_refused(&["recover", &junk], "junk.mcap");
+    assert!(!out.join("junk-bundle").exists());
+    assert_refused(&["export", &junk, &format!("{o}/junk-bundle")], "junk.mcap");
+    assert!(
+        !out.join("junk-bundle").exists(),
+        "a half-made bundle was left"
+    );
+    assert_refused(
+        &["recover", &format!("{o}/nowhere.mcap")],
+        "no such bundle directory or MCAP recording",
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -73,9 +73,10 @@ test('the 3D canvas draws the arm, and the arm follows the joints', async () => 
 });
 
 test('camera frames arrive and change', async () => {
+  // Frames arriving, not their rate (docs/BENCHMARKS.md has that): five more drawn, waited for.
   const s0 = await tech.evaluate(() => ({ ...window.vlink.camera.stats }));
   const h0 = await cameraHash(tech);
-  await tech.waitForTimeout(1500);
+  await tech.waitForFunction((d) => window.vlink.camera.stats.drawn >= d + 5, s0.drawn, { timeout: 15000 });
   const s1 = await tech.evaluate(() => ({ ...window.vlink.camera.stats }));
   const h1 = await cameraHash(tech);
   assert.ok(s1.drawn >= s0.drawn + 5, `frames drawn ${s0.drawn} -> ${s1.drawn}`);
@@ -89,8 +90,8 @@ test('camera frames arrive and change', async () => {
   assert.equal(await page.evaluate(() => window.vlink.camera.mode), 'page', await page.evaluate(() => location.href));
   const p0 = await cameraHash(page);
   const d0 = await page.evaluate(() => window.vlink.camera.stats.drawn);
-  await page.waitForTimeout(1000);
-  assert.ok((await page.evaluate(() => window.vlink.camera.stats.drawn)) >= d0 + 5);
+  // (a loaded machine once drew 4 in the second this waited; it is the drawing that counts)
+  await page.waitForFunction((d) => window.vlink.camera.stats.drawn >= d + 5, d0, { timeout: 15000 });
   assert.notEqual(await cameraHash(page), p0, 'the picture did not change on the page');
   assert.deepEqual(page.errors, []);
   await page.context().close();
@@ -399,6 +400,7 @@ test('the audit log shows who did what', async () => {
 test('the page says when the link drops and comes back by itself (server killed and restarted)', async () => {
   await tech.click('[data-tab=workflow]');
   const before = await tech.evaluate(() => window.vlink.stats.stateMessages);
+  const startedBefore = (await stateOf(tech)).server.started_unix;
   // Every text the banner shows, kept as it changes (a quick restart can be over before a
   // reading of the banner after it).
   await tech.evaluate(() => {
@@ -416,7 +418,9 @@ test('the page says when the link drops and comes back by itself (server killed 
   const drawn = await tech.evaluate(() => window.vlink.camera.stats.drawn);
   await tech.waitForFunction((n) => window.vlink.camera.stats.drawn > n && window.vlink.stats.stateMessages > 0, drawn, { timeout: 10000 });
   assert.ok((await tech.evaluate(() => window.vlink.stats.stateMessages)) > before);
-  // The restarted server came up stopped and safe, the page shows it.
+  // The restarted server came up stopped and safe, the page shows it (once its first document
+  // is drawn: the link is up when the socket opens, a frame before that).
+  await tech.waitForFunction((t) => window.vlink.S.state.server.started_unix !== t, startedBefore, { timeout: 10000 });
   assert.equal((await stateOf(tech)).workflow.phase, 'normal');
   assert.equal(await tech.isVisible('#console'), true, 'the session survived the restart');
   await shot(tech, '10-reconnected');

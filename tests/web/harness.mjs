@@ -16,7 +16,7 @@ export const PASSWORD = 'correct horse';
 export const USERS = { tech: 'technician', view: 'viewer', train: 'trainer' };
 
 /** Starts the server; resolves to {url, stop()}. */
-export async function startServer({ timeScale = 10 } = {}) {
+export async function startServer({ timeScale = 10, simLayout = null } = {}) {
   const dataDir = mkdtempSync(join(tmpdir(), 'vlink-web-'));
   for (const [user, role] of Object.entries(USERS)) {
     const r = spawnSync(BIN, ['user', 'add', user, '--role', role, '--data-dir', dataDir], { input: `${PASSWORD}\n` });
@@ -39,6 +39,7 @@ export async function startServer({ timeScale = 10 } = {}) {
   };
   const serve = async (s, addr) => {
     const child = spawn(BIN, ['serve', '--addr', addr, '--data-dir', dataDir, '--time-scale', String(timeScale),
+      ...(simLayout ? ['--sim-layout', simLayout] : []),
       '--web-dir', process.env.VLINK_WEB_DIST || join(root, 'web/dist')], { stdio: ['ignore', 'pipe', 'pipe'] });
     s.child = child;
     child.stderr.on('data', (d) => (s.log += d));

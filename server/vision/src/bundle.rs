@@ -371,16 +371,35 @@ impl BundleWriter {
         })
     }
 
-    /// Appends a frame and its readings (degrees).
-    pub fn push(
+    /// Appends a frame already encoded as PNG (as a recording keeps it) and its readings
+    /// (degrees).
+    pub fn push_png(
         &mut self,
-        image: &GrayImage,
+        png: &[u8],
         t_secs: f64,
         q_deg: [f64; 6],
     ) -> Result<(), VisionError> {
+        if !png.starts_with(b"\x89PNG\r\n\x1a\n") {
+            return Err(VisionError::Format {
+                path: self.dir.to_string_lossy().into(),
+                detail: format!("frame {}: not a PNG image", self.count + 1),
+            });
+        }
         self.count += 1;
         let rel = format!("frames/{:06}.png", self.count);
-        image.write_png(&self.dir.join(&rel))?;
+        std::fs::write(self.dir.join(&rel), png).map_err(|e| VisionError::Io {
+            path: self.dir.join(&rel).to_string_lossy().into(),
+            detail: e.to_string(),
+        })?;
+        self.sample_line(rel, t_secs, q_deg)
+    }
+
+    fn sample_line(
+        &mut self,
+        rel: String,
+        t_secs: f64,
+        q_deg: [f64; 6],
+    ) -> Result<(), VisionError> {
         let line = serde_json::to_string(&SampleLine {
             image: rel,
             t_secs,
@@ -394,6 +413,19 @@ impl BundleWriter {
             path: self.dir.join("samples.jsonl").to_string_lossy().into(),
             detail: e.to_string(),
         })
+    }
+
+    /// Appends a frame and its readings (degrees).
+    pub fn push(
+        &mut self,
+        image: &GrayImage,
+        t_secs: f64,
+        q_deg: [f64; 6],
+    ) -> Result<(), VisionError> {
+        self.count += 1;
+        let rel = format!("frames/{:06}.png", self.count);
+        image.write_png(&self.dir.join(&rel))?;
+        self.sample_line(rel, t_secs, q_deg)
     }
 }
 

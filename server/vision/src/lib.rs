@@ -24,6 +24,7 @@ pub mod handeye;
 pub mod image;
 pub mod pipeline;
 pub mod pose;
+pub mod recording;
 pub mod sim;
 pub mod simulate;
 pub mod source;

@@ -104,10 +104,13 @@ pub(crate) enum Command {
     },
     /// Detect AprilTags in images (and their poses, with --camera and --tag-size).
     Detect(DetectArgs),
-    /// Hand-eye calibration of a calibration bundle; writes BUNDLE/handeye.json.
+    /// Hand-eye calibration of a calibration bundle or MCAP recording; writes BUNDLE/handeye.json
+    /// (for a recording, RECORDING.handeye.json beside it).
     Calibrate(CalibrateArgs),
-    /// Recover a broken joint's angle (or encoder offset) from a recovery bundle.
+    /// Recover a broken joint's angle (or encoder offset) from a recovery bundle or MCAP recording.
     Recover(RecoverArgs),
+    /// Convert a bundle to an MCAP recording (OUT ends in .mcap), or an MCAP recording to a bundle.
+    Export(ExportArgs),
     /// Simulate the cell: OUT/calibration, OUT/recovery and OUT/truth.json.
     Simulate(SimulateArgs),
 }
@@ -331,7 +334,7 @@ pub(crate) struct DetectArgs {
 
 #[derive(Args)]
 pub(crate) struct CalibrateArgs {
-    /// The bundle directory.
+    /// The bundle directory, or an MCAP recording.
     pub(crate) bundle: PathBuf,
     /// One method only: tsai, park, horaud, andreff, daniilidis, shah, li (default: all, the best kept).
     #[arg(long)]
@@ -345,7 +348,7 @@ pub(crate) struct CalibrateArgs {
 
 #[derive(Args)]
 pub(crate) struct RecoverArgs {
-    /// The bundle directory.
+    /// The bundle directory, or an MCAP recording (its calibration, when it has one, is used).
     pub(crate) bundle: PathBuf,
     /// handeye.json (default: the bundle's, or ../calibration/handeye.json beside it).
     #[arg(long)]
@@ -356,6 +359,23 @@ pub(crate) struct RecoverArgs {
     /// What is wrong with it.
     #[arg(long, value_enum, default_value = "locked")]
     pub(crate) kind: KindArg,
+    /// Print JSON.
+    #[arg(long)]
+    pub(crate) json: bool,
+    #[command(flatten)]
+    pub(crate) arm: ArmArgs,
+}
+
+#[derive(Args)]
+pub(crate) struct ExportArgs {
+    /// A bundle directory, or an MCAP recording.
+    pub(crate) input: PathBuf,
+    /// For a bundle: the MCAP file to write (it must not exist); for a recording: the bundle
+    /// directory to make (it must not hold a bundle).
+    pub(crate) output: PathBuf,
+    /// A calibration to put in the recording (default: the bundle's handeye.json, if any).
+    #[arg(long)]
+    pub(crate) handeye: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub(crate) json: bool,

@@ -31,6 +31,7 @@ pub(crate) fn run(command: Command) -> Result<(), Failure> {
         Command::Detect(cmd) => vision::detect(cmd),
         Command::Calibrate(cmd) => vision::calibrate(cmd),
         Command::Recover(cmd) => recover::recover(cmd),
+        Command::Export(cmd) => vision::export(cmd),
         Command::Simulate(cmd) => vision::simulate(cmd),
     }
 }

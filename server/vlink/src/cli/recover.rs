@@ -76,7 +76,8 @@ pub(crate) fn recover(cmd: RecoverArgs) -> Result<(), Failure> {
         KindArg::Locked => FaultKind::Locked,
         KindArg::EncoderOffset => FaultKind::EncoderOffset,
     };
-    let dir = cmd.bundle.as_path();
+    let opened = vlink_vision::recording::open(&cmd.bundle).map_err(|e| e.to_string())?;
+    let dir = opened.dir.as_path();
     let bundle = Bundle::read(dir).map_err(|e| e.to_string())?;
     let he_path = match &cmd.handeye {
         Some(p) => p.clone(),

@@ -1,7 +1,7 @@
 //! `vlink detect`, `calibrate` and `simulate`: the camera's side of the cell. `vlink recover` is
 //! `recover`; `vlink bench vision|recover` is `bench_vision`.
 
-use super::args::{CalibrateArgs, DetectArgs, SimulateArgs};
+use super::args::{CalibrateArgs, DetectArgs, ExportArgs, SimulateArgs};
 use super::failure::Failure;
 use super::output;
 use super::parse::{self, number};
@@ -170,7 +170,14 @@ struct CalibrateOut {
 /// `vlink calibrate`.
 pub(crate) fn calibrate(cmd: CalibrateArgs) -> Result<(), Failure> {
     let robot = cmd.arm.robot()?;
-    let bundle = Bundle::read(&cmd.bundle).map_err(|e| e.to_string())?;
+    let opened = vlink_vision::recording::open(&cmd.bundle).map_err(|e| e.to_string())?;
+    let bundle = Bundle::read(&opened.dir).map_err(|e| e.to_string())?;
+    // A recording's calibration goes beside it (its scratch bundle is removed).
+    let handeye_path = if opened.dir == cmd.bundle {
+        bundle.handeye_path()
+    } else {
+        cmd.bundle.with_extension("handeye.json")
+    };
     let method = cmd.method.as_deref();
     if let Some(m) = method {
         if !vlink_vision::handeye::METHODS.contains(&m) {
@@ -192,8 +199,7 @@ pub(crate) fn calibrate(cmd: CalibrateArgs) -> Result<(), Failure> {
         cal.uncertainty.as_ref(),
     )
     .with_rms_px(cal.residuals.rms_px);
-    file.write(&bundle.handeye_path())
-        .map_err(|e| e.to_string())?;
+    file.write(&handeye_path).map_err(|e| e.to_string())?;
     let out = CalibrateOut {
         samples: used.used,
         undetected: used.undetected,
@@ -219,7 +225,7 @@ pub(crate) fn calibrate(cmd: CalibrateArgs) -> Result<(), Failure> {
                 warning: m.warning.clone(),
             })
             .collect(),
-        written: bundle.handeye_path().to_string_lossy().into(),
+        written: handeye_path.to_string_lossy().into(),
     };
     output::emit(cmd.json, &out, |w| {
         writeln!(
@@ -357,6 +363,85 @@ pub(crate) fn simulate(cmd: SimulateArgs) -> Result<(), Failure> {
             out.display(),
             out.display(),
             out.display()
+        )
+    })
+}
+
+#[derive(Serialize)]
+struct ExportOut {
+    written: String,
+    format: &'static str,
+    frames: usize,
+    bytes: u64,
+    with_calibration: bool,
+}
+
+/// `vlink export`: a bundle to an MCAP recording, or a recording to a bundle.
+pub(crate) fn export(cmd: ExportArgs) -> Result<(), Failure> {
+    let robot = cmd.arm.robot()?;
+    let out = if cmd.input.is_dir() {
+        if cmd.output.extension().and_then(|e| e.to_str()) != Some("mcap") {
+            return Err(format!(
+                "{}: an MCAP recording's name ends in .mcap",
+                cmd.output.display()
+            )
+            .into());
+        }
+        if cmd.output.exists() {
+            return Err(format!(
+                "{}: already exists; vlink does not overwrite it",
+                cmd.output.display()
+            )
+            .into());
+        }
+        let bundle = Bundle::read(&cmd.input).map_err(|e| e.to_string())?;
+        let he_path = cmd.handeye.clone().unwrap_or_else(|| bundle.handeye_path());
+        let he = if he_path.is_file() {
+            Some(HandEyeFile::read(&he_path).map_err(|e| format!("--handeye: {e}"))?)
+        } else if cmd.handeye.is_some() {
+            return Err(format!("--handeye {}: no such file", he_path.display()).into());
+        } else {
+            None
+        };
+        let stats = vlink_vision::recording::write_mcap(&bundle, he.as_ref(), &robot, &cmd.output)
+            .map_err(|e| e.to_string())?;
+        ExportOut {
+            written: cmd.output.to_string_lossy().into(),
+            format: "mcap",
+            frames: stats.frames,
+            bytes: stats.bytes,
+            with_calibration: he.is_some(),
+        }
+    } else {
+        if cmd.handeye.is_some() {
+            return Err(
+                "--handeye is for a bundle to MCAP: a recording carries its own"
+                    .to_string()
+                    .into(),
+            );
+        }
+        let stats = vlink_vision::recording::read_mcap(&cmd.input, &cmd.output)
+            .map_err(|e| e.to_string())?;
+        ExportOut {
+            written: cmd.output.to_string_lossy().into(),
+            format: "bundle",
+            frames: stats.frames,
+            bytes: stats.bytes,
+            with_calibration: cmd.output.join("handeye.json").is_file(),
+        }
+    };
+    output::emit(cmd.json, &out, |w| {
+        writeln!(
+            w,
+            "wrote {} ({}: {} frames{})",
+            out.written,
+            out.format,
+            out.frames,
+            if out.with_calibration {
+                ", with its calibration"
+            } else {
+                ""
+            }
         )
     })
 }

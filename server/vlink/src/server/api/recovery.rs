@@ -141,9 +141,12 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     let tag = state.cell.camera.tag();
     let file = cal.file();
     let dir = partial.clone();
-    tokio::task::spawn_blocking(move || write_recording(&dir, (&camera_k, &tag), &frames, &file))
-        .await?
-        .map_err(AppError::internal)?;
+    let arm = state.robot.clone();
+    tokio::task::spawn_blocking(move || {
+        write_recording(&dir, (&camera_k, &tag), &frames, &file, &arm)
+    })
+    .await?
+    .map_err(AppError::internal)?;
     let stored = (|| -> Result<String, AppError> {
         let mut w = state.lock_workflow()?;
         w.recovered(rec.clone(), |rec| {

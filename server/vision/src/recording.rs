@@ -1,0 +1,356 @@
+//! Recordings as MCAP (the ROS 2 default bag format, which Foxglove and Lichtblick open): a
+//! bundle's frames and readings on Foxglove's well-known schemas, and back to a bundle.
+//!
+//! Channels:
+//! - `/camera/image` (`foxglove.CompressedImage`, protobuf): each frame, PNG as the bundle has it
+//!   (lossless, so a recovery from the recording is the recovery from the bundle);
+//! - `/camera/calibration` (`foxglove.CameraCalibration`): the nominal intrinsics, with the
+//!   first frame;
+//! - `/joints` (JSON, its JSON schema `vlink.JointState`): the encoder readings of each frame,
+//!   actuator degrees;
+//! - `/tf` (`foxglove.FrameTransforms`): with each frame, the base to each joint's frame and the
+//!   tool from the forward kinematics at the readings, and with a calibration the base to the
+//!   camera and the tool to the tag.
+//!
+//! The MCAP metadata record `vlink` holds what a bundle needs besides: the tag (`tag`, as
+//! `tag.json`), the nominal intrinsics (`camera`, as `camera.yaml`'s fields) and, when there is
+//! one, the calibration (`handeye`, as `handeye.json`).
+
+use crate::bundle::{Bundle, HandEyeFile, TagSpec};
+use crate::error::VisionError;
+use foxglove::messages::{
+    CameraCalibration, CompressedImage, FrameTransform, FrameTransforms, Quaternion, Timestamp,
+    Vector3,
+};
+use nalgebra::Isometry3;
+use prost::Message as _;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+use vlink_engine::camera::Intrinsics;
+use vlink_engine::Robot;
+
+/// The camera frame's id in the transforms and the images.
+pub const CAMERA_FRAME: &str = "camera";
+/// The arm's base frame.
+pub const BASE_FRAME: &str = "base";
+
+/// What a recording holds, once written or read.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RecordingStats {
+    /// Camera frames.
+    pub frames: usize,
+    /// Bytes of the MCAP file.
+    pub bytes: u64,
+}
+
+/// One `/joints` message.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JointsMessage {
+    /// The frame's time, s (the bundle's clock).
+    pub t_secs: f64,
+    /// Encoder readings, actuator degrees.
+    pub q_measured_deg: [f64; 6],
+}
+
+const JOINTS_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"vlink.JointState","description":"The arm's encoder readings at a camera frame, actuator degrees","type":"object","properties":{"t_secs":{"type":"number","description":"the frame's time, s"},"q_measured_deg":{"type":"array","items":{"type":"number"},"minItems":6,"maxItems":6,"description":"encoder readings, joints 1 to 6, actuator degrees"}},"required":["t_secs","q_measured_deg"]}"#;
+
+/// The `vlink` metadata record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Meta {
+    tag: TagSpec,
+    camera: Intrinsics,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    handeye: Option<HandEyeFile>,
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> VisionError {
+    VisionError::Io {
+        path: path.to_string_lossy().into(),
+        detail: e.to_string(),
+    }
+}
+
+fn format(path: &Path, detail: impl Into<String>) -> VisionError {
+    VisionError::Format {
+        path: path.to_string_lossy().into(),
+        detail: detail.into(),
+    }
+}
+
+/// The frame's time as a message stamp: the same nanoseconds as its log time.
+fn stamp(t_secs: f64) -> Timestamp {
+    let n = nanos(t_secs);
+    Timestamp::new((n / 1_000_000_000) as u32, (n % 1_000_000_000) as u32)
+}
+
+fn nanos(t_secs: f64) -> u64 {
+    (t_secs.max(0.0) * 1e9).round() as u64
+}
+
+fn transform(parent: &str, child: &str, t: &Isometry3<f64>, at: f64) -> FrameTransform {
+    let v = t.translation.vector;
+    let q = t.rotation.into_inner().coords; // x, y, z, w
+    FrameTransform {
+        timestamp: Some(stamp(at)),
+        parent_frame_id: parent.into(),
+        child_frame_id: child.into(),
+        translation: Some(Vector3 {
+            x: v.x,
+            y: v.y,
+            z: v.z,
+        }),
+        rotation: Some(Quaternion {
+            x: q.x,
+            y: q.y,
+            z: q.z,
+            w: q.w,
+        }),
+    }
+}
+
+/// Writes `bundle` (and its calibration `handeye`, when given) as an MCAP file at `out`, zstd
+/// chunks; `robot` gives the transforms. `out` must not exist.
+pub fn write_mcap(
+    bundle: &Bundle,
+    handeye: Option<&HandEyeFile>,
+    robot: &Robot,
+    out: &Path,
+) -> Result<RecordingStats, VisionError> {
+    let hand_eye = handeye
+        .map(|h| h.hand_eye().map_err(|e| format(out, e)))
+        .transpose()?;
+    let ctx = foxglove::Context::new();
+    let opts = foxglove::McapWriteOptions::new()
+        .compression(Some(foxglove::McapCompression::Zstd))
+        .compression_threads(0);
+    let file = ctx
+        .mcap_writer_with_options(opts)
+        .create_new_buffered_file(out)
+        .map_err(|e| io(out, e))?;
+    let images = ctx
+        .channel_builder("/camera/image")
+        .build::<CompressedImage>();
+    let calibration = ctx
+        .channel_builder("/camera/calibration")
+        .build::<CameraCalibration>();
+    let tf = ctx.channel_builder("/tf").build::<FrameTransforms>();
+    let joints = ctx
+        .channel_builder("/joints")
+        .message_encoding("json")
+        .schema(foxglove::Schema::new(
+            "vlink.JointState",
+            "jsonschema",
+            JOINTS_SCHEMA.as_bytes().to_vec(),
+        ))
+        .build_raw()
+        .map_err(|e| io(out, e))?;
+    let meta = Meta {
+        tag: bundle.tag.clone(),
+        camera: bundle.camera,
+        handeye: handeye.cloned(),
+    };
+    let meta_json = serde_json::to_string(&meta).map_err(|e| format(out, e.to_string()))?;
+    file.write_metadata(
+        "vlink",
+        BTreeMap::from([("recording".to_string(), meta_json)]),
+    )
+    .map_err(|e| io(out, e))?;
+    let k = &bundle.camera;
+    for (i, s) in bundle.samples.iter().enumerate() {
+        let png_path = bundle.dir.join(&s.image);
+        let png = std::fs::read(&png_path).map_err(|e| io(&png_path, e))?;
+        let at = nanos(s.t_secs);
+        if i == 0 {
+            calibration.log_with_time(
+                &CameraCalibration {
+                    timestamp: Some(stamp(s.t_secs)),
+                    frame_id: CAMERA_FRAME.into(),
+                    width: k.width,
+                    height: k.height,
+                    distortion_model: "plumb_bob".into(),
+                    d: k.dist.to_vec(),
+                    k: vec![k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+                    r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                    p: vec![
+                        k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+                    ],
+                },
+                at,
+            );
+        }
+        images.log_with_time(
+            &CompressedImage {
+                timestamp: Some(stamp(s.t_secs)),
+                frame_id: CAMERA_FRAME.into(),
+                data: png.into(),
+                format: "png".into(),
+            },
+            at,
+        );
+        let message = JointsMessage {
+            t_secs: s.t_secs,
+            q_measured_deg: s.q_deg,
+        };
+        let bytes = serde_json::to_vec(&message).map_err(|e| format(out, e.to_string()))?;
+        joints.log_with_meta(&bytes, foxglove::PartialMetadata::with_log_time(at));
+        let q = s.q_deg.map(f64::to_radians);
+        let frames = robot.frames(&q);
+        let mut transforms: Vec<FrameTransform> = frames
+            .joints
+            .iter()
+            .enumerate()
+            .map(|(j, t)| transform(BASE_FRAME, &format!("joint_{}", j + 1), t, s.t_secs))
+            .collect();
+        transforms.push(transform(BASE_FRAME, "tool", &frames.tool, s.t_secs));
+        if let Some(he) = &hand_eye {
+            transforms.push(transform(
+                BASE_FRAME,
+                CAMERA_FRAME,
+                &he.base_from_camera,
+                s.t_secs,
+            ));
+            transforms.push(transform("tool", "tag", &he.tool_from_tag, s.t_secs));
+        }
+        tf.log_with_time(&FrameTransforms { transforms }, at);
+    }
+    let mut w = file.close().map_err(|e| io(out, e))?;
+    std::io::Write::flush(&mut w).map_err(|e| io(out, e))?;
+    drop(w);
+    let bytes = std::fs::metadata(out).map_err(|e| io(out, e))?.len();
+    Ok(RecordingStats {
+        frames: bundle.samples.len(),
+        bytes,
+    })
+}
+
+/// Reads an MCAP recording written by [`write_mcap`] into a new bundle at `dir` (which must not
+/// hold one), with its `handeye.json` when the recording has a calibration. Frames pair with the
+/// readings of the same log time.
+pub fn read_mcap(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError> {
+    let existed = dir.exists();
+    let result = read_mcap_into(mcap, dir);
+    if result.is_err() && !existed {
+        // Nothing half-made is left behind.
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    result
+}
+
+fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError> {
+    let bytes = std::fs::read(mcap).map_err(|e| io(mcap, e))?;
+    let mut meta: Option<Meta> = None;
+    // Metadata records come before or after the messages; read them first.
+    let summary = mcap::read::LinearReader::new(&bytes).map_err(|e| format(mcap, e.to_string()))?;
+    for record in summary {
+        if let mcap::records::Record::Metadata(m) =
+            record.map_err(|e| format(mcap, e.to_string()))?
+        {
+            if m.name == "vlink" {
+                let text = m
+                    .metadata
+                    .get("recording")
+                    .ok_or_else(|| format(mcap, "its vlink metadata has no recording entry"))?;
+                meta = Some(
+                    serde_json::from_str(text)
+                        .map_err(|e| format(mcap, format!("its vlink metadata: {e}")))?,
+                );
+            }
+        }
+    }
+    let meta = meta.ok_or_else(|| {
+        format(
+            mcap,
+            "not a vlink recording: no vlink metadata (the tag and the camera)",
+        )
+    })?;
+    let mut images: BTreeMap<u64, Vec<u8>> = BTreeMap::new();
+    let mut readings: BTreeMap<u64, JointsMessage> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).map_err(|e| format(mcap, e.to_string()))? {
+        let m = m.map_err(|e| format(mcap, e.to_string()))?;
+        match m.channel.topic.as_str() {
+            "/camera/image" => {
+                let img = CompressedImage::decode(m.data.as_ref())
+                    .map_err(|e| format(mcap, format!("/camera/image: {e}")))?;
+                if img.format != "png" {
+                    return Err(format(
+                        mcap,
+                        format!("/camera/image: {} frames; vlink reads png", img.format),
+                    ));
+                }
+                images.insert(m.log_time, img.data.to_vec());
+            }
+            "/joints" => {
+                let j: JointsMessage = serde_json::from_slice(&m.data)
+                    .map_err(|e| format(mcap, format!("/joints: {e}")))?;
+                readings.insert(m.log_time, j);
+            }
+            _ => {}
+        }
+    }
+    let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
+    let mut frames = 0;
+    for (t, png) in &images {
+        let Some(j) = readings.get(t) else {
+            return Err(format(
+                mcap,
+                format!("a frame at {t} ns has no /joints reading"),
+            ));
+        };
+        if !j.t_secs.is_finite() || j.q_measured_deg.iter().any(|v| !v.is_finite()) {
+            return Err(format(mcap, "/joints: a non-finite number"));
+        }
+        w.push_png(png, j.t_secs, j.q_measured_deg)?;
+        frames += 1;
+    }
+    if let Some(he) = &meta.handeye {
+        he.write(&dir.join("handeye.json"))?;
+    }
+    Ok(RecordingStats {
+        frames,
+        bytes: bytes.len() as u64,
+    })
+}
+
+/// A bundle to read: the directory given, or for an MCAP recording a scratch copy as a bundle
+/// (removed when this is dropped).
+pub struct Opened {
+    /// The bundle's directory.
+    pub dir: std::path::PathBuf,
+    scratch: bool,
+}
+
+impl Drop for Opened {
+    fn drop(&mut self) {
+        if self.scratch {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+/// `path` as a bundle: a directory is one; a file is read as an MCAP recording into a scratch
+/// bundle.
+pub fn open(path: &Path) -> Result<Opened, VisionError> {
+    if path.is_dir() {
+        return Ok(Opened {
+            dir: path.to_path_buf(),
+            scratch: false,
+        });
+    }
+    if !path.is_file() {
+        return Err(io(path, "no such bundle directory or MCAP recording"));
+    }
+    static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let dir = std::env::temp_dir().join(format!(
+        "vlink-recording-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    let opened = Opened {
+        dir: dir.clone(),
+        scratch: true,
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+    read_mcap(path, &dir)?;
+    Ok(opened)
+}

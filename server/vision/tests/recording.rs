@@ -1,0 +1,166 @@
+//! Recordings as MCAP: a simulated recovery bundle written as MCAP on Foxglove's schemas, read
+//! back into a bundle frame for frame, and a recovery from either gives the same angle.
+
+use std::path::{Path, PathBuf};
+use vlink_engine::arms;
+use vlink_vision::bundle::{Bundle, HandEyeFile};
+use vlink_vision::detect::{DetectorConfig, TagDetector};
+use vlink_vision::pipeline;
+use vlink_vision::recording::{self, JointsMessage};
+use vlink_vision::sim::{SimCell, SimConfig};
+use vlink_vision::simulate::{write_run, SimFault};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("vlink-rec-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch");
+    d
+}
+
+/// A simulated run (joint 3 locked at 50 deg, 12 recovery frames) with its calibration.
+fn run(root: &Path) -> (Bundle, HandEyeFile) {
+    let robot = arms::jaco2();
+    let cell = SimCell::new(robot.clone(), SimConfig::default()).expect("cell");
+    let det = TagDetector::spawn(&DetectorConfig::default()).expect("detector");
+    let fault = SimFault::Locked(vec![(2, 50f64.to_radians())]);
+    write_run(&cell, &fault, 25, 12, 3, &det, root).expect("run");
+    let cal = Bundle::read(&root.join("calibration")).expect("calibration bundle");
+    let (c, _) = pipeline::calibrate_bundle(&robot, &cal, &det, &[], true).expect("calibrate");
+    let he = HandEyeFile::new(
+        &c.hand_eye,
+        Some(c.chosen.clone()),
+        Some(&c.intrinsics),
+        c.uncertainty.as_ref(),
+    )
+    .with_rms_px(c.residuals.rms_px);
+    (Bundle::read(&root.join("recovery")).expect("recovery"), he)
+}
+
+#[test]
+fn a_bundle_goes_to_mcap_and_back_frame_for_frame_and_recovers_the_same_angle() {
+    let root = scratch("roundtrip");
+    let (bundle, he) = run(&root);
+    let robot = arms::jaco2();
+    let out = root.join("recovery.mcap");
+    let stats = recording::write_mcap(&bundle, Some(&he), &robot, &out).expect("write");
+    assert_eq!(stats.frames, bundle.samples.len());
+    assert!(stats.bytes > 0);
+    // It will not overwrite a file.
+    let again = recording::write_mcap(&bundle, Some(&he), &robot, &out);
+    assert!(again.is_err(), "an existing recording was overwritten");
+
+    // What a reader of MCAP finds: each channel with its schema, a message per frame.
+    let bytes = std::fs::read(&out).expect("read");
+    let mut per_topic: std::collections::BTreeMap<String, (String, String, usize)> =
+        Default::default();
+    for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+        let m = m.expect("message");
+        let schema = m
+            .channel
+            .schema
+            .as_ref()
+            .expect("every channel has a schema");
+        let e = per_topic.entry(m.channel.topic.clone()).or_insert((
+            schema.name.clone(),
+            m.channel.message_encoding.clone(),
+            0,
+        ));
+        e.2 += 1;
+        if m.channel.topic == "/joints" {
+            let j: JointsMessage = serde_json::from_slice(&m.data).expect("json");
+            assert!(j.q_measured_deg.iter().all(|v| v.is_finite()));
+        }
+    }
+    let n = bundle.samples.len();
+    let want = [
+        (
+            "/camera/calibration",
+            "foxglove.CameraCalibration",
+            "protobuf",
+            1,
+        ),
+        ("/camera/image", "foxglove.CompressedImage", "protobuf", n),
+        ("/joints", "vlink.JointState", "json", n),
+        ("/tf", "foxglove.FrameTransforms", "protobuf", n),
+    ];
+    assert_eq!(per_topic.len(), want.len(), "{per_topic:?}");
+    for (topic, schema, encoding, count) in want {
+        let got = &per_topic[topic];
+        assert_eq!(
+            (got.0.as_str(), got.1.as_str(), got.2),
+            (schema, encoding, count),
+            "{topic}"
+        );
+    }
+
+    // Back to a bundle: the same frames (byte for byte), times, readings and calibration.
+    let back_dir = root.join("back");
+    let back_stats = recording::read_mcap(&out, &back_dir).expect("read back");
+    assert_eq!(back_stats.frames, n);
+    let back = Bundle::read(&back_dir).expect("bundle");
+    assert_eq!(back.camera, bundle.camera);
+    assert_eq!(back.tag, bundle.tag);
+    for (a, b) in bundle.samples.iter().zip(&back.samples) {
+        assert_eq!(a.t_secs, b.t_secs);
+        assert_eq!(a.q_deg, b.q_deg);
+        assert_eq!(
+            std::fs::read(bundle.dir.join(&a.image)).expect("a"),
+            std::fs::read(back.dir.join(&b.image)).expect("b"),
+            "frame {}",
+            a.image
+        );
+    }
+    let back_he = HandEyeFile::read(&back.handeye_path()).expect("handeye.json");
+    assert_eq!(back_he, he);
+
+    // The same recovery from either.
+    let det = TagDetector::spawn(&DetectorConfig::default()).expect("detector");
+    let recover = |b: &Bundle| {
+        let cell = pipeline::cell_from(b, &he).expect("cell");
+        let seen = pipeline::observe_bundle(b, &det, &cell.intrinsics, None).expect("observe");
+        pipeline::recover(&robot, &cell, &seen, &[2], pipeline::FaultKind::Locked, 0.1)
+            .expect("recover")
+    };
+    let (a, b) = (recover(&bundle), recover(&back));
+    assert_eq!(a, b, "the recording recovers another angle than its bundle");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn what_is_not_a_vlink_recording_is_refused_by_name() {
+    let root = scratch("refused");
+    let junk = root.join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file").expect("write");
+    let err = recording::read_mcap(&junk, &root.join("b1"))
+        .expect_err("junk")
+        .to_string();
+    assert!(err.contains("junk.mcap"), "{err}");
+    // An MCAP file without vlink's metadata (another tool's recording).
+    let other = root.join("other.mcap");
+    {
+        let ctx = foxglove::Context::new();
+        let w = ctx
+            .mcap_writer()
+            .create_new_buffered_file(&other)
+            .expect("create");
+        let ch = ctx
+            .channel_builder("/log")
+            .build::<foxglove::messages::Log>();
+        ch.log(&foxglove::messages::Log {
+            message: "hello".into(),
+            ..Default::default()
+        });
+        w.close().expect("close");
+    }
+    let err = recording::read_mcap(&other, &root.join("b2"))
+        .expect_err("other")
+        .to_string();
+    assert!(err.contains("not a vlink recording"), "{err}");
+    assert!(
+        !root.join("b2").join("samples.jsonl").exists(),
+        "a bundle was left half-made"
+    );
+    let missing = recording::open(&root.join("nowhere"));
+    assert!(missing.is_err());
+    let _ = std::fs::remove_dir_all(&root);
+}
