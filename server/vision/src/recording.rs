@@ -264,8 +264,10 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
             "not a vlink recording: no vlink metadata (the tag and the camera)",
         )
     })?;
-    let mut images: BTreeMap<u64, Vec<u8>> = BTreeMap::new();
-    let mut readings: BTreeMap<u64, JointsMessage> = BTreeMap::new();
+    // The frames and the readings in the order written; each frame pairs with the reading of
+    // its own log time (the writer logs them together).
+    let mut images: Vec<(u64, Vec<u8>)> = Vec::new();
+    let mut readings: Vec<(u64, JointsMessage)> = Vec::new();
     for m in mcap::MessageStream::new(&bytes).map_err(|e| format(mcap, e.to_string()))? {
         let m = m.map_err(|e| format(mcap, e.to_string()))?;
         match m.channel.topic.as_str() {
@@ -278,25 +280,35 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
                         format!("/camera/image: {} frames; vlink reads png", img.format),
                     ));
                 }
-                images.insert(m.log_time, img.data.to_vec());
+                images.push((m.log_time, img.data.to_vec()));
             }
             "/joints" => {
                 let j: JointsMessage = serde_json::from_slice(&m.data)
                     .map_err(|e| format(mcap, format!("/joints: {e}")))?;
-                readings.insert(m.log_time, j);
+                readings.push((m.log_time, j));
             }
             _ => {}
         }
     }
+    if images.len() != readings.len() {
+        return Err(format(
+            mcap,
+            format!(
+                "{} frames but {} /joints readings: each frame needs its reading",
+                images.len(),
+                readings.len()
+            ),
+        ));
+    }
     let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
     let mut frames = 0;
-    for (t, png) in &images {
-        let Some(j) = readings.get(t) else {
+    for ((t_image, png), (t_joints, j)) in images.iter().zip(&readings) {
+        if t_image != t_joints {
             return Err(format(
                 mcap,
-                format!("a frame at {t} ns has no /joints reading"),
+                format!("the frame at {t_image} ns has no /joints reading at its time"),
             ));
-        };
+        }
         if !j.t_secs.is_finite() || j.q_measured_deg.iter().any(|v| !v.is_finite()) {
             return Err(format(mcap, "/joints: a non-finite number"));
         }

@@ -160,6 +160,38 @@ fn what_is_not_a_vlink_recording_is_refused_by_name() {
         !root.join("b2").join("samples.jsonl").exists(),
         "a bundle was left half-made"
     );
+    // A vlink recording whose frame has no reading: refused, and no bundle is left.
+    let orphan = root.join("orphan.mcap");
+    {
+        let ctx = foxglove::Context::new();
+        let w = ctx
+            .mcap_writer()
+            .create_new_buffered_file(&orphan)
+            .expect("create");
+        let meta = r#"{"tag": {"family": "tag36h11", "id": 0, "size_m": 0.03}, "camera": {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, "dist": [0.0, 0.0, 0.0, 0.0, 0.0]}}"#;
+        w.write_metadata(
+            "vlink",
+            std::collections::BTreeMap::from([("recording".to_string(), meta.to_string())]),
+        )
+        .expect("metadata");
+        let ch = ctx
+            .channel_builder("/camera/image")
+            .build::<foxglove::messages::CompressedImage>();
+        ch.log_with_time(
+            &foxglove::messages::CompressedImage {
+                data: b"\x89PNG\r\n\x1a\n".to_vec().into(),
+                format: "png".into(),
+                ..Default::default()
+            },
+            5u64,
+        );
+        w.close().expect("close");
+    }
+    let err = recording::read_mcap(&orphan, &root.join("b3"))
+        .expect_err("orphan")
+        .to_string();
+    assert!(err.contains("each frame needs its reading"), "{err}");
+    assert!(!root.join("b3").exists(), "a half-made bundle was left");
     let missing = recording::open(&root.join("nowhere"));
     assert!(missing.is_err());
     let _ = std::fs::remove_dir_all(&root);
