@@ -180,8 +180,14 @@ fn bad_vision_input_is_refused_in_one_line() {
         &["detect", &testdata("test_image.png"), "--tag-size", "0.03"],
         "go together",
     );
-    assert_refused(&["calibrate", "/nonexistent-bundle"], "not a directory");
-    assert_refused(&["recover", "/nonexistent-bundle"], "not a directory");
+    assert_refused(
+        &["calibrate", "/nonexistent-bundle"],
+        "no such bundle directory or MCAP recording",
+    );
+    assert_refused(
+        &["recover", "/nonexistent-bundle"],
+        "no such bundle directory or MCAP recording",
+    );
     let bad = scratch("bad");
     std::fs::create_dir_all(&bad).expect("dir");
     let b = bad.to_string_lossy().to_string();
