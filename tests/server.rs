@@ -38,6 +38,22 @@ async fn expect_verified(tech: &Client) {
     eprintln!("verification: {ver}");
 }
 
+/// Accepts the recovered angle, plans the paper's A to B at full speed (it must validate),
+/// approves it and starts it.
+async fn accept_and_run_a_to_b(tech: &Client) {
+    let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let (s, plan) = tech
+        .post(
+            "/api/plans",
+            json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.25, 0.02], "speed_scale": 1.0}),
+        )
+        .await;
+    assert_eq!(s, 201, "{plan}");
+    assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
+    approve_and_execute(tech, &plan).await;
+}
+
 fn assert_error(status: u16, body: &Value, want_status: u16, needle: &str) {
     assert_eq!(status, want_status, "{body}");
     assert!(body["error"].is_string(), "{body}");
@@ -433,17 +449,7 @@ async fn the_papers_fault_recovered_over_a_look_motion_then_a_to_b_verified() {
         "{audit}"
     );
     // Accepted, A to B, verified.
-    let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
-    assert_eq!(s, 200, "{v}");
-    let (s, plan) = tech
-        .post(
-            "/api/plans",
-            json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.25, 0.02], "speed_scale": 1.0}),
-        )
-        .await;
-    assert_eq!(s, 201, "{plan}");
-    assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
-    approve_and_execute(&tech, &plan).await;
+    accept_and_run_a_to_b(&tech).await;
     // The fingers close at A while the arm carries the part, and open at B.
     let mut closed = false;
     for _ in 0..600 {
@@ -489,17 +495,7 @@ async fn in_the_front_layout_the_grip_and_release_are_verified_by_the_camera() {
     assert_eq!(s, 200, "{v}");
     lock_until_suspected(&tech, &train, 3, 50.0).await;
     confirm_and_recover(&tech, 3, 50.0).await;
-    let (s, v) = tech.post("/api/recovery/accept", json!({})).await;
-    assert_eq!(s, 200, "{v}");
-    let (s, plan) = tech
-        .post(
-            "/api/plans",
-            json!({"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02], "place_m": [-0.16, -0.25, 0.02], "speed_scale": 1.0}),
-        )
-        .await;
-    assert_eq!(s, 201, "{plan}");
-    assert_eq!(plan["ok"], true, "{}", plan["plans"]["adapted"]["report"]);
-    approve_and_execute(&tech, &plan).await;
+    accept_and_run_a_to_b(&tech).await;
     expect_verified(&tech).await;
     let st = tech.get("/api/state").await.1;
     let ver = &st["workflow"]["verification"];
