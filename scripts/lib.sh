@@ -138,23 +138,33 @@ ensure_chromium() {
   if [ -z "${CHROMIUM:-}" ] && [ ! -x /usr/bin/chromium ]; then apt_install chromium; fi
 }
 
-# schemathesis (the API fuzzer of the test command), pinned, in its own virtual environment in
-# ~/.cache/vlink: Debian's python3 with python3-venv (installed when missing).
-SCHEMATHESIS_VERSION=4.32.5
-ensure_schemathesis() {
-  local venv="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/schemathesis-$SCHEMATHESIS_VERSION"
-  SCHEMATHESIS="$venv/bin/schemathesis"
-  if [ -x "$SCHEMATHESIS" ]; then return 0; fi
+# A test tool's pinned Python packages in a virtual environment of their own in ~/.cache/vlink,
+# made with Debian's python3 and python3-venv (installed when missing):
+# ensure_venv NAME CHECK PACKAGE... makes ~/.cache/vlink/NAME unless its python runs CHECK (a
+# Python statement), installs the packages, and fails the run when CHECK still fails.
+ensure_venv() {
+  local name="$1" check="$2"
+  shift 2
+  local venv="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/$name"
+  if [ -x "$venv/bin/python" ] && "$venv/bin/python" -c "$check" >/dev/null 2>&1; then return 0; fi
   local py=/usr/bin/python3
   [ -x "$py" ] || py="$(command -v python3 || true)"
   if [ -z "$py" ] || ! "$py" -c 'import ensurepip, venv' >/dev/null 2>&1; then
     apt_install python3 python3-venv
     py=/usr/bin/python3
   fi
-  say "installing schemathesis $SCHEMATHESIS_VERSION into $venv"
+  say "installing $* into $venv"
   rm -rf "$venv"
   "$py" -m venv "$venv"
-  "$venv/bin/pip" install --quiet --disable-pip-version-check "schemathesis==$SCHEMATHESIS_VERSION"
+  "$venv/bin/pip" install --quiet --disable-pip-version-check "$@"
+  "$venv/bin/python" -c "$check" || { say "$name did not install"; exit 1; }
+}
+
+# schemathesis (the API fuzzer of the test command), pinned.
+SCHEMATHESIS_VERSION=4.32.5
+ensure_schemathesis() {
+  ensure_venv "schemathesis-$SCHEMATHESIS_VERSION" 'import schemathesis' "schemathesis==$SCHEMATHESIS_VERSION"
+  SCHEMATHESIS="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/schemathesis-$SCHEMATHESIS_VERSION/bin/schemathesis"
   [ -x "$SCHEMATHESIS" ] || { say "schemathesis did not install"; exit 1; }
 }
 
@@ -162,20 +172,8 @@ ensure_schemathesis() {
 # reader a robotics engineer's own scripts use, not vlink's.
 MCAP_PY_PACKAGES=(mcap==1.6.0 mcap-protobuf-support==0.6.0 protobuf==7.37.1 lz4==4.4.5 zstandard==0.26.0)
 ensure_mcap_python() {
-  local venv="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/mcap-py-1"
-  MCAP_PYTHON="$venv/bin/python"
-  if [ -x "$MCAP_PYTHON" ] && "$MCAP_PYTHON" -c 'import mcap_protobuf.decoder' >/dev/null 2>&1; then return 0; fi
-  local py=/usr/bin/python3
-  [ -x "$py" ] || py="$(command -v python3 || true)"
-  if [ -z "$py" ] || ! "$py" -c 'import ensurepip, venv' >/dev/null 2>&1; then
-    apt_install python3 python3-venv
-    py=/usr/bin/python3
-  fi
-  say "installing Python's MCAP reader (${MCAP_PY_PACKAGES[*]}) into $venv"
-  rm -rf "$venv"
-  "$py" -m venv "$venv"
-  "$venv/bin/pip" install --quiet --disable-pip-version-check "${MCAP_PY_PACKAGES[@]}"
-  "$MCAP_PYTHON" -c 'import mcap_protobuf.decoder' || { say "the MCAP reader did not install"; exit 1; }
+  ensure_venv mcap-py-1 'import mcap_protobuf.decoder' "${MCAP_PY_PACKAGES[@]}"
+  MCAP_PYTHON="${XDG_CACHE_HOME:-$HOME/.cache}/vlink/mcap-py-1/bin/python"
 }
 
 setup() {
