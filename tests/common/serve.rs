@@ -22,6 +22,8 @@ pub const PASSWORD: &str = "correct horse battery";
 pub struct Server {
     pub child: Child,
     pub base: String,
+    /// The Foxglove endpoint's `ws://HOST:PORT/`, when `--foxglove-addr` was given.
+    pub foxglove: Option<String>,
     pub addr: SocketAddr,
     pub data: PathBuf,
     pub log: PathBuf,
@@ -114,9 +116,17 @@ pub fn start_full(data: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
     }
     let mut child = cmd.spawn().expect("vlink serve");
     let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("stdout"))
-        .read_line(&mut line)
-        .expect("the address line");
+    let mut out = BufReader::new(child.stdout.take().expect("stdout"));
+    out.read_line(&mut line).expect("the address line");
+    let mut foxglove = None;
+    if extra.contains(&"--foxglove-addr") && line.starts_with("vlink serving on ") {
+        let mut second = String::new();
+        out.read_line(&mut second).expect("the Foxglove line");
+        foxglove = second
+            .trim()
+            .strip_prefix("vlink foxglove on ")
+            .map(str::to_string);
+    }
     let Some(base) = line.trim().strip_prefix("vlink serving on ") else {
         let _ = child.kill();
         let _ = child.wait();
@@ -134,6 +144,7 @@ pub fn start_full(data: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
     Server {
         child,
         base,
+        foxglove,
         addr,
         data: data.to_path_buf(),
         log,

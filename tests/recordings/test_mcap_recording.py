@@ -1,10 +1,14 @@
-"""A recovery's recording from the real server, opened as MCAP by Python's own MCAP reader (the
-`mcap` package with its protobuf decoder for Foxglove's schemas), not by vlink.
+"""Recordings from the real server, opened as MCAP by Python's own MCAP reader (the `mcap`
+package with its protobuf decoder for Foxglove's schemas), not by vlink.
 
 The server (VLINK_BIN, default target/release/vlink) runs the simulated cell; the trainer locks
 joint 3 at 50 deg, the technician confirms it and recovers the angle; the recording is fetched
 as MCAP. Each channel must be there with its schema, the frames must decode, and `vlink recover`
 on the MCAP file must give the angle it gives on the same recording's bundle.
+
+Then the technician accepts the angle and runs the paper's A to B: the execution's recording
+(`plan-N`) must hold every live channel (the camera as JPEG, its overlay, the joint states with
+what was commanded, the frame tree, the plan preview, the workflow's events) over the run.
 """
 import io
 import json
@@ -25,6 +29,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 BIN = os.environ.get("VLINK_BIN", os.path.join(ROOT, "target", "release", "vlink"))
 PASSWORD = "recordings password"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# The arm's frame tree as the server's URDF names its links, and the calibration's two frames.
+URDF_TREE = {("base_link", "link_1"), ("link_1", "link_2"), ("link_2", "link_3"), ("link_3", "link_4"),
+             ("link_4", "link_5"), ("link_5", "link_6"), ("link_6", "tool_frame")}
+CALIBRATION = {("base_link", "camera"), ("tool_frame", "tag")}
 
 
 class Server:
@@ -168,10 +176,7 @@ class McapRecordingTest(unittest.TestCase):
                 self.assertEqual(decoded.timestamp.seconds * 10**9 + decoded.timestamp.nanos, message.log_time)
             else:
                 pairs = {(t.parent_frame_id, t.child_frame_id) for t in decoded.transforms}
-                self.assertIn(("base", "camera"), pairs)
-                self.assertIn(("tool", "tag"), pairs)
-                self.assertIn(("base", "tool"), pairs)
-                self.assertEqual(sum(1 for p, c in pairs if c.startswith("joint_")), 6)
+                self.assertEqual(pairs, URDF_TREE | CALIBRATION)
                 for t in decoded.transforms:
                     q = t.rotation
                     self.assertAlmostEqual(q.x ** 2 + q.y ** 2 + q.z ** 2 + q.w ** 2, 1.0, places=9)
@@ -213,6 +218,135 @@ class McapRecordingTest(unittest.TestCase):
         self.assertEqual(st, 404, body)
         st, _, body = s.call("GET", "/api/recordings/%s?format=mcap" % self.recording)
         self.assertEqual(st, 401, body)
+
+
+class ExecutionRecordingTest(unittest.TestCase):
+    """The paper's A to B after the recovery, and its recording."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.server = Server()
+        try:
+            s = cls.server
+            tech, train = s.login("tech"), s.login("train")
+            for path, body, who in (("/api/calibration/hand-eye", {}, tech),
+                                    ("/api/faults", {"joint": 3, "kind": "locked", "angle_deg": 50}, train)):
+                st, _, b = s.call("POST", path, body, who)
+                assert st == 200, b
+            assert s.wait_phase(tech, "fault_suspected") == "fault_suspected"
+            for path in ("/api/fault/confirm", "/api/calibration/hand-eye", "/api/recovery", "/api/recovery/accept"):
+                st, _, b = s.call("POST", path, {"joint": 3} if path.endswith("confirm") else {}, tech)
+                assert st == 200, (path, b)
+            st, _, plan = s.call("POST", "/api/plans", {"task": "pick_and_place", "pick_m": [0.16, -0.25, 0.02],
+                                                        "place_m": [-0.16, -0.25, 0.02], "speed_scale": 1.0}, tech)
+            assert st == 201 and plan["ok"], plan
+            cls.plan = plan
+            st, _, b = s.call("POST", "/api/plans/%s/approve" % plan["id"], {"hash": plan["hash"]}, tech)
+            assert st == 200, b
+            st, _, b = s.call("POST", "/api/plans/%s/execute" % plan["id"], {}, tech)
+            assert st == 200, b
+            phase = s.wait_phase(tech, "verified", secs=120)
+            assert phase == "verified", phase
+            # The recording ends a second after the arm stops, then it is listed.
+            end = time.monotonic() + 30
+            listed = None
+            while time.monotonic() < end and listed is None:
+                st, _, b = s.call("GET", "/api/recordings", token=tech)
+                assert st == 200, b
+                listed = next((r for r in b["recordings"] if r["id"] == plan["id"]), None)
+                time.sleep(0.2)
+            assert listed is not None, b
+            cls.listing, cls.listed, cls.tech = b, listed, tech
+            st, headers, cls.mcap_bytes = s.call("GET", "/api/recordings/%s" % plan["id"], token=tech, raw=True)
+            assert st == 200, cls.mcap_bytes[:200]
+            cls.headers = headers
+        except BaseException:
+            cls.server.stop()
+            raise
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.server.stop()
+
+    def test_the_execution_is_listed_beside_the_recovery(self):
+        kinds = {r["id"]: r["kind"] for r in self.listing["recordings"]}
+        self.assertEqual(kinds[self.plan["id"]], "execution")
+        self.assertIn("recovery", kinds.values())
+        self.assertEqual(self.listed["formats"], ["mcap"])
+        self.assertEqual(self.listed["execution"]["plan_kind"], "task")
+        self.assertEqual(self.listed["execution"]["plan_hash"], self.plan["hash"])
+        self.assertEqual(self.listed["bytes"] >= len(self.mcap_bytes), True)
+        self.assertEqual(self.headers.get("Content-Type"), "application/x-mcap")
+        # No bundle of an execution: refused by name.
+        st, _, body = self.server.call("GET", "/api/recordings/%s?format=bundle" % self.plan["id"], token=self.tech)
+        self.assertEqual(st, 404, body)
+        self.assertIn("MCAP only", body["detail"])
+        st, _, body = self.server.call("GET", "/api/recordings/plan-x", token=self.tech)
+        self.assertEqual(st, 400, body)
+
+    def test_the_recording_has_every_live_channel_over_the_run(self):
+        reader = make_reader(io.BytesIO(self.mcap_bytes), decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        self.assertEqual(topics, {
+            "/camera/image": "foxglove.CompressedImage",
+            "/camera/calibration": "foxglove.CameraCalibration",
+            "/camera/annotations": "foxglove.ImageAnnotations",
+            "/tf": "foxglove.FrameTransforms",
+            "/joints": "vlink.JointState",
+            "/plan": "foxglove.SceneUpdate",
+            "/events": "foxglove.Log",
+        })
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        self.assertEqual(meta["vlink"]["kind"], "execution")
+        self.assertEqual(json.loads(meta["vlink"]["execution"])["plan_id"], self.plan["id"])
+        self.assertIn("base_from_camera", json.loads(meta["vlink"]["handeye"]))
+        counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+        secs = (summary.statistics.message_end_time - summary.statistics.message_start_time) / 1e9
+        duration = self.plan["plans"]["adapted"]["report"]["duration_secs"] / 5.0   # --time-scale 5
+        self.assertGreater(secs, duration, counts)
+        # The camera over the run (30 fps simulated; a loaded machine draws fewer).
+        self.assertGreater(counts["/camera/image"], 5 * secs, counts)
+        self.assertGreater(counts["/joints"], counts["/camera/image"], counts)
+        executing, commanded_moves = 0, set()
+        for _, channel, message in make_reader(io.BytesIO(self.mcap_bytes)).iter_messages(topics=["/joints"]):
+            j = json.loads(message.data)
+            if j.get("executing") == self.plan["id"]:
+                executing += 1
+                commanded_moves.add(round(j["q_cmd_deg"][0], 1))
+        self.assertGreater(executing, 10)
+        self.assertGreater(len(commanded_moves), 5, "joint 1's command should move from A to B")
+        seen = {"jpeg": 0, "paths": 0, "log": []}
+        for _, channel, message, decoded in reader.iter_decoded_messages(
+                topics=["/camera/image", "/plan", "/events", "/tf"]):
+            if channel.topic == "/camera/image":
+                self.assertEqual(decoded.format, "jpeg")
+                self.assertTrue(decoded.data.startswith(b"\xff\xd8"))
+                seen["jpeg"] += 1
+            elif channel.topic == "/plan":
+                if decoded.entities:
+                    lines = decoded.entities[0].lines
+                    # The three tool paths and the ghost.
+                    self.assertEqual(len(lines), 4, decoded)
+                    self.assertEqual(decoded.entities[0].frame_id, "base_link")
+                    seen["paths"] += 1
+            elif channel.topic == "/events":
+                seen["log"].append(decoded.message)
+            else:
+                pairs = {(t.parent_frame_id, t.child_frame_id) for t in decoded.transforms}
+                self.assertEqual(pairs, URDF_TREE | CALIBRATION)
+        self.assertGreater(seen["jpeg"], 0)
+        self.assertGreater(seen["paths"], 0)
+        self.assertTrue(any(m.startswith("verified") for m in seen["log"]), seen["log"])
+
+    def test_vlink_recover_refuses_an_execution_recording_by_name(self):
+        path = os.path.join(tempfile.mkdtemp(prefix="vlink-exec-"), "run.mcap")
+        with open(path, "wb") as f:
+            f.write(self.mcap_bytes)
+        out = subprocess.run([BIN, "recover", path, "--joint", "3"], capture_output=True, text=True, timeout=120)
+        self.assertNotEqual(out.returncode, 0)
+        self.assertIn("execution's recording", out.stderr)
+        self.assertEqual(len(out.stderr.strip().splitlines()), 1, out.stderr)
 
 
 if __name__ == "__main__":

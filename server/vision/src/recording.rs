@@ -8,9 +8,14 @@
 //!   first frame;
 //! - `/joints` (JSON, its JSON schema `vlink.JointState`): the encoder readings of each frame,
 //!   actuator degrees;
-//! - `/tf` (`foxglove.FrameTransforms`): with each frame, the base to each joint's frame and the
-//!   tool from the forward kinematics at the readings, and with a calibration the base to the
-//!   camera and the tool to the tag.
+//! - `/tf` (`foxglove.FrameTransforms`): with each frame, the arm's frame tree from the forward
+//!   kinematics at the readings, named as the server's URDF names its links (`base_link`,
+//!   `link_1` .. `link_6`, `tool_frame`, each in its parent's frame, so Foxglove's 3D panel draws
+//!   the URDF on it), and with a calibration the base to the `camera` and the tool to the `tag`.
+//!
+//! The live Foxglove endpoint (`vlink serve --foxglove-addr`) and the recordings of executions
+//! use the same builders ([`link_transforms`], [`calibration_transforms`], [`camera_calibration`],
+//! [`JointsMessage`]), so a recording and the live cell look the same in Foxglove.
 //!
 //! The MCAP metadata record `vlink` holds what a bundle needs besides: the tag (`tag`, as
 //! `tag.json`), the nominal intrinsics (`camera`, as `camera.yaml`'s fields) and, when there is
@@ -32,8 +37,12 @@ use vlink_engine::Robot;
 
 /// The camera frame's id in the transforms and the images.
 pub const CAMERA_FRAME: &str = "camera";
-/// The arm's base frame.
-pub const BASE_FRAME: &str = "base";
+/// The arm's base frame (the URDF's root link).
+pub const BASE_FRAME: &str = "base_link";
+/// The tool's frame (the URDF's last link).
+pub const TOOL_FRAME: &str = vlink_engine::urdf::TOOL_LINK;
+/// The tag's frame, on the tool.
+pub const TAG_FRAME: &str = "tag";
 
 /// What a recording holds, once written or read.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -44,16 +53,59 @@ pub struct RecordingStats {
     pub bytes: u64,
 }
 
-/// One `/joints` message.
+/// One `/joints` message. A recovery's recording has the readings of its frames; the live
+/// endpoint and an execution's recording have every joint state the arm reports, with what was
+/// commanded.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JointsMessage {
-    /// The frame's time, s (the bundle's clock).
+    /// The reading's time, s (the bundle's or the arm's clock).
     pub t_secs: f64,
     /// Encoder readings, actuator degrees.
     pub q_measured_deg: [f64; 6],
+    /// The commanded angles, actuator degrees (live and executions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_cmd_deg: Option<[f64; 6]>,
+    /// The arm is moving (live and executions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub moving: Option<bool>,
+    /// The arm is e-stopped (live and executions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estopped: Option<bool>,
+    /// The plan it is running, if any (live and executions only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub executing: Option<String>,
 }
 
-const JOINTS_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"vlink.JointState","description":"The arm's encoder readings at a camera frame, actuator degrees","type":"object","properties":{"t_secs":{"type":"number","description":"the frame's time, s"},"q_measured_deg":{"type":"array","items":{"type":"number"},"minItems":6,"maxItems":6,"description":"encoder readings, joints 1 to 6, actuator degrees"}},"required":["t_secs","q_measured_deg"]}"#;
+impl JointsMessage {
+    /// A frame's reading (what a recovery's recording has).
+    pub fn reading(t_secs: f64, q_measured_deg: [f64; 6]) -> Self {
+        Self {
+            t_secs,
+            q_measured_deg,
+            q_cmd_deg: None,
+            moving: None,
+            estopped: None,
+            executing: None,
+        }
+    }
+}
+
+/// `/joints`'s JSON schema.
+pub const JOINTS_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"vlink.JointState","description":"The arm's joint state, actuator degrees","type":"object","properties":{"t_secs":{"type":"number","description":"the reading's time, s"},"q_measured_deg":{"type":"array","items":{"type":"number"},"minItems":6,"maxItems":6,"description":"encoder readings, joints 1 to 6, actuator degrees"},"q_cmd_deg":{"type":"array","items":{"type":"number"},"minItems":6,"maxItems":6,"description":"commanded angles, joints 1 to 6, actuator degrees"},"moving":{"type":"boolean"},"estopped":{"type":"boolean"},"executing":{"type":"string","description":"the plan being run"}},"required":["t_secs","q_measured_deg"]}"#;
+
+/// The `/joints` channel on `ctx` (JSON with [`JOINTS_SCHEMA`]).
+pub fn joints_channel(
+    ctx: &std::sync::Arc<foxglove::Context>,
+) -> Result<std::sync::Arc<foxglove::RawChannel>, foxglove::FoxgloveError> {
+    ctx.channel_builder("/joints")
+        .message_encoding("json")
+        .schema(foxglove::Schema::new(
+            "vlink.JointState",
+            "jsonschema",
+            JOINTS_SCHEMA.as_bytes().to_vec(),
+        ))
+        .build_raw()
+}
 
 /// The `vlink` metadata record.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -79,16 +131,19 @@ fn format(path: &Path, detail: impl Into<String>) -> VisionError {
 }
 
 /// The frame's time as a message stamp: the same nanoseconds as its log time.
-fn stamp(t_secs: f64) -> Timestamp {
+/// A Foxglove time stamp for `t_secs` (s; negative is 0).
+pub fn stamp(t_secs: f64) -> Timestamp {
     let n = nanos(t_secs);
     Timestamp::new((n / 1_000_000_000) as u32, (n % 1_000_000_000) as u32)
 }
 
-fn nanos(t_secs: f64) -> u64 {
+/// `t_secs` (s) in whole nanoseconds (negative is 0).
+pub fn nanos(t_secs: f64) -> u64 {
     (t_secs.max(0.0) * 1e9).round() as u64
 }
 
-fn transform(parent: &str, child: &str, t: &Isometry3<f64>, at: f64) -> FrameTransform {
+/// `parent_from_child` as a Foxglove transform at `at` (s).
+pub fn transform(parent: &str, child: &str, t: &Isometry3<f64>, at: f64) -> FrameTransform {
     let v = t.translation.vector;
     let q = t.rotation.into_inner().coords; // x, y, z, w
     FrameTransform {
@@ -106,6 +161,55 @@ fn transform(parent: &str, child: &str, t: &Isometry3<f64>, at: f64) -> FrameTra
             z: q.z,
             w: q.w,
         }),
+    }
+}
+
+/// The arm's frame tree at actuator angles `q_rad`, each link in its parent's frame as the
+/// URDF chains them: `base_link` to `link_1`, ..., `link_5` to `link_6`, `link_6` to
+/// `tool_frame`. Composed, they give the engine's forward kinematics.
+pub fn link_transforms(
+    robot: &Robot,
+    q_rad: &vlink_engine::robot::Joints,
+    at: f64,
+) -> Vec<FrameTransform> {
+    let mut out = Vec::with_capacity(robot.joints.len() + 1);
+    let mut parent = BASE_FRAME.to_string();
+    for (i, (j, &q)) in robot.joints.iter().zip(q_rad).enumerate() {
+        let child = format!("link_{}", i + 1);
+        let parent_from_child =
+            j.parent_from_joint * nalgebra::UnitQuaternion::from_axis_angle(&j.axis, q);
+        out.push(transform(&parent, &child, &parent_from_child, at));
+        parent = child;
+    }
+    out.push(transform(&parent, TOOL_FRAME, &robot.flange_from_tool, at));
+    out
+}
+
+/// A calibration's two transforms: the base to the `camera`, the tool to the `tag`.
+pub fn calibration_transforms(
+    hand_eye: &vlink_engine::handeye::HandEye,
+    at: f64,
+) -> [FrameTransform; 2] {
+    [
+        transform(BASE_FRAME, CAMERA_FRAME, &hand_eye.base_from_camera, at),
+        transform(TOOL_FRAME, TAG_FRAME, &hand_eye.tool_from_tag, at),
+    ]
+}
+
+/// The camera's intrinsics as `foxglove.CameraCalibration` (plumb_bob), at `at` (s).
+pub fn camera_calibration(k: &Intrinsics, at: f64) -> CameraCalibration {
+    CameraCalibration {
+        timestamp: Some(stamp(at)),
+        frame_id: CAMERA_FRAME.into(),
+        width: k.width,
+        height: k.height,
+        distortion_model: "plumb_bob".into(),
+        d: k.dist.to_vec(),
+        k: vec![k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
+        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: vec![
+            k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
     }
 }
 
@@ -135,16 +239,7 @@ pub fn write_mcap(
         .channel_builder("/camera/calibration")
         .build::<CameraCalibration>();
     let tf = ctx.channel_builder("/tf").build::<FrameTransforms>();
-    let joints = ctx
-        .channel_builder("/joints")
-        .message_encoding("json")
-        .schema(foxglove::Schema::new(
-            "vlink.JointState",
-            "jsonschema",
-            JOINTS_SCHEMA.as_bytes().to_vec(),
-        ))
-        .build_raw()
-        .map_err(|e| io(out, e))?;
+    let joints = joints_channel(&ctx).map_err(|e| io(out, e))?;
     let meta = Meta {
         tag: bundle.tag.clone(),
         camera: bundle.camera,
@@ -162,22 +257,7 @@ pub fn write_mcap(
         let png = std::fs::read(&png_path).map_err(|e| io(&png_path, e))?;
         let at = nanos(s.t_secs);
         if i == 0 {
-            calibration.log_with_time(
-                &CameraCalibration {
-                    timestamp: Some(stamp(s.t_secs)),
-                    frame_id: CAMERA_FRAME.into(),
-                    width: k.width,
-                    height: k.height,
-                    distortion_model: "plumb_bob".into(),
-                    d: k.dist.to_vec(),
-                    k: vec![k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0],
-                    r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                    p: vec![
-                        k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-                    ],
-                },
-                at,
-            );
+            calibration.log_with_time(&camera_calibration(k, s.t_secs), at);
         }
         images.log_with_time(
             &CompressedImage {
@@ -188,29 +268,13 @@ pub fn write_mcap(
             },
             at,
         );
-        let message = JointsMessage {
-            t_secs: s.t_secs,
-            q_measured_deg: s.q_deg,
-        };
+        let message = JointsMessage::reading(s.t_secs, s.q_deg);
         let bytes = serde_json::to_vec(&message).map_err(|e| format(out, e.to_string()))?;
         joints.log_with_meta(&bytes, foxglove::PartialMetadata::with_log_time(at));
         let q = s.q_deg.map(f64::to_radians);
-        let frames = robot.frames(&q);
-        let mut transforms: Vec<FrameTransform> = frames
-            .joints
-            .iter()
-            .enumerate()
-            .map(|(j, t)| transform(BASE_FRAME, &format!("joint_{}", j + 1), t, s.t_secs))
-            .collect();
-        transforms.push(transform(BASE_FRAME, "tool", &frames.tool, s.t_secs));
+        let mut transforms = link_transforms(robot, &q, s.t_secs);
         if let Some(he) = &hand_eye {
-            transforms.push(transform(
-                BASE_FRAME,
-                CAMERA_FRAME,
-                &he.base_from_camera,
-                s.t_secs,
-            ));
-            transforms.push(transform("tool", "tag", &he.tool_from_tag, s.t_secs));
+            transforms.extend(calibration_transforms(he, s.t_secs));
         }
         tf.log_with_time(&FrameTransforms { transforms }, at);
     }
@@ -247,6 +311,12 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
             record.map_err(|e| format(mcap, e.to_string()))?
         {
             if m.name == "vlink" {
+                if m.metadata.get("kind").map(String::as_str) == Some("execution") {
+                    return Err(format(
+                        mcap,
+                        "this is an execution's recording (the camera as JPEG, the joint states at the arm's rate): vlink recover and vlink calibrate read a recovery's recording (rec-N)",
+                    ));
+                }
                 let text = m
                     .metadata
                     .get("recording")

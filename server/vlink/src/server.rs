@@ -10,6 +10,7 @@ mod cell;
 mod config;
 mod db;
 mod error;
+mod foxglove;
 mod guard;
 mod joint;
 mod net;
@@ -74,6 +75,7 @@ pub fn app(state: Arc<AppState>) -> Router {
         .route("/api/estop", post(api::estop))
         .route("/api/estop/release", post(api::release_estop))
         .route("/api/audit", get(api::audit_log))
+        .route("/api/recordings", get(api::recordings::list_recordings))
         .route("/api/recordings/{id}", get(api::recording))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .route("/api/robot.urdf", get(api::robot_urdf))
@@ -196,6 +198,18 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         .await
         .map_err(|e| format!("cannot listen on {}: {e}", config.addr))?;
     let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    let foxglove_listener = match config.foxglove_addr {
+        Some(a) => Some(
+            tokio::net::TcpListener::bind(a)
+                .await
+                .map_err(|e| format!("--foxglove-addr: cannot listen on {a}: {e}"))?,
+        ),
+        None => None,
+    };
+    let foxglove_addr = foxglove_listener
+        .as_ref()
+        .map(|l| l.local_addr().map_err(|e| e.to_string()))
+        .transpose()?;
     let state = start(config)?;
     let limits = net::Limits {
         header_timeout: std::time::Duration::from_secs_f64(state.config.header_timeout_secs),
@@ -208,13 +222,37 @@ pub async fn run(config: ServeConfig) -> Result<(), String> {
         use std::io::Write;
         let mut out = std::io::stdout().lock();
         let _ = writeln!(out, "vlink serving on http://{addr}");
+        if let Some(f) = foxglove_addr {
+            let _ = writeln!(out, "vlink foxglove on ws://{f}/");
+        }
         let _ = out.flush();
     }
     tracing::info!(%addr, "serving");
-    net::serve(listener, app(state.clone()), limits, async {
-        let _ = tokio::signal::ctrl_c().await;
-    })
-    .await;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let foxglove = foxglove_listener.map(|l| {
+        tokio::spawn(net::serve(
+            l,
+            foxglove::relay::router(state.clone()),
+            limits,
+            stopped(stop_rx.clone()),
+        ))
+    });
+    let main = net::serve(listener, app(state.clone()), limits, stopped(stop_rx));
+    tokio::pin!(main);
+    tokio::select! {
+        _ = &mut main => {}
+        _ = tokio::signal::ctrl_c() => {
+            let _ = stop_tx.send(true);
+            main.await;
+        }
+    }
+    if let Some(f) = foxglove {
+        let _ = stop_tx.send(true);
+        let _ = f.await;
+    }
     // Interrupted: the arm is told to stop, then its thread and the camera's end.
     state.cell.arm.stop();
     state.cell.shutdown();
@@ -289,6 +327,12 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
         db.last_plan_number().map_err(|e| e.to_string())?,
         calibration,
     );
+    let foxglove = foxglove::Foxglove::new(
+        config.data_dir.join("recordings"),
+        (config.recordings_max_mb * 1e6) as u64,
+    )?;
+    foxglove.recorder.clean_partials();
+    let live = config.foxglove_addr.is_some();
     let state = Arc::new(AppState {
         config,
         robot,
@@ -300,11 +344,13 @@ pub fn start(config: ServeConfig) -> Result<Arc<AppState>, String> {
         hashing: tokio::sync::Semaphore::new(1),
         started_unix: db::now_unix(),
         state_feed: tokio::sync::watch::channel(Arc::from("")).0,
+        foxglove,
     });
     tokio::spawn(api::watch_cell(state.clone()));
     tokio::spawn(ws::feed_state(state.clone()));
     tokio::spawn(sync_prediction(state.clone()));
     tokio::spawn(prune_sessions(state.clone()));
+    foxglove::start(state.clone(), live)?;
     Ok(state)
 }
 

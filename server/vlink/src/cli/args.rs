@@ -96,7 +96,7 @@ pub(crate) enum Command {
     /// The paper's scenario: joint 3 stuck at 50 deg, pick at A, place at C, and the Table II sweep.
     Demo,
     /// Serve the operator console (http://127.0.0.1:8080 by default).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Manage console users.
     User {
         #[command(subcommand)]
@@ -306,10 +306,20 @@ pub(crate) struct ServeArgs {
     /// default 64).
     #[arg(long)]
     pub(crate) max_connections_per_client: Option<String>,
+    /// Serve the Foxglove WebSocket protocol here too (env VLINK_FOXGLOVE_ADDR; off unless
+    /// given), such as 127.0.0.1:8765: Foxglove or Lichtblick open ws://HOST:PORT/?token=TOKEN
+    /// (docs/RECORDINGS.md).
+    #[arg(long)]
+    pub(crate) foxglove_addr: Option<String>,
+    /// The recordings kept may take this much, MB (env VLINK_RECORDINGS_MAX_MB; default 2048):
+    /// past it, the oldest are removed.
+    #[arg(long)]
+    pub(crate) recordings_max_mb: Option<String>,
     /// A TOML file with any of: addr, data_dir, urdf, [arm] kind, camera, time_scale, sim_layout,
     /// web_dir,
     /// camera_info, tag_id, tag_size_m, allowed_origins, session_idle_secs,
-    /// session_max_secs, header_timeout_secs, idle_timeout_secs, max_connections_per_client.
+    /// session_max_secs, header_timeout_secs, idle_timeout_secs, max_connections_per_client,
+    /// foxglove_addr, recordings_max_mb.
     #[arg(long)]
     pub(crate) config: Option<PathBuf>,
 }

@@ -26,7 +26,7 @@ pub(crate) fn run(command: Command) -> Result<(), Failure> {
         Command::Urdf { arm } => kinematics::urdf(arm),
         Command::Demo => kinematics::demo(),
         Command::Bench(cmd) => bench::run(cmd),
-        Command::Serve(cmd) => serve::serve(cmd),
+        Command::Serve(cmd) => serve::serve(*cmd),
         Command::User { action } => serve::user(action),
         Command::Detect(cmd) => vision::detect(cmd),
         Command::Calibrate(cmd) => vision::calibrate(cmd),

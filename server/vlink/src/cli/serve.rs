@@ -27,6 +27,8 @@ pub(crate) fn serve(cmd: ServeArgs) -> Result<(), Failure> {
         header_timeout_secs,
         idle_timeout_secs,
         max_connections_per_client,
+        foxglove_addr,
+        recordings_max_mb,
         config,
     } = cmd;
     let opt = |name: &str, v: Option<String>| -> Result<Option<f64>, String> {
@@ -68,6 +70,8 @@ pub(crate) fn serve(cmd: ServeArgs) -> Result<(), Failure> {
             "--max-connections-per-client",
             max_connections_per_client,
         )?,
+        foxglove_addr,
+        recordings_max_mb: opt("--recordings-max-mb", recordings_max_mb)?,
         config,
     };
     let cfg = server::ServeConfig::resolve(&flags)?;

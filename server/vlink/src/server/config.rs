@@ -48,6 +48,13 @@ pub struct ServeConfig {
     pub idle_timeout_secs: f64,
     /// Connections one client address may hold open (default 64).
     pub max_connections_per_client: usize,
+    /// Where the Foxglove WebSocket endpoint listens (`--foxglove-addr`, `VLINK_FOXGLOVE_ADDR`,
+    /// `foxglove_addr`): off unless given. Authenticated like the console's sockets.
+    pub foxglove_addr: Option<SocketAddr>,
+    /// The recordings kept in the data directory may take this much (MB, default 2048): past
+    /// it, the oldest go (`--recordings-max-mb`, `VLINK_RECORDINGS_MAX_MB`,
+    /// `recordings_max_mb`).
+    pub recordings_max_mb: f64,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -70,6 +77,8 @@ struct FileConfig {
     header_timeout_secs: Option<f64>,
     idle_timeout_secs: Option<f64>,
     max_connections_per_client: Option<f64>,
+    foxglove_addr: Option<String>,
+    recordings_max_mb: Option<f64>,
 }
 
 /// The TOML file's `[arm]` table: the kind, and for `ros1` how to reach it.
@@ -107,6 +116,8 @@ pub struct ServeFlags {
     pub header_timeout_secs: Option<f64>,
     pub idle_timeout_secs: Option<f64>,
     pub max_connections_per_client: Option<f64>,
+    pub foxglove_addr: Option<String>,
+    pub recordings_max_mb: Option<f64>,
     pub config: Option<PathBuf>,
 }
 
@@ -310,7 +321,35 @@ impl ServeConfig {
             (1.0, 1024.0),
         )?
         .round() as usize;
+        let foxglove_addr = match flags
+            .foxglove_addr
+            .clone()
+            .or_else(|| env("VLINK_FOXGLOVE_ADDR"))
+            .or(file.foxglove_addr)
+        {
+            Some(a) => {
+                let parsed: SocketAddr = a.parse().map_err(|_| {
+                    format!("--foxglove-addr '{a}' is not host:port such as 127.0.0.1:8765")
+                })?;
+                if parsed == addr && addr.port() != 0 {
+                    return Err(format!(
+                        "--foxglove-addr {a} is the console's own address: give the Foxglove endpoint a port of its own"
+                    ));
+                }
+                Some(parsed)
+            }
+            None => None,
+        };
+        let recordings_max_mb = bounded(
+            "--recordings-max-mb",
+            "VLINK_RECORDINGS_MAX_MB",
+            (flags.recordings_max_mb, file.recordings_max_mb),
+            2048.0,
+            (10.0, 10_000_000.0),
+        )?;
         Ok(Self {
+            foxglove_addr,
+            recordings_max_mb,
             session_idle_secs,
             session_max_secs,
             header_timeout_secs,

@@ -272,6 +272,17 @@ impl Db {
         })
     }
 
+    /// The audit rows after row `after_id`, oldest first, at most `limit`.
+    pub fn audit_since(&self, after_id: i64, limit: i64) -> Result<Vec<AuditRow>, DbError> {
+        self.with(|c| {
+            let mut st = c.prepare("SELECT id, t, user, role, action, detail, plan_hash FROM audit WHERE id > ?1 ORDER BY id ASC LIMIT ?2")?;
+            let rows = st.query_map(params![after_id, limit], |r| {
+                Ok(AuditRow { id: r.get(0)?, t_unix: r.get(1)?, user: r.get(2)?, role: r.get(3)?, action: r.get(4)?, detail: r.get(5)?, plan_hash: r.get(6)? })
+            })?;
+            rows.collect()
+        })
+    }
+
     /// A new calibration, with the audit row that records it, in one transaction.
     pub fn save_calibration(&self, json: &str, audit: &AuditEntry) -> Result<(), DbError> {
         self.with(|c| {

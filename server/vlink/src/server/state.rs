@@ -24,6 +24,9 @@ pub struct AppState {
     /// The state document's text for `/ws/state`, made once for all its sockets (ws.rs,
     /// `feed_state`): each socket sends the newest.
     pub state_feed: tokio::sync::watch::Sender<Arc<str>>,
+    /// The cell on Foxglove's schemas: the live endpoint's channels and the executions'
+    /// recordings (foxglove/).
+    pub foxglove: super::foxglove::Foxglove,
 }
 
 impl AppState {

@@ -69,7 +69,7 @@ pub async fn state_ws(
 }
 
 /// Why a socket's loop ends.
-enum End {
+pub(crate) enum End {
     /// The client went or broke.
     Gone,
     /// Its session ended: tell it.
@@ -78,15 +78,15 @@ enum End {
 
 /// The housekeeping every socket does besides its stream: pings, the client's silence, its
 /// session. Returns `Some(end)` when the socket must end.
-struct Keeper {
-    ping: tokio::time::Interval,
-    check: tokio::time::Interval,
+pub(crate) struct Keeper {
+    pub(crate) ping: tokio::time::Interval,
+    pub(crate) check: tokio::time::Interval,
     last_heard: Instant,
     digest: String,
 }
 
 impl Keeper {
-    fn new(digest: String) -> Self {
+    pub(crate) fn new(digest: String) -> Self {
         let mut ping = tokio::time::interval(Duration::from_secs(PING_SECS));
         ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut check = tokio::time::interval(Duration::from_secs(1));
@@ -100,7 +100,7 @@ impl Keeper {
     }
 
     /// A message (or its absence) from the client.
-    fn heard(&mut self, msg: Option<Result<Message, axum::Error>>) -> Option<End> {
+    pub(crate) fn heard(&mut self, msg: Option<Result<Message, axum::Error>>) -> Option<End> {
         match msg {
             Some(Ok(Message::Close(_))) | None | Some(Err(_)) => Some(End::Gone),
             Some(Ok(_)) => {
@@ -110,17 +110,17 @@ impl Keeper {
         }
     }
 
-    fn session_ended(&self, state: &AppState) -> bool {
+    pub(crate) fn session_ended(&self, state: &AppState) -> bool {
         !state.sessions.is_live(&self.digest, super::db::now_unix())
     }
 
-    fn dead(&self) -> bool {
+    pub(crate) fn dead(&self) -> bool {
         self.last_heard.elapsed() > Duration::from_secs(DEAD_SECS)
     }
 }
 
 /// Ends a socket: a Close frame when its session ended.
-async fn close(mut tx: futures_util::stream::SplitSink<WebSocket, Message>, end: End) {
+pub(crate) async fn close(mut tx: futures_util::stream::SplitSink<WebSocket, Message>, end: End) {
     if let End::SessionEnded = end {
         let _ = tx
             .send(Message::Close(Some(CloseFrame {

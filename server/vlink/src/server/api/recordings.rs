@@ -9,7 +9,7 @@ use axum::http::{header, HeaderMap};
 use axum::response::{IntoResponse, Response};
 
 /// The MCAP file inside a recording's directory (left out of the bundle's tar).
-pub const MCAP_NAME: &str = "recording.mcap";
+pub use crate::server::foxglove::recorder::MCAP_NAME;
 
 /// A recording: a recovery bundle (the vision issue's format) of the frames the recovery saw,
 /// with the calibration it used, so that `vlink recover` reproduces it off-line; and the same
@@ -43,6 +43,26 @@ pub(super) fn write_recording(
     vlink_vision::recording::write_mcap(&bundle, Some(handeye), robot, &dir.join(MCAP_NAME))
         .map(|_| ())
         .map_err(|e| e.to_string())
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/recordings",
+    tag = "recovery",
+    summary = "The recordings kept, newest first: each recovery's (bundle and MCAP) and each execution's (MCAP)",
+    responses((status = 200, description = "{recordings: [{id, kind, bytes, created_unix, formats, execution?}], max_bytes}", body = Object), (status = "4XX", description = "refused: {error, detail}", body = crate::server::error::ErrorBody)),
+    security(("bearer" = []), ("cookie" = [])),
+)]
+pub async fn list_recordings(
+    State(state): S,
+    _who: Auth,
+) -> Result<axum::Json<serde_json::Value>, AppError> {
+    let st = state.clone();
+    let list = tokio::task::spawn_blocking(move || st.foxglove.recorder.list()).await?;
+    Ok(axum::Json(serde_json::json!({
+        "recordings": list,
+        "max_bytes": state.foxglove.recorder.max_bytes,
+    })))
 }
 
 /// `GET /api/recordings/{id}`'s query.
@@ -85,19 +105,26 @@ pub async fn recording(
         }
         None => accept_mcap,
     };
-    let valid = id
-        .strip_prefix("rec-")
-        .is_some_and(|n| !n.is_empty() && n.chars().all(|c| c.is_ascii_digit()));
-    if !valid {
+    if !crate::server::foxglove::recorder::valid_id(&id) {
         return Err(AppError::bad_request(
             "bad_id",
-            format!("'{id}' is not a recording id such as rec-1"),
+            format!("'{id}' is not a recording id such as rec-1 (a recovery's) or plan-3 (an execution's)"),
         ));
     }
-    let dir = state.config.data_dir.join("recordings").join(&id);
+    let dir = state.foxglove.recorder.dir.join(&id);
     if !dir.is_dir() {
-        return Err(AppError::not_found(format!("no recording {id}")));
+        return Err(AppError::not_found(format!(
+            "no recording {id} (GET /api/recordings lists them; past --recordings-max-mb the oldest are removed)"
+        )));
     }
+    // An execution's recording is MCAP only.
+    let execution = !id.starts_with("rec-");
+    if execution && query.format.as_deref() == Some("bundle") {
+        return Err(AppError::not_found(format!(
+            "{id} is an execution's recording: it is MCAP only (format=mcap); bundles are a recovery's (rec-N)"
+        )));
+    }
+    let mcap = mcap || execution;
     if mcap {
         let path = dir.join(MCAP_NAME);
         let bytes = match tokio::fs::read(&path).await {

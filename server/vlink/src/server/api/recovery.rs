@@ -177,6 +177,13 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
             return Err(e);
         }
     };
+    {
+        let st = state.clone();
+        let id = recording.clone();
+        tokio::task::spawn_blocking(move || {
+            crate::server::foxglove::recorder::prune_after(&st, &id)
+        });
+    }
     let mut v = serde_json::to_value(&rec)?;
     v["recording"] = json!(recording);
     Ok(Json(v))
