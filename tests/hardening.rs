@@ -2041,6 +2041,7 @@ async fn the_openapi_document_describes_every_endpoint() {
         ("/api/estop", &["post"]),
         ("/api/estop/release", &["post"]),
         ("/api/audit", &["get"]),
+        ("/api/recordings", &["get"]),
         ("/api/recordings/{id}", &["get"]),
         ("/api/robot.urdf", &["get"]),
         ("/api/scenarios", &["get"]),

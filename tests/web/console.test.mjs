@@ -394,6 +394,19 @@ test('the audit log shows who did what', async () => {
   for (const action of ['confirmed the broken joint', 'recovered the angle', 'approved a plan', 'pressed E-STOP']) assert.ok(text.includes(action), `no "${action}" in the audit`);
   assert.doesNotMatch(text, /\b[a-z]+_[a-z_]+\b/, 'snake_case in the audit');
   assert.match(text, /tech \(technician\)/);
+  // The recordings, with their downloads: a recovery's bundle and MCAP, fetched as the page's
+  // user (its session cookie) is an MCAP file.
+  await tech.waitForSelector('#recording-rows tr[data-recording^="rec-"]');
+  const row = tech.locator('#recording-rows tr[data-recording^="rec-"]').first();
+  assert.deepEqual(await row.locator('a.download').allTextContents(), ['bundle (tar)', 'MCAP']);
+  const href = await row.locator('a.download', { hasText: 'MCAP' }).getAttribute('href');
+  const head = await tech.evaluate(async (h) => {
+    const r = await fetch(h);
+    return { status: r.status, type: r.headers.get('content-type'), magic: Array.from(new Uint8Array(await r.arrayBuffer()).slice(0, 8)) };
+  }, href);
+  assert.equal(head.status, 200);
+  assert.equal(head.type, 'application/x-mcap');
+  assert.deepEqual(head.magic, [0x89, 0x4d, 0x43, 0x41, 0x50, 0x30, 0x0d, 0x0a]);
   await shot(tech, '09-audit');
 });
 

@@ -1244,8 +1244,20 @@ function detailWords(detail) {
   return text.replace(/\bok=true\b/, 'passes validation').replace(/\bok=false\b/, 'refused by validation').replace(/\+-/g, '±');
 }
 
+/** The recordings kept: each with its downloads (a recovery's bundle and MCAP, an execution's MCAP). */
+async function loadRecordings() {
+  const r = await api('GET', '/api/recordings');
+  const what = (x) => x.kind === 'recovery' ? `recovery ${x.id}` : `${x.execution?.plan_kind === 'task' ? 'task' : (x.execution?.plan_kind || 'execution')} ${x.id}${x.execution ? `, ${fmt(x.execution.ended_unix - x.execution.started_unix, 0)} s` : ''}`;
+  $('#recording-rows').replaceChildren(...r.recordings.map((x) => el('tr', { dataset: { recording: x.id } },
+    el('td', { class: 'mono' }, new Date(x.created_unix * 1000).toLocaleTimeString()),
+    el('td', {}, what(x)),
+    el('td', { class: 'mono' }, `${fmt(x.bytes / 1e6, 1)} MB`),
+    el('td', {}, ...x.formats.map((f) => el('a', { class: 'download', href: `/api/recordings/${encodeURIComponent(x.id)}?format=${f}`, download: `${x.id}.${f === 'mcap' ? 'mcap' : 'tar'}` }, f === 'mcap' ? 'MCAP' : 'bundle (tar)'))))));
+}
+
 async function loadAudit() {
   try {
+    loadRecordings().catch(() => {});
     const r = await api('GET', '/api/audit');
     $('#audit-rows').replaceChildren(...r.entries.slice(0, 200).map((e) => el('tr', { dataset: { action: e.action } },
       el('td', { class: 'mono' }, new Date(e.t_unix * 1000).toLocaleTimeString()),

@@ -3,7 +3,7 @@
 //! and `GET /api/state` under 200 concurrent requests. Reports frame age at the client, the state
 //! documents each reader got, the server's CPU and RSS.
 
-use futures_util::StreamExt;
+use futures_util::{SinkExt, StreamExt};
 use serde::Serialize;
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};
@@ -19,6 +19,11 @@ pub struct ServeBench {
     /// `/ws/state` readers beside the camera viewers, and the documents each got per second.
     pub state_viewers: usize,
     pub state_docs_per_viewer_per_s: f64,
+    /// Foxglove clients (subscribed to every channel) beside them, the camera frames and all
+    /// messages each got per second.
+    pub foxglove_viewers: usize,
+    pub foxglove_fps_per_viewer: f64,
+    pub foxglove_messages_per_viewer_per_s: f64,
     pub frame_age_p50_ms: f64,
     pub frame_age_p95_ms: f64,
     pub frame_age_max_ms: f64,
@@ -77,6 +82,23 @@ fn spawn_server(
     users: &[(&str, &str)],
     extra: &[&str],
 ) -> Result<(std::process::Child, String, std::path::PathBuf), String> {
+    spawn_server_full(users, extra).map(|(c, b, d, _)| (c, b, d))
+}
+
+/// [`spawn_server`], and the Foxglove endpoint's address when `extra` asks for one.
+#[allow(clippy::type_complexity)]
+fn spawn_server_full(
+    users: &[(&str, &str)],
+    extra: &[&str],
+) -> Result<
+    (
+        std::process::Child,
+        String,
+        std::path::PathBuf,
+        Option<String>,
+    ),
+    String,
+> {
     // VLINK_BENCH_SERVER: another vlink binary to measure (an older build, for a before/after).
     let exe = match std::env::var_os("VLINK_BENCH_SERVER") {
         Some(p) => std::path::PathBuf::from(p),
@@ -122,15 +144,23 @@ fn spawn_server(
         .spawn()
         .map_err(|e| e.to_string())?;
     let mut line = String::new();
-    BufReader::new(child.stdout.take().ok_or("no stdout")?)
-        .read_line(&mut line)
-        .map_err(|e| e.to_string())?;
+    let mut out = BufReader::new(child.stdout.take().ok_or("no stdout")?);
+    out.read_line(&mut line).map_err(|e| e.to_string())?;
     let base = line
         .trim()
         .strip_prefix("vlink serving on ")
         .ok_or_else(|| format!("unexpected first line: {line}"))?
         .to_string();
-    Ok((child, base, data))
+    let mut foxglove = None;
+    if extra.contains(&"--foxglove-addr") {
+        let mut second = String::new();
+        out.read_line(&mut second).map_err(|e| e.to_string())?;
+        foxglove = second
+            .trim()
+            .strip_prefix("vlink foxglove on ")
+            .map(str::to_string);
+    }
+    Ok((child, base, data, foxglove))
 }
 
 /// Logs `user` in from `http`'s address; the bearer token.
@@ -148,15 +178,17 @@ async fn login(http: &reqwest::Client, base: &str, user: &str) -> Result<String,
 pub fn run(
     viewers: usize,
     state_viewers: usize,
+    foxglove_viewers: usize,
     secs: f64,
     concurrency: usize,
 ) -> Result<ServeBench, String> {
     // One machine plays every viewer and the 200 concurrent requests: from one address, over
     // the per-client connection limit that protects a real server.
-    let (mut child, base, data) = spawn_server(
-        &[("bench", "viewer")],
-        &["--max-connections-per-client", "1024"],
-    )?;
+    let mut extra = vec!["--max-connections-per-client", "1024"];
+    if foxglove_viewers > 0 {
+        extra.extend(["--foxglove-addr", "127.0.0.1:0"]);
+    }
+    let (mut child, base, data, foxglove) = spawn_server_full(&[("bench", "viewer")], &extra)?;
     let pid = child.id();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -231,6 +263,16 @@ pub fn run(
                 docs
             }));
         }
+        let mut fox = Vec::new();
+        for _ in 0..foxglove_viewers {
+            let url = format!(
+                "{}?token={token}",
+                foxglove
+                    .clone()
+                    .ok_or("the server printed no Foxglove address")?
+            );
+            fox.push(tokio::spawn(foxglove_viewer(url, secs)));
+        }
         let mut rss_max = rss0;
         let mut series = vec![rss0];
         let sampler_end = Instant::now() + Duration::from_secs_f64(secs);
@@ -251,6 +293,12 @@ pub fn run(
         let mut docs = 0;
         for r in readers {
             docs += r.await.unwrap_or_default();
+        }
+        let (mut fox_frames, mut fox_messages) = (0, 0);
+        for f in fox {
+            let (a, b) = f.await.unwrap_or_default();
+            fox_frames += a;
+            fox_messages += b;
         }
         let elapsed = started.elapsed().as_secs_f64();
         let cpu = (proc_cpu_secs(pid) - cpu0) / elapsed * 100.0;
@@ -290,6 +338,11 @@ pub fn run(
             fps_per_viewer: frames as f64 / viewers.max(1) as f64 / elapsed,
             state_viewers,
             state_docs_per_viewer_per_s: docs as f64 / state_viewers.max(1) as f64 / elapsed,
+            foxglove_viewers,
+            foxglove_fps_per_viewer: fox_frames as f64 / foxglove_viewers.max(1) as f64 / elapsed,
+            foxglove_messages_per_viewer_per_s: fox_messages as f64
+                / foxglove_viewers.max(1) as f64
+                / elapsed,
             frame_age_p50_ms: pct(&mut ages.clone(), 0.5),
             frame_age_p95_ms: pct(&mut ages.clone(), 0.95),
             frame_age_max_ms: pct(&mut ages, 1.0),
@@ -309,6 +362,63 @@ pub fn run(
     let _ = child.wait();
     let _ = std::fs::remove_dir_all(&data);
     result
+}
+
+/// A Foxglove client for `secs`: subscribes to every channel advertised; the camera frames and
+/// all the messages it got.
+async fn foxglove_viewer(url: String, secs: f64) -> (usize, usize) {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let Ok(mut req) = url.into_client_request() else {
+        return (0, 0);
+    };
+    req.headers_mut().insert(
+        "sec-websocket-protocol",
+        tokio_tungstenite::tungstenite::http::HeaderValue::from_static("foxglove.sdk.v1"),
+    );
+    let Ok((mut sock, _)) = tokio_tungstenite::connect_async(req).await else {
+        return (0, 0);
+    };
+    let end = Instant::now() + Duration::from_secs_f64(secs);
+    let (mut camera_sub, mut next_sub) = (None, 1u32);
+    let (mut frames, mut messages) = (0, 0);
+    while Instant::now() < end {
+        let Ok(Some(Ok(msg))) = tokio::time::timeout(Duration::from_secs(2), sock.next()).await
+        else {
+            break;
+        };
+        match msg {
+            Message::Text(t) => {
+                let v: serde_json::Value = serde_json::from_str(&t).unwrap_or_default();
+                if v["op"] == "advertise" {
+                    let mut subs = Vec::new();
+                    for c in v["channels"].as_array().into_iter().flatten() {
+                        if c["topic"] == "/camera/image" {
+                            camera_sub = Some(next_sub);
+                        }
+                        subs.push(serde_json::json!({"id": next_sub, "channelId": c["id"]}));
+                        next_sub += 1;
+                    }
+                    let sub = serde_json::json!({"op": "subscribe", "subscriptions": subs});
+                    if sock
+                        .send(Message::Text(sub.to_string().into()))
+                        .await
+                        .is_err()
+                    {
+                        break;
+                    }
+                }
+            }
+            Message::Binary(b) if b.first() == Some(&1) && b.len() >= 13 => {
+                messages += 1;
+                let sub = u32::from_le_bytes([b[1], b[2], b[3], b[4]]);
+                if Some(sub) == camera_sub {
+                    frames += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+    (frames, messages)
 }
 
 /// What `vlink bench flood` measured in one scenario.

@@ -239,6 +239,10 @@ pub(crate) struct BenchArgs {
     /// Serve: `/ws/state` readers beside the camera viewers (a console opens one of each).
     #[arg(long, default_value_t = 0)]
     pub(crate) state_viewers: usize,
+    /// Serve: Foxglove clients beside them, each subscribed to every channel (the server then
+    /// runs with --foxglove-addr).
+    #[arg(long, default_value_t = 0)]
+    pub(crate) foxglove_viewers: usize,
     /// Print JSON.
     #[arg(long)]
     pub(crate) json: bool,

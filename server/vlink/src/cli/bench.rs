@@ -25,6 +25,7 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
         secs,
         viewers,
         state_viewers,
+        foxglove_viewers,
         json,
         arm,
     } = cmd;
@@ -83,14 +84,15 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
                 || viewers == 0
                 || viewers > 500
                 || state_viewers > 500
+                || foxglove_viewers > 100
             {
                 return Err(
-                    "--secs must be in [1, 3600], --viewers in [1, 500] and --state-viewers in [0, 500]"
+                    "--secs must be in [1, 3600], --viewers in [1, 500], --state-viewers in [0, 500] and --foxglove-viewers in [0, 100]"
                         .to_string()
                         .into(),
                 );
             }
-            let b = bench_serve::run(viewers, state_viewers, secs, 200)?;
+            let b = bench_serve::run(viewers, state_viewers, foxglove_viewers, secs, 200)?;
             output::emit(json, &b, |w| {
                 writeln!(w, "{} camera viewers (and one stalled) for {:.0} s: {:.1} fps each; frame age at the client p50 {:.1} ms, p95 {:.1} ms, max {:.1} ms", b.viewers, b.secs, b.fps_per_viewer, b.frame_age_p50_ms, b.frame_age_p95_ms, b.frame_age_max_ms)?;
                 if b.state_viewers > 0 {
@@ -98,6 +100,13 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
                         w,
                         "{} /ws/state readers beside them: {:.1} documents/s each",
                         b.state_viewers, b.state_docs_per_viewer_per_s
+                    )?;
+                }
+                if b.foxglove_viewers > 0 {
+                    writeln!(
+                        w,
+                        "{} Foxglove clients on every channel beside them: {:.1} camera frames/s and {:.1} messages/s each",
+                        b.foxglove_viewers, b.foxglove_fps_per_viewer, b.foxglove_messages_per_viewer_per_s
                     )?;
                 }
                 writeln!(w, "server: {:.0} % CPU (of one core), RSS {:.1} MB at start, {:.1} MB at the end, {:.1} MB at most", b.server_cpu_pct, b.rss_start_mb, b.rss_end_mb, b.rss_max_mb)?;

@@ -28,6 +28,7 @@ use utoipa::OpenApi;
         super::api::get_recovery,
         super::api::accept_recovery,
         super::api::recording,
+        super::api::recordings::list_recordings,
         super::api::create_plan,
         super::api::get_plan,
         super::api::approve,

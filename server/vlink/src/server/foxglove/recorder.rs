@@ -431,3 +431,70 @@ impl Running {
         prune_after(state, &id);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn recording(dir: &Path, id: &str, bytes: usize, age_secs: u64) {
+        let d = dir.join(id);
+        std::fs::create_dir_all(&d).expect("dir");
+        let f = d.join(MCAP_NAME);
+        std::fs::write(&f, vec![0u8; bytes]).expect("write");
+        let t = std::time::SystemTime::now() - Duration::from_secs(age_secs);
+        let file = std::fs::File::options().write(true).open(&f).expect("open");
+        file.set_modified(t).expect("mtime");
+        std::fs::File::open(&d).expect("dir").set_modified(t).ok();
+    }
+
+    #[test]
+    fn past_the_limit_the_oldest_recordings_go_and_the_newest_stays() {
+        let dir = std::env::temp_dir().join(format!("vlink-retention-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        recording(&dir, "rec-1", 400_000, 400);
+        recording(&dir, "plan-2", 300_000, 300);
+        recording(&dir, "rec-3", 200_000, 200);
+        // Not recordings: never counted, never removed.
+        std::fs::create_dir_all(dir.join("notes")).expect("dir");
+        std::fs::write(dir.join("notes").join("x"), vec![0u8; 900_000]).expect("write");
+        let r = Recorder::new(dir.clone(), 600_000);
+        let listed: Vec<String> = r.list().into_iter().map(|l| l.id).collect();
+        assert_eq!(listed, ["rec-3", "plan-2", "rec-1"]);
+        // 900 kB kept, the limit is 600 kB: the oldest (rec-1) goes, then 500 kB fit.
+        recording(&dir, "plan-4", 100_000, 0);
+        assert_eq!(r.prune("plan-4"), ["rec-1"]);
+        assert!(dir.join("notes").join("x").is_file());
+        // The newest is kept even alone past the limit.
+        recording(&dir, "plan-5", 2_000_000, 0);
+        let gone = r.prune("plan-5");
+        assert_eq!(gone, ["plan-2", "rec-3", "plan-4"]);
+        assert!(dir.join("plan-5").join(MCAP_NAME).is_file());
+        // Under the limit: nothing goes.
+        let r = Recorder::new(dir.clone(), 10_000_000);
+        assert!(r.prune("plan-5").is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn recording_ids_are_recoveries_or_plans_and_nothing_else() {
+        for ok in ["rec-1", "rec-42", "plan-7", "plan-7-2"] {
+            assert!(valid_id(ok), "{ok}");
+        }
+        for bad in [
+            "rec-",
+            "rec-x",
+            "plan-",
+            "plan-1-",
+            "plan--1",
+            "../rec-1",
+            "rec-1/..",
+            ".partial-1",
+            "notes",
+            "plan-1-2-3",
+            "rec-1 ",
+        ] {
+            assert!(!valid_id(bad), "{bad}");
+        }
+    }
+}
