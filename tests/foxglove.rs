@@ -391,6 +391,45 @@ async fn a_foxglove_client_gets_the_camera_the_frame_tree_and_the_urdf() {
     assert_eq!(code, 4001);
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hostile_foxglove_client_breaks_nothing() {
+    let server = start_live("hostile");
+    let view = Client::login(&server.base, "view").await;
+    let url = format!("{}?token={}", endpoint(&server), view.token);
+    let (mut ws, _) = connect(&url, Some("foxglove.sdk.v1"))
+        .await
+        .expect("connect");
+    assert_eq!(next_text(&mut ws, 10).await["op"], "serverInfo");
+    // Junk, unknown ops, unknown channels, a client publish it never advertised, an oversized
+    // message: none of it may take the server down.
+    for junk in [
+        "not json".to_string(),
+        json!({"op": "nonsense"}).to_string(),
+        json!({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": 999_999}]}).to_string(),
+        json!({"op": "unsubscribe", "subscriptionIds": [42]}).to_string(),
+        json!({"op": "setParameters", "parameters": [{"name": "x", "value": 1}]}).to_string(),
+        json!({"op": "subscribe", "subscriptions": "x"}).to_string(),
+    ] {
+        let _ = ws.send(Message::Text(junk.into())).await;
+    }
+    let _ = ws
+        .send(Message::Binary(vec![1, 0, 0, 0, 0, 0xff].into()))
+        .await;
+    let _ = ws.send(Message::Text("x".repeat(2 << 20).into())).await;
+    // The oversized message ends that socket; the server serves on.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let r = http()
+        .get(format!("{}/api/health", server.base))
+        .send()
+        .await
+        .expect("health");
+    assert_eq!(r.status().as_u16(), 200);
+    let (mut again, _) = connect(&url, Some("foxglove.sdk.v1"))
+        .await
+        .expect("a new client after the hostile one");
+    assert_eq!(next_text(&mut again, 10).await["op"], "serverInfo");
+}
+
 fn iso(t: &foxglove::messages::FrameTransform) -> nalgebra::Isometry3<f64> {
     let v = t.translation.as_ref().expect("translation");
     let q = t.rotation.as_ref().expect("rotation");

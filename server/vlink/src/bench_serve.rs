@@ -22,6 +22,12 @@ pub struct ServeBench {
     /// Foxglove clients (subscribed to every channel) beside them, the camera frames and all
     /// messages each got per second.
     pub foxglove_viewers: usize,
+    /// With --record: the calibration run recorded through the window, its recording's size,
+    /// and whether the arm was still running it when the window closed.
+    pub recording: Option<String>,
+    pub recording_bytes: Option<u64>,
+    pub recording_secs: Option<f64>,
+    pub recording_covered_window: Option<bool>,
     pub foxglove_fps_per_viewer: f64,
     pub foxglove_messages_per_viewer_per_s: f64,
     pub frame_age_p50_ms: f64,
@@ -175,10 +181,87 @@ async fn login(http: &reqwest::Client, base: &str, user: &str) -> Result<String,
     Ok(v["token"].as_str().ok_or("no token")?.to_string())
 }
 
+/// As the technician: plans the healthy arm's calibration run, approves it and starts it (its
+/// execution is recorded); the plan's id.
+async fn start_calibration_run(
+    http: &reqwest::Client,
+    base: &str,
+    tech: &str,
+) -> Result<String, String> {
+    let post = |path: String, body: serde_json::Value| {
+        let http = http.clone();
+        let tech = tech.to_string();
+        async move {
+            let r = http
+                .post(path)
+                .bearer_auth(tech)
+                .json(&body)
+                .send()
+                .await
+                .map_err(|e| e.to_string())?;
+            let status = r.status();
+            let v: serde_json::Value = r.json().await.map_err(|e| e.to_string())?;
+            if status.is_success() {
+                Ok(v)
+            } else {
+                Err(format!("{status}: {v}"))
+            }
+        }
+    };
+    let plan = post(format!("{base}/api/calibration/run"), serde_json::json!({})).await?;
+    let id = plan["id"].as_str().ok_or("no plan id")?.to_string();
+    post(
+        format!("{base}/api/plans/{id}/approve"),
+        serde_json::json!({"hash": plan["hash"]}),
+    )
+    .await?;
+    post(
+        format!("{base}/api/plans/{id}/execute"),
+        serde_json::json!({}),
+    )
+    .await?;
+    Ok(id)
+}
+
+/// Waits (up to `secs`) for recording `id` to be listed; its size (bytes) and length (s).
+async fn recording_bytes(
+    http: &reqwest::Client,
+    base: &str,
+    token: &str,
+    id: &str,
+    secs: f64,
+) -> Option<(u64, f64)> {
+    let end = Instant::now() + Duration::from_secs_f64(secs);
+    while Instant::now() < end {
+        if let Ok(r) = http
+            .get(format!("{base}/api/recordings"))
+            .bearer_auth(token)
+            .send()
+            .await
+        {
+            if let Ok(v) = r.json::<serde_json::Value>().await {
+                if let Some(x) = v["recordings"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .find(|x| x["id"] == id)
+                {
+                    let e = &x["execution"];
+                    let secs = e["ended_unix"].as_f64()? - e["started_unix"].as_f64()?;
+                    return Some((x["bytes"].as_u64()?, secs));
+                }
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+    None
+}
+
 pub fn run(
     viewers: usize,
     state_viewers: usize,
     foxglove_viewers: usize,
+    record: bool,
     secs: f64,
     concurrency: usize,
 ) -> Result<ServeBench, String> {
@@ -188,7 +271,8 @@ pub fn run(
     if foxglove_viewers > 0 {
         extra.extend(["--foxglove-addr", "127.0.0.1:0"]);
     }
-    let (mut child, base, data, foxglove) = spawn_server_full(&[("bench", "viewer")], &extra)?;
+    let (mut child, base, data, foxglove) =
+        spawn_server_full(&[("bench", "viewer"), ("benchtech", "technician")], &extra)?;
     let pid = child.id();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -204,6 +288,13 @@ pub fn run(
             tokio_tungstenite::connect_async(format!("{ws}/ws/camera?token={token}"))
                 .await
                 .map_err(|e| e.to_string())?;
+        // With --record: a calibration run executes (and is recorded) through the window.
+        let recording = if record {
+            let tech = login(&http, &base, "benchtech").await?;
+            Some(start_calibration_run(&http, &base, &tech).await?)
+        } else {
+            None
+        };
         let cpu0 = proc_cpu_secs(pid);
         let rss0 = proc_rss_mb(pid);
         let started = Instant::now();
@@ -331,7 +422,32 @@ pub fn run(
             }
         }
         let frames = ages.len();
+        // The recording is listed once the run and its calibration are over.
+        let arm_busy_at_end = match &recording {
+            Some(_) => match http
+                .get(format!("{base}/api/state"))
+                .bearer_auth(&token)
+                .send()
+                .await
+            {
+                Ok(r) => r
+                    .json::<serde_json::Value>()
+                    .await
+                    .ok()
+                    .map(|v| !v["joints"]["executing"].is_null()),
+                Err(_) => None,
+            },
+            None => None,
+        };
+        let listed = match &recording {
+            Some(id) => recording_bytes(&http, &base, &token, id, 600.0).await,
+            None => None,
+        };
         Ok::<ServeBench, String>(ServeBench {
+            recording: recording.clone(),
+            recording_bytes: listed.map(|l| l.0),
+            recording_secs: listed.map(|l| l.1),
+            recording_covered_window: arm_busy_at_end,
             viewers,
             secs: elapsed,
             frames_received: frames,

@@ -243,6 +243,9 @@ pub(crate) struct BenchArgs {
     /// runs with --foxglove-addr).
     #[arg(long, default_value_t = 0)]
     pub(crate) foxglove_viewers: usize,
+    /// Serve: through the window, the healthy arm's calibration run executes and is recorded.
+    #[arg(long)]
+    pub(crate) record: bool,
     /// Print JSON.
     #[arg(long)]
     pub(crate) json: bool,

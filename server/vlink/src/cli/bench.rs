@@ -26,6 +26,7 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
         viewers,
         state_viewers,
         foxglove_viewers,
+        record,
         json,
         arm,
     } = cmd;
@@ -92,7 +93,7 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
                         .into(),
                 );
             }
-            let b = bench_serve::run(viewers, state_viewers, foxglove_viewers, secs, 200)?;
+            let b = bench_serve::run(viewers, state_viewers, foxglove_viewers, record, secs, 200)?;
             output::emit(json, &b, |w| {
                 writeln!(w, "{} camera viewers (and one stalled) for {:.0} s: {:.1} fps each; frame age at the client p50 {:.1} ms, p95 {:.1} ms, max {:.1} ms", b.viewers, b.secs, b.fps_per_viewer, b.frame_age_p50_ms, b.frame_age_p95_ms, b.frame_age_max_ms)?;
                 if b.state_viewers > 0 {
@@ -100,6 +101,17 @@ pub(crate) fn run(cmd: BenchArgs) -> Result<(), Failure> {
                         w,
                         "{} /ws/state readers beside them: {:.1} documents/s each",
                         b.state_viewers, b.state_docs_per_viewer_per_s
+                    )?;
+                }
+                if let Some(id) = &b.recording {
+                    writeln!(
+                        w,
+                        "while the calibration run {id} executed and was recorded ({}; the arm {} running it when the window closed)",
+                        match (b.recording_bytes, b.recording_secs) {
+                            (Some(n), Some(t)) => format!("{:.1} MB over {t:.0} s, {:.0} MB per minute", n as f64 / 1e6, n as f64 / 1e6 / t * 60.0),
+                            _ => "not listed".into(),
+                        },
+                        if b.recording_covered_window == Some(true) { "was still" } else { "was no longer" }
                     )?;
                 }
                 if b.foxglove_viewers > 0 {

@@ -88,6 +88,9 @@ async fn relay(
         ));
     };
     Ok(ws
+        // A Foxglove client sends only small control messages (subscribe, fetch an asset).
+        .max_message_size(1 << 20)
+        .max_frame_size(1 << 20)
         .protocols(SUBPROTOCOLS)
         .on_upgrade(move |socket| pump(socket, state, who.token_digest, internal)))
 }

@@ -229,38 +229,59 @@ pub fn plan_scene(
 }
 
 /// Sends the current plan's scene when it changes, and again every second (a late subscriber
-/// gets it); no plan: an empty scene.
+/// gets it); no plan: an empty scene. The workflow's lock is held only to read the current
+/// plan's id, and to copy the plan when it changed (the e-stop takes that lock too).
 #[derive(Default)]
 pub struct ScenePublisher {
     shown: Option<Option<String>>,
+    cached: Option<SceneUpdate>,
+}
+
+fn empty_scene(t: f64) -> SceneUpdate {
+    SceneUpdate {
+        deletions: vec![SceneEntityDeletion {
+            timestamp: Some(rec::stamp(t)),
+            r#type: scene_entity_deletion::Type::All as i32,
+            id: String::new(),
+        }],
+        entities: Vec::new(),
+    }
 }
 
 impl ScenePublisher {
     pub fn tick(&mut self, state: &AppState, repeat: bool) {
-        let current = {
+        let changed = {
             let Ok(w) = state.workflow.lock() else { return };
-            w.current_plan().and_then(|id| {
-                let p = w.plan(id)?;
-                Some((id.to_string(), p.json.clone(), p.qs.last().copied()))
-            })
+            let key = w.current_plan().map(str::to_string);
+            if self.shown.as_ref() == Some(&key) {
+                None
+            } else {
+                let plan = key.as_deref().and_then(|id| {
+                    let p = w.plan(id)?;
+                    Some((p.json.clone(), p.qs.last().copied()))
+                });
+                Some((key, plan))
+            }
         };
-        let key = current.as_ref().map(|c| c.0.clone());
-        if self.shown.as_ref() == Some(&key) && !repeat {
-            return;
-        }
-        self.shown = Some(key);
         let t = crate::server::db::now_unix();
-        let update = match &current {
-            Some((id, json, q)) => plan_scene(&state.robot, id, json, q.as_ref(), t),
-            None => SceneUpdate {
-                deletions: vec![SceneEntityDeletion {
-                    timestamp: Some(rec::stamp(t)),
-                    r#type: scene_entity_deletion::Type::All as i32,
-                    id: String::new(),
-                }],
-                entities: Vec::new(),
-            },
-        };
-        state.foxglove.channels.plan.log(&update);
+        match changed {
+            Some((key, plan)) => {
+                let update = match (&key, plan) {
+                    (Some(id), Some((json, q))) => {
+                        plan_scene(&state.robot, id, &json, q.as_ref(), t)
+                    }
+                    _ => empty_scene(t),
+                };
+                self.shown = Some(key);
+                state.foxglove.channels.plan.log(&update);
+                self.cached = Some(update);
+            }
+            None if repeat => {
+                if let Some(u) = &self.cached {
+                    state.foxglove.channels.plan.log(u);
+                }
+            }
+            None => {}
+        }
     }
 }
