@@ -430,6 +430,46 @@ async fn a_hostile_foxglove_client_breaks_nothing() {
     assert_eq!(next_text(&mut again, 10).await["op"], "serverInfo");
 }
 
+/// Bad `--foxglove-addr` and `--recordings-max-mb` values stop the server at once, in one line
+/// that names the flag; a Foxglove port that is taken too.
+#[test]
+fn bad_foxglove_and_retention_flags_are_refused_in_one_line() {
+    let (_, data) = scratch("flags");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("a port");
+    let taken_addr = taken.local_addr().expect("addr").to_string();
+    for (args, needle) in [
+        (
+            vec!["--foxglove-addr", "nonsense"],
+            "--foxglove-addr 'nonsense' is not host:port",
+        ),
+        (
+            vec![
+                "--addr",
+                "127.0.0.1:8123",
+                "--foxglove-addr",
+                "127.0.0.1:8123",
+            ],
+            "the console's own address",
+        ),
+        (
+            vec!["--foxglove-addr", taken_addr.as_str()],
+            "--foxglove-addr: cannot listen on",
+        ),
+        (vec!["--recordings-max-mb", "1"], "--recordings-max-mb"),
+        (vec!["--recordings-max-mb", "lots"], "--recordings-max-mb"),
+    ] {
+        let out = std::process::Command::new(BIN)
+            .args(["serve", "--data-dir", &data.to_string_lossy()])
+            .args(&args)
+            .output()
+            .expect("run");
+        assert!(!out.status.success(), "{args:?} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+}
+
 fn iso(t: &foxglove::messages::FrameTransform) -> nalgebra::Isometry3<f64> {
     let v = t.translation.as_ref().expect("translation");
     let q = t.rotation.as_ref().expect("rotation");

@@ -753,6 +753,35 @@ class VlinkOnARosCell(unittest.TestCase):
                          (doc["workflow"]["abort_reason"], doc["workflow"]["verification"], v.log_tail()))
         self.assertGreater(max(abs(a - b) for a, b in zip(TRUTH.latest(), before)), 1.0)   # it moved
 
+    def test_11_the_real_arms_runs_are_recorded_as_mcap(self):
+        """The calibration run and the tasks the real arm ran are each kept as an MCAP recording,
+        as in the simulated cell: the recorder reads the arm's interface, not the simulator."""
+        v = VLINK
+        deadline = time.monotonic() + 90
+        while True:
+            s, b = v.tech("GET", "/api/recordings")
+            self.assertEqual(s, 200, b)
+            kinds = {(r["kind"], (r.get("execution") or {}).get("plan_kind")) for r in b["recordings"]}
+            if {("execution", "calibration"), ("execution", "task"), ("recovery", None)} <= kinds:
+                break
+            if time.monotonic() > deadline:
+                self.fail("recordings kept: %s" % json.dumps(b)[:2000])
+            time.sleep(0.5)
+        task = next(r for r in b["recordings"] if (r.get("execution") or {}).get("plan_kind") == "task")
+        self.assertGreater(task["execution"]["ended_unix"], task["execution"]["started_unix"])
+        req = urllib.request.Request(v.url + "/api/recordings/" + task["id"])
+        req.add_header("Authorization", "Bearer " + v.tokens["tech"])
+        with urllib.request.urlopen(req, timeout=60) as r:
+            self.assertEqual(r.headers.get("Content-Type"), "application/x-mcap")
+            data = r.read()
+        self.assertTrue(data.startswith(b"\x89MCAP0\r\n"), data[:8])
+        self.assertTrue(data.endswith(b"\x89MCAP0\r\n"), "not a whole MCAP file")
+        # The camera's channel is in it (its schema in the file's summary), and frames: the
+        # ROS camera's 640x480 JPEG frames over a run of seconds make megabytes.
+        self.assertIn(b"foxglove.CompressedImage", data)
+        self.assertIn(b"/camera/image", data)
+        self.assertGreater(len(data), 1_000_000)
+
 
 if __name__ == "__main__":
     unittest.main(verbosity=2)
