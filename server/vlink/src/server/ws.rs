@@ -68,6 +68,14 @@ pub async fn state_ws(
     ws.on_upgrade(move |socket| stream_state(socket, state, who.token_digest))
 }
 
+/// What a socket's housekeeping asks for.
+pub(crate) enum Due {
+    /// Send a ping.
+    Ping,
+    /// End the socket.
+    End(End),
+}
+
 /// Why a socket's loop ends.
 pub(crate) enum End {
     /// The client went or broke.
@@ -79,8 +87,8 @@ pub(crate) enum End {
 /// The housekeeping every socket does besides its stream: pings, the client's silence, its
 /// session. Returns `Some(end)` when the socket must end.
 pub(crate) struct Keeper {
-    pub(crate) ping: tokio::time::Interval,
-    pub(crate) check: tokio::time::Interval,
+    ping: tokio::time::Interval,
+    check: tokio::time::Interval,
     last_heard: Instant,
     digest: String,
 }
@@ -110,11 +118,28 @@ impl Keeper {
         }
     }
 
-    pub(crate) fn session_ended(&self, state: &AppState) -> bool {
+    /// Waits until the socket is due a ping, or must end (silent too long, or its session
+    /// over). Cancel-safe: a `select!` arm beside the socket's stream.
+    pub(crate) async fn due(&mut self, state: &AppState) -> Due {
+        loop {
+            tokio::select! {
+                _ = self.ping.tick() => {
+                    return if self.dead() { Due::End(End::Gone) } else { Due::Ping };
+                }
+                _ = self.check.tick() => {
+                    if self.session_ended(state) {
+                        return Due::End(End::SessionEnded);
+                    }
+                }
+            }
+        }
+    }
+
+    fn session_ended(&self, state: &AppState) -> bool {
         !state.sessions.is_live(&self.digest, super::db::now_unix())
     }
 
-    pub(crate) fn dead(&self) -> bool {
+    fn dead(&self) -> bool {
         self.last_heard.elapsed() > Duration::from_secs(DEAD_SECS)
     }
 }
@@ -155,16 +180,14 @@ where
                     }
                 }
             }
-            _ = keeper.ping.tick() => {
-                if keeper.dead() || tx.send(Message::Ping(Vec::new().into())).await.is_err() {
-                    break End::Gone;
+            due = keeper.due(&state) => match due {
+                Due::Ping => {
+                    if tx.send(Message::Ping(Vec::new().into())).await.is_err() {
+                        break End::Gone;
+                    }
                 }
-            }
-            _ = keeper.check.tick() => {
-                if keeper.session_ended(&state) {
-                    break End::SessionEnded;
-                }
-            }
+                Due::End(end) => break end,
+            },
             msg = next(&mut rx) => {
                 if let Some(end) = keeper.heard(msg) {
                     break end;

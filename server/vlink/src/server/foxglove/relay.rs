@@ -14,7 +14,7 @@ use super::SUBPROTOCOLS;
 use crate::server::auth::{authenticate, bearer_of};
 use crate::server::error::AppError;
 use crate::server::state::AppState;
-use crate::server::ws::{close, End, Keeper};
+use crate::server::ws::{close, Due, End, Keeper};
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::request::Parts;
@@ -148,16 +148,14 @@ async fn pump(
                     }
                 }
             }
-            _ = keeper.ping.tick() => {
-                if keeper.dead() || tx.send(Message::Ping(Vec::new().into())).await.is_err() {
-                    break End::Gone;
+            due = keeper.due(&state) => match due {
+                Due::Ping => {
+                    if tx.send(Message::Ping(Vec::new().into())).await.is_err() {
+                        break End::Gone;
+                    }
                 }
-            }
-            _ = keeper.check.tick() => {
-                if keeper.session_ended(&state) {
-                    break End::SessionEnded;
-                }
-            }
+                Due::End(end) => break end,
+            },
         }
     };
     let _ = up.close().await;
