@@ -306,9 +306,9 @@ class ExecutionRecordingTest(unittest.TestCase):
         secs = (summary.statistics.message_end_time - summary.statistics.message_start_time) / 1e9
         duration = self.plan["plans"]["adapted"]["report"]["duration_secs"] / 5.0   # --time-scale 5
         self.assertGreater(secs, duration, counts)
-        sys.stderr.write("execution recording: %.2f MB over %.1f s (%.0f MB per minute), %d camera frames (%.1f per s), %d joint states\n" % (
+        sys.stderr.write("execution recording: %.2f MB over %.1f s (%.0f MB per minute), %d camera frames (%.1f per s; %d skipped by the publisher), %d joint states\n" % (
             len(self.mcap_bytes) / 1e6, secs, len(self.mcap_bytes) / 1e6 / secs * 60, counts["/camera/image"],
-            counts["/camera/image"] / secs, counts["/joints"]))
+            counts["/camera/image"] / secs, self.listed["execution"]["camera_frames_skipped"], counts["/joints"]))
         # The camera over the run (30 fps simulated; a loaded machine draws fewer).
         self.assertGreater(counts["/camera/image"], 5 * secs, counts)
         self.assertGreater(counts["/joints"], counts["/camera/image"], counts)

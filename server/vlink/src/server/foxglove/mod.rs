@@ -192,7 +192,12 @@ async fn publish(state: Arc<AppState>) {
                         ch.annotations.log(&scene::annotations(&frame.overlay));
                     }
                 }
-                Err(RecvError::Lagged(_)) => continue,
+                Err(RecvError::Lagged(n)) => {
+                    // Behind the camera: its newest frames are next (a recording says how many
+                    // it lost this way).
+                    recorder.skipped(n);
+                    continue;
+                }
                 Err(RecvError::Closed) => return,
             },
             changed = arm.changed() => {

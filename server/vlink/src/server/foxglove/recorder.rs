@@ -35,6 +35,10 @@ pub struct ExecutionInfo {
     pub started_unix: f64,
     pub ended_unix: f64,
     pub bytes: u64,
+    /// Camera frames the publisher was too far behind to send while it recorded (it skips to
+    /// the newest rather than queue).
+    #[serde(default)]
+    pub camera_frames_skipped: u64,
 }
 
 /// A kept recording, as `GET /api/recordings` lists it.
@@ -236,6 +240,13 @@ pub struct Running {
 }
 
 impl Running {
+    /// `n` camera frames skipped by the publisher.
+    pub fn skipped(&mut self, n: u64) {
+        if let Some(a) = self.active.as_mut() {
+            a.info.camera_frames_skipped += n;
+        }
+    }
+
     /// The arm's new state: a plan started (a recording begins), or stopped (it ends after
     /// [`POST_ROLL`]).
     pub fn on_state(
@@ -339,6 +350,7 @@ impl Running {
             started_unix: crate::server::db::now_unix(),
             ended_unix: 0.0,
             bytes: 0,
+            camera_frames_skipped: 0,
         };
         let mut meta = std::collections::BTreeMap::new();
         meta.insert("kind".to_string(), "execution".to_string());
