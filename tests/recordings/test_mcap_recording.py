@@ -343,15 +343,36 @@ class ExecutionRecordingTest(unittest.TestCase):
         self.assertGreater(seen["paths"], 0)
         self.assertTrue(any(m.startswith("verified") for m in seen["log"]), seen["log"])
 
-    def test_vlink_recover_refuses_an_execution_recording_by_name(self):
-        path = os.path.join(tempfile.mkdtemp(prefix="vlink-exec-"), "run.mcap")
+    def test_vlink_reads_the_frames_at_rest_of_an_execution_recording(self):
+        """`vlink export` (what `vlink recover` and `vlink calibrate` read through) makes a bundle
+        of the frames taken while the arm held still: here the gripper's holds at A and B and
+        the rest after the run."""
+        scratch = tempfile.mkdtemp(prefix="vlink-exec-")
+        path = os.path.join(scratch, "run.mcap")
         with open(path, "wb") as f:
             f.write(self.mcap_bytes)
-        out = subprocess.run([BIN, "recover", path, "--joint", "3"], capture_output=True, text=True, timeout=120)
-        self.assertNotEqual(out.returncode, 0)
-        self.assertIn("execution's recording", out.stderr)
-        self.assertEqual(len(out.stderr.strip().splitlines()), 1, out.stderr)
-
+        out_dir = os.path.join(scratch, "bundle")
+        out = subprocess.run([BIN, "export", path, out_dir, "--json"], capture_output=True, text=True, timeout=300)
+        self.assertEqual(out.returncode, 0, out.stderr)
+        made = json.loads(out.stdout)
+        self.assertEqual(made["format"], "bundle")
+        self.assertGreater(made["frames"], 5, made)
+        with open(os.path.join(out_dir, "samples.jsonl")) as f:
+            samples = [json.loads(line) for line in f if line.strip()]
+        self.assertEqual(len(samples), made["frames"])
+        frames = sorted(os.listdir(os.path.join(out_dir, "frames")))
+        self.assertEqual(len(frames), made["frames"])
+        with open(os.path.join(out_dir, "frames", frames[0]), "rb") as f:
+            png = f.read()
+        self.assertTrue(png.startswith(PNG_MAGIC))
+        self.assertEqual(struct.unpack(">II", png[16:24]), (640, 480))
+        self.assertTrue(os.path.isfile(os.path.join(out_dir, "handeye.json")))
+        # Each sample's readings are a joint state of the run (the one nearest its frame).
+        states = set()
+        for _, channel, message in make_reader(io.BytesIO(self.mcap_bytes)).iter_messages(topics=["/joints"]):
+            states.add(tuple(json.loads(message.data)["q_measured_deg"]))
+        for sm in samples:
+            self.assertIn(tuple(sm["q_deg"]), states)
 
 if __name__ == "__main__":
     unittest.main(verbosity=2)

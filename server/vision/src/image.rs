@@ -99,6 +99,20 @@ impl GrayImage {
         Self::from_mat(&m)
     }
 
+    /// Decodes an encoded image (PNG, JPEG or any format OpenCV reads), grey or colour (converted
+    /// to grey).
+    pub fn decode(bytes: &[u8]) -> Result<Self, VisionError> {
+        let buf = Vector::<u8>::from_slice(bytes);
+        let m = opencv::imgcodecs::imdecode(&buf, opencv::imgcodecs::IMREAD_UNCHANGED)?;
+        if m.empty() {
+            return Err(VisionError::Format {
+                path: "(in memory)".into(),
+                detail: "not an image OpenCV can decode".into(),
+            });
+        }
+        Self::from_mat(&m)
+    }
+
     /// Writes a PNG.
     pub fn write_png(&self, path: &std::path::Path) -> Result<(), VisionError> {
         let p = path.to_string_lossy().to_string();

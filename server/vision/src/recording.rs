@@ -107,13 +107,82 @@ pub fn joints_channel(
         .build_raw()
 }
 
-/// The `vlink` metadata record.
+/// The `vlink` metadata record's `recording` entry: what a bundle needs besides the frames.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct Meta {
     tag: TagSpec,
     camera: Intrinsics,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     handeye: Option<HandEyeFile>,
+}
+
+/// The `vlink` metadata record's `recording` entry (JSON) for a recording made elsewhere (the
+/// server's executions): the tag, the camera's nominal intrinsics, the calibration in use.
+pub fn meta_json(
+    tag: &TagSpec,
+    camera: &Intrinsics,
+    handeye: Option<&HandEyeFile>,
+) -> Result<String, serde_json::Error> {
+    serde_json::to_string(&Meta {
+        tag: tag.clone(),
+        camera: *camera,
+        handeye: handeye.cloned(),
+    })
+}
+
+/// An execution's recording has the arm's joint states at their own rate, not one a frame: a
+/// frame is kept when the joint states from [`AT_REST_BEFORE_NS`] before it to
+/// [`AT_REST_AFTER_NS`] after it agree: the commands the same (the arm told to hold, and settled
+/// since), the encoder readings within [`AT_REST_DEG`] of the one nearest the frame, none
+/// e-stopped. (The arm's own `moving` flag is not used: an arm holding still inside a plan
+/// reports it moving.)
+pub const AT_REST_BEFORE_NS: u64 = 300_000_000;
+/// See [`AT_REST_BEFORE_NS`].
+pub const AT_REST_AFTER_NS: u64 = 100_000_000;
+/// How far the readings about a frame at rest may be from the nearest one, deg (encoders are
+/// noisy: the simulated ones by a few hundredths of a degree; the commands tell motion).
+pub const AT_REST_DEG: f64 = 0.06;
+
+/// For each frame (its log time, ns) the reading it goes with, when the arm was at rest about it
+/// (see [`AT_REST_BEFORE_NS`]): the index of the reading nearest in time. `readings` in
+/// log-time order.
+pub fn frames_at_rest(frames_ns: &[u64], readings: &[(u64, JointsMessage)]) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    for (i, &t) in frames_ns.iter().enumerate() {
+        let lo = readings.partition_point(|(tr, _)| *tr + AT_REST_BEFORE_NS < t);
+        let hi = readings.partition_point(|(tr, _)| *tr <= t + AT_REST_AFTER_NS);
+        let around = &readings[lo..hi];
+        // Readings on both sides, the window's start included: a frame at the edge of the
+        // recording is not known at rest.
+        let covered = around
+            .first()
+            .is_some_and(|(tr, _)| *tr + AT_REST_BEFORE_NS <= t + 20_000_000);
+        let after = around.iter().any(|(tr, _)| *tr >= t);
+        if !(covered && after) {
+            continue;
+        }
+        let nearest = (lo..hi)
+            .min_by_key(|&k| readings[k].0.abs_diff(t))
+            .expect("readings around the frame");
+        let near = &readings[nearest].1;
+        let still = around.iter().all(|(_, j)| {
+            j.estopped != Some(true)
+                && j.q_measured_deg.iter().all(|v| v.is_finite())
+                && match (j.q_cmd_deg, near.q_cmd_deg) {
+                    (Some(a), Some(b)) => a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-9),
+                    (None, None) => true,
+                    _ => false,
+                }
+                && j.q_measured_deg
+                    .iter()
+                    .zip(&near.q_measured_deg)
+                    .all(|(a, b)| (a - b).abs() <= AT_REST_DEG)
+        });
+        if still {
+            out.push((i, nearest));
+        }
+    }
+    out
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> VisionError {
@@ -304,6 +373,7 @@ pub fn read_mcap(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError>
 fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError> {
     let bytes = std::fs::read(mcap).map_err(|e| io(mcap, e))?;
     let mut meta: Option<Meta> = None;
+    let mut execution = false;
     // Metadata records come before or after the messages; read them first.
     let summary = mcap::read::LinearReader::new(&bytes).map_err(|e| format(mcap, e.to_string()))?;
     for record in summary {
@@ -311,12 +381,7 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
             record.map_err(|e| format(mcap, e.to_string()))?
         {
             if m.name == "vlink" {
-                if m.metadata.get("kind").map(String::as_str) == Some("execution") {
-                    return Err(format(
-                        mcap,
-                        "this is an execution's recording (the camera as JPEG, the joint states at the arm's rate): vlink recover and vlink calibrate read a recovery's recording (rec-N)",
-                    ));
-                }
+                execution = m.metadata.get("kind").map(String::as_str) == Some("execution");
                 let text = m
                     .metadata
                     .get("recording")
@@ -336,7 +401,7 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
     })?;
     // The frames and the readings in the order written; each frame pairs with the reading of
     // its own log time (the writer logs them together).
-    let mut images: Vec<(u64, Vec<u8>)> = Vec::new();
+    let mut images: Vec<(u64, String, Vec<u8>)> = Vec::new();
     let mut readings: Vec<(u64, JointsMessage)> = Vec::new();
     for m in mcap::MessageStream::new(&bytes).map_err(|e| format(mcap, e.to_string()))? {
         let m = m.map_err(|e| format(mcap, e.to_string()))?;
@@ -344,13 +409,16 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
             "/camera/image" => {
                 let img = CompressedImage::decode(m.data.as_ref())
                     .map_err(|e| format(mcap, format!("/camera/image: {e}")))?;
-                if img.format != "png" {
+                if img.format != "png" && !(execution && img.format == "jpeg") {
                     return Err(format(
                         mcap,
-                        format!("/camera/image: {} frames; vlink reads png", img.format),
+                        format!(
+                            "/camera/image: {} frames; vlink reads png (and an execution's jpeg)",
+                            img.format
+                        ),
                     ));
                 }
-                images.push((m.log_time, img.data.to_vec()));
+                images.push((m.log_time, img.format, img.data.to_vec()));
             }
             "/joints" => {
                 let j: JointsMessage = serde_json::from_slice(&m.data)
@@ -359,6 +427,9 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
             }
             _ => {}
         }
+    }
+    if execution {
+        return execution_into_bundle(mcap, dir, &meta, &images, &mut readings, bytes.len());
     }
     if images.len() != readings.len() {
         return Err(format(
@@ -372,7 +443,7 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
     }
     let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
     let mut frames = 0;
-    for ((t_image, png), (t_joints, j)) in images.iter().zip(&readings) {
+    for ((t_image, _, png), (t_joints, j)) in images.iter().zip(&readings) {
         if t_image != t_joints {
             return Err(format(
                 mcap,
@@ -391,6 +462,54 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
     Ok(RecordingStats {
         frames,
         bytes: bytes.len() as u64,
+    })
+}
+
+/// An execution's recording into a bundle: the frames at rest (see [`frames_at_rest`]), decoded
+/// and kept as PNG, each with the reading nearest it. JPEG frames: the bundle is as good as the
+/// console's stream, not as a recovery's lossless recording.
+fn execution_into_bundle(
+    mcap: &Path,
+    dir: &Path,
+    meta: &Meta,
+    images: &[(u64, String, Vec<u8>)],
+    readings: &mut [(u64, JointsMessage)],
+    file_bytes: usize,
+) -> Result<RecordingStats, VisionError> {
+    readings.sort_by_key(|(t, _)| *t);
+    let times: Vec<u64> = images.iter().map(|(t, _, _)| *t).collect();
+    let pairs = frames_at_rest(&times, readings);
+    if pairs.is_empty() {
+        return Err(format(
+            mcap,
+            format!(
+                "none of its {} camera frames was taken with the arm at rest (the joint states from {} ms before a frame to {} ms after it all still): nothing to calibrate or recover from",
+                images.len(),
+                AT_REST_BEFORE_NS / 1_000_000,
+                AT_REST_AFTER_NS / 1_000_000
+            ),
+        ));
+    }
+    let t0 = times.first().copied().unwrap_or(0);
+    let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
+    for &(i, k) in &pairs {
+        let (t, fmt, data) = &images[i];
+        let t_secs = (t - t0) as f64 / 1e9;
+        let q = readings[k].1.q_measured_deg;
+        if fmt == "png" {
+            w.push_png(data, t_secs, q)?;
+        } else {
+            let image = crate::image::GrayImage::decode(data)
+                .map_err(|e| format(mcap, format!("/camera/image at {t} ns: {e}")))?;
+            w.push(&image, t_secs, q)?;
+        }
+    }
+    if let Some(he) = &meta.handeye {
+        he.write(&dir.join("handeye.json"))?;
+    }
+    Ok(RecordingStats {
+        frames: pairs.len(),
+        bytes: file_bytes as u64,
     })
 }
 

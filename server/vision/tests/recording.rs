@@ -196,3 +196,49 @@ fn what_is_not_a_vlink_recording_is_refused_by_name() {
     assert!(missing.is_err());
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// An execution's frames are kept only where the arm held still about them: the commands the
+/// same and the readings within 0.06 deg of the nearest from 300 ms before to 100 ms after, none
+/// e-stopped; a frame at the edge of the readings is not known still.
+#[test]
+fn an_executions_frames_at_rest_are_the_ones_with_still_readings_around_them() {
+    use vlink_vision::recording::frames_at_rest;
+    let ms = 1_000_000u64;
+    // Joint states every 10 ms for 2 s: moving until 0.8 s, still until 1.5 s, e-stopped after.
+    let readings: Vec<(u64, JointsMessage)> = (0..=200u64)
+        .map(|k| {
+            let t = k * 10 * ms;
+            let secs = t as f64 / 1e9;
+            let q1 = if secs < 0.8 { 10.0 * secs } else { 8.0 };
+            let mut j = JointsMessage::reading(secs, [q1, 1.0, 2.0, 3.0, 4.0, 5.0]);
+            j.q_cmd_deg = Some([q1, 1.0, 2.0, 3.0, 4.0, 5.0]);
+            j.estopped = Some(secs > 1.5);
+            // A still encoder's noise, within the tolerance.
+            j.q_measured_deg[2] += if k % 2 == 0 { 0.025 } else { -0.025 };
+            (t, j)
+        })
+        .collect();
+    let frames: Vec<u64> = [0, 250, 400, 850, 1050, 1150, 1200, 1390, 1450, 1700, 2000]
+        .iter()
+        .map(|t| t * ms)
+        .collect();
+    let kept = frames_at_rest(&frames, &readings);
+    let kept_ms: Vec<u64> = kept.iter().map(|&(i, _)| frames[i] / ms).collect();
+    // 850 and 1050: the motion ended 50 and 250 ms before (not yet settled); 1450: the e-stop
+    // 50 ms after; 0, 250 and 2000: the edges (and the motion).
+    assert_eq!(kept_ms, [1150, 1200, 1390]);
+    for &(i, k) in &kept {
+        assert!(
+            readings[k].0.abs_diff(frames[i]) <= 5 * ms,
+            "the nearest reading"
+        );
+    }
+    // A command that changes within the window (an arm creeping at constant readings) is not still.
+    let mut creeping = readings.clone();
+    for (t, j) in creeping.iter_mut() {
+        if let Some(c) = j.q_cmd_deg.as_mut() {
+            c[5] += *t as f64 * 1e-12;
+        }
+    }
+    assert!(frames_at_rest(&frames, &creeping).is_empty());
+}

@@ -115,6 +115,57 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
         camera_deg < 0.15,
         "camera {camera_deg:.4} deg from the truth"
     );
+
+    // The run was recorded (calibration runs are executions), and the recording calibrates
+    // off-line: its frames at rest, as `vlink calibrate RECORDING.mcap` reads them.
+    let dir = s.state.foxglove.recorder.dir.join(&id);
+    let started = Instant::now();
+    while !dir.join("recording.json").is_file() {
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "no recording of {id}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let listed = get(&s, "/api/recordings").await;
+    let entry = listed["recordings"]
+        .as_array()
+        .expect("recordings")
+        .iter()
+        .find(|r| r["id"] == id.as_str())
+        .unwrap_or_else(|| panic!("{id} not listed: {listed}"))
+        .clone();
+    assert_eq!(entry["execution"]["plan_kind"], "calibration", "{entry}");
+    let mcap = dir.join("recording.mcap");
+    let bundle_dir = dir.with_extension("offline-bundle");
+    let _ = std::fs::remove_dir_all(&bundle_dir);
+    let robot = s.state.robot.clone();
+    let (stats, offline) = tokio::task::spawn_blocking(move || {
+        let stats = vlink_vision::recording::read_mcap(&mcap, &bundle_dir).expect("a bundle");
+        let bundle = vlink_vision::bundle::Bundle::read(&bundle_dir).expect("read");
+        let det = vlink_vision::detect::TagDetector::spawn(
+            &vlink_vision::detect::DetectorConfig::default(),
+        )
+        .expect("detector");
+        let (cal, used) =
+            vlink_vision::pipeline::calibrate_bundle(&robot, &bundle, &det, &[], true)
+                .expect("calibrated from the recording");
+        let _ = std::fs::remove_dir_all(&bundle_dir);
+        (stats, (cal, used.used))
+    })
+    .await
+    .expect("join");
+    let d = offline.0.hand_eye.base_from_camera.inverse() * truth.base_from_camera;
+    let off_mm = d.translation.vector.norm() * 1e3;
+    let off_deg = d.rotation.angle().to_degrees();
+    eprintln!(
+        "calibrated off-line from the run's recording ({} frames at rest, {} used, JPEG): camera {off_mm:.3} mm, {off_deg:.4} deg from the truth; rms {:.3} px",
+        stats.frames, offline.1, offline.0.residuals.rms_px
+    );
+    assert!(stats.frames >= 10, "{} frames at rest", stats.frames);
+    // The stream's JPEG, not the lossless frames the server calibrated from: looser.
+    assert!(off_mm < 3.0, "camera {off_mm:.3} mm from the truth");
+    assert!(off_deg < 0.3, "camera {off_deg:.4} deg from the truth");
     s.state.cell.shutdown();
 }
 

@@ -365,6 +365,20 @@ impl Running {
                 serde_json::to_string(file).unwrap_or_default(),
             );
         }
+        // What a bundle needs besides the frames (the tag, the camera's nominal intrinsics, the
+        // calibration): `vlink calibrate` and `vlink recover` read the frames at rest of it.
+        if let Some(k) = state.cell.camera.intrinsics() {
+            let t = state.cell.camera.tag();
+            let tag = vlink_vision::bundle::TagSpec {
+                family: t.family.clone(),
+                id: t.id,
+                size_m: t.size_m,
+                cube: Vec::new(),
+            };
+            if let Ok(json) = rec::meta_json(&tag, &k, handeye.as_ref()) {
+                meta.insert("recording".to_string(), json);
+            }
+        }
         if let Err(e) = writer.write_metadata("vlink", meta) {
             tracing::warn!(error = %e, "a recording's metadata");
         }
