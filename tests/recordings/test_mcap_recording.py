@@ -261,6 +261,7 @@ class ExecutionRecordingTest(unittest.TestCase):
             st, headers, cls.mcap_bytes = s.call("GET", "/api/recordings/%s" % plan["id"], token=tech, raw=True)
             assert st == 200, cls.mcap_bytes[:200]
             cls.headers = headers
+            cls.figures = []
         except BaseException:
             cls.server.stop()
             raise
@@ -268,6 +269,8 @@ class ExecutionRecordingTest(unittest.TestCase):
     @classmethod
     def tearDownClass(cls):
         cls.server.stop()
+        for line in cls.figures:
+            sys.stderr.write("\n  %s\n" % line)
 
     def test_the_execution_is_listed_beside_the_recovery(self):
         kinds = {r["id"]: r["kind"] for r in self.listing["recordings"]}
@@ -306,7 +309,8 @@ class ExecutionRecordingTest(unittest.TestCase):
         secs = (summary.statistics.message_end_time - summary.statistics.message_start_time) / 1e9
         duration = self.plan["plans"]["adapted"]["report"]["duration_secs"] / 5.0   # --time-scale 5
         self.assertGreater(secs, duration, counts)
-        sys.stderr.write("execution recording: %.2f MB over %.1f s (%.0f MB per minute), %d camera frames (%.1f per s; %d skipped by the publisher), %d joint states\n" % (
+        # Said after the class's tests (a line of its own: the test command counts "... ok" lines).
+        self.figures.append("execution recording: %.2f MB over %.1f s (%.0f MB per minute), %d camera frames (%.1f per s; %d skipped by the publisher), %d joint states" % (
             len(self.mcap_bytes) / 1e6, secs, len(self.mcap_bytes) / 1e6 / secs * 60, counts["/camera/image"],
             counts["/camera/image"] / secs, self.listed["execution"]["camera_frames_skipped"], counts["/joints"]))
         # The camera over the run (30 fps simulated; a loaded machine draws fewer).
