@@ -19,6 +19,10 @@ use vlink_vision::recording as rec;
 pub const POST_ROLL: Duration = Duration::from_secs(1);
 /// The longest it goes on after the arm stopped, whatever the verification does.
 pub const MAX_AFTER: Duration = Duration::from_secs(60);
+/// A plan that runs longer (or an arm that never stops reporting it) is recorded in parts of
+/// this length, `plan-N`, `plan-N-2`, ...: each is kept, listed and under the retention limit as
+/// it ends, rather than one file growing for as long as the run lasts (about 440 MB a part).
+pub const MAX_PART: Duration = Duration::from_secs(600);
 
 /// The MCAP file in a recording's directory.
 pub const MCAP_NAME: &str = "recording.mcap";
@@ -227,6 +231,8 @@ struct Active {
     info: ExecutionInfo,
     partial: PathBuf,
     writer: Option<foxglove::McapWriterHandle<std::io::BufWriter<std::fs::File>>>,
+    /// When this recording (part) began.
+    started: Instant,
     /// When the arm stopped running the plan.
     ended: Option<Instant>,
     /// When the server was done with it after that (its verification ended).
@@ -275,11 +281,17 @@ impl Running {
         }
     }
 
-    /// Ends a recording whose plan stopped, and was done with, long enough ago.
+    /// Ends a recording whose plan stopped, and was done with, long enough ago, or a part that
+    /// reached [`MAX_PART`].
     pub fn tick(&mut self, state: &AppState) {
         let Some(a) = self.active.as_mut() else {
             return;
         };
+        if a.started.elapsed() >= MAX_PART {
+            // The next joint state that still reports the plan begins the next part.
+            self.finish(state);
+            return;
+        }
         let Some(stopped) = a.ended else { return };
         let done_with = state.workflow.lock().is_ok_and(|w| {
             w.plan(&a.info.plan_id)
@@ -398,6 +410,7 @@ impl Running {
             info,
             partial,
             writer: Some(writer),
+            started: Instant::now(),
             ended: None,
             done: None,
         });
