@@ -515,6 +515,26 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// What a kill -9 leaves (an execution's file, a recovery's or a part's directory being
+    /// written) goes at the next start; whole recordings stay.
+    #[test]
+    fn a_killed_servers_half_written_recordings_go_at_the_next_start() {
+        let dir = std::env::temp_dir().join(format!("vlink-partials-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        recording(&dir, "rec-1", 1000, 10);
+        std::fs::write(dir.join(".partial-plan-2-4242.mcap"), b"\x89MCAP0\r\n").expect("file");
+        std::fs::create_dir_all(dir.join(".partial-abc").join("frames")).expect("dir");
+        std::fs::create_dir_all(dir.join(".partial-plan-3-dir")).expect("dir");
+        Recorder::new(dir.clone(), 1 << 30).clean_partials();
+        let left: Vec<String> = std::fs::read_dir(&dir)
+            .expect("dir")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(left, ["rec-1"]);
+        assert!(dir.join("rec-1").join(MCAP_NAME).is_file());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn recording_ids_are_recoveries_or_plans_and_nothing_else() {
         for ok in ["rec-1", "rec-42", "plan-7", "plan-7-2"] {
