@@ -210,7 +210,62 @@ pub fn default_prior(nominal: &Intrinsics) -> IntrinsicsPrior {
     }
 }
 
-/// Calibrates from a calibration bundle.
+/// Frames of one pose: consecutive frames whose readings are all within this of the first
+/// one's (rad; 0.1 deg, a few times the encoders' noise, far below the 5 deg that makes two poses
+/// different samples).
+pub const SAME_POSE_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
+
+/// The frames of a bundle grouped by pose: runs of consecutive frames at the same readings
+/// (within [`SAME_POSE_RAD`]), as a recording of an arm holding at each pose gives them (one
+/// frame a pose, as `vlink simulate` writes, makes groups of one). Indices into `observed`.
+pub fn poses_of(observed: &[Observed]) -> Vec<std::ops::Range<usize>> {
+    let mut out: Vec<std::ops::Range<usize>> = Vec::new();
+    for (i, o) in observed.iter().enumerate() {
+        let same = out.last().is_some_and(|g| {
+            let first = &observed[g.start].q_reading;
+            (0..N_JOINTS).all(|j| {
+                (vlink_engine::robot::nearest_turn(o.q_reading[j], first[j]) - first[j]).abs()
+                    <= SAME_POSE_RAD
+            })
+        });
+        match out.last_mut() {
+            Some(g) if same => g.end = i + 1,
+            _ => out.push(i..i + 1),
+        }
+    }
+    out
+}
+
+/// One sample from the frames of a pose that saw the tag: their corners and readings averaged
+/// (the pixel noise of each frame, and the encoders', shrink by the square root of their number),
+/// with the middle frame's tag pose as the starting guess. None when no frame saw it.
+pub fn averaged_sample(frames: &[&Observed]) -> Option<Sample> {
+    let seen: Vec<(&Detection, &TagPose, &Joints)> = frames
+        .iter()
+        .filter_map(|o| Some((o.detection.as_ref()?, o.pose.as_ref()?, &o.q_reading)))
+        .collect();
+    let n = seen.len() as f64;
+    let (_, middle, _) = seen.get(seen.len() / 2)?;
+    let mut corners = [Vector2::zeros(); 4];
+    let mut q = [0.0f64; N_JOINTS];
+    let first = seen[0].2;
+    for (d, _, r) in &seen {
+        for (sum, p) in corners.iter_mut().zip(d.corners_opencv()) {
+            *sum += p / n;
+        }
+        for j in 0..N_JOINTS {
+            q[j] += vlink_engine::robot::nearest_turn(r[j], first[j]) / n;
+        }
+    }
+    Some(Sample {
+        q,
+        corners_px: corners,
+        camera_from_tag: middle.camera_from_tag,
+    })
+}
+
+/// Calibrates from a calibration bundle: one sample a pose (the frames at it averaged, see
+/// [`poses_of`]), near-duplicate poses refused.
 pub fn calibrate_bundle(
     robot: &Robot,
     bundle: &Bundle,
@@ -222,16 +277,40 @@ pub fn calibrate_bundle(
     let mut s: Vec<Sample> = Vec::new();
     let mut refused = Vec::new();
     let mut undetected = 0;
-    for (i, o) in observed.iter().enumerate() {
-        match samples(std::slice::from_ref(o)).pop() {
-            None => undetected += 1,
-            Some(x) => {
-                let accepted: Vec<Joints> = s.iter().map(|a| a.q).collect();
-                match vlink_engine::handeye::check_new_sample(robot, &accepted, &x.q) {
-                    Ok(()) => s.push(x),
-                    Err(e) => refused.push(format!("sample {}: {e}", i + 1)),
-                }
+    let mut frames = 0;
+    // Each accepted sample's bundle lines, to name it in a refusal.
+    let mut names: Vec<String> = Vec::new();
+    for g in poses_of(&observed) {
+        let at: Vec<&Observed> = observed[g.clone()].iter().collect();
+        let seen = at
+            .iter()
+            .filter(|o| o.detection.is_some() && o.pose.is_some())
+            .count();
+        undetected += at.len() - seen;
+        let Some(x) = averaged_sample(&at) else {
+            continue;
+        };
+        let which = if g.len() == 1 {
+            format!("sample {}", g.start + 1)
+        } else {
+            format!("samples {}-{}", g.start + 1, g.end)
+        };
+        let accepted: Vec<Joints> = s.iter().map(|a| a.q).collect();
+        match vlink_engine::handeye::check_new_sample(robot, &accepted, &x.q) {
+            Ok(()) => {
+                s.push(x);
+                names.push(which);
+                frames += seen;
             }
+            Err(vlink_engine::handeye::SampleError::NearDuplicate {
+                index,
+                rotation_deg,
+                translation_mm,
+            }) => refused.push(format!(
+                "{which}: near-duplicate of {}: {rotation_deg:.1} deg and {translation_mm:.0} mm from it",
+                names[index]
+            )),
+            Err(e) => refused.push(format!("{which}: {e}")),
         }
     }
     let prior = default_prior(&bundle.camera);
@@ -249,6 +328,7 @@ pub fn calibrate_bundle(
         cal,
         CalibrationSamples {
             used: s.len(),
+            frames,
             undetected,
             refused,
             coverage,
@@ -259,8 +339,10 @@ pub fn calibrate_bundle(
 /// What went into a calibration.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CalibrationSamples {
-    /// Samples used.
+    /// Samples used (one a pose).
     pub used: usize,
+    /// Frames averaged into them.
+    pub frames: usize,
     /// Frames without a detection of the tag.
     pub undetected: usize,
     /// Near-duplicates refused, one sentence each.
@@ -409,4 +491,89 @@ pub fn cell_from(bundle: &Bundle, handeye: &HandEyeFile) -> Result<Cell, VisionE
             detail,
         })?,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Isometry3;
+
+    const DEG: f64 = std::f64::consts::PI / 180.0;
+
+    /// A frame at readings `q_deg` (every joint), the tag's corners at `corner_x` px (or unseen).
+    fn frame(q_deg: [f64; N_JOINTS], corner_x: Option<f64>) -> Observed {
+        Observed {
+            q_reading: q_deg.map(|v| v * DEG),
+            t_secs: 0.0,
+            detection: corner_x.map(|x| Detection {
+                id: 0,
+                family: "tag36h11".into(),
+                corners_px: [[x, 10.0], [x + 20.0, 10.0], [x + 20.0, 30.0], [x, 30.0]],
+                hamming: 0,
+                decision_margin: 50.0,
+            }),
+            others: Vec::new(),
+            pose: corner_x.map(|x| TagPose {
+                camera_from_tag: Isometry3::translation(x, 0.0, 1.0),
+                reprojection_px: 0.1,
+            }),
+            windowed: false,
+        }
+    }
+
+    #[test]
+    fn consecutive_frames_at_the_same_readings_are_one_pose_and_average_into_one_sample() {
+        let a = [10.0, 150.0, 60.0, 200.0, 90.0, 40.0];
+        let mut a_noisy = a;
+        a_noisy[2] += 0.04; // encoder noise: the same pose
+        let mut b = a;
+        b[4] += 0.5; // half a degree: another pose
+        let mut c = a;
+        c[0] = 370.0; // a whole turn from a: the same angle, the same pose as readings go
+        let observed = vec![
+            frame(a, Some(100.0)),
+            frame(a_noisy, Some(102.0)),
+            frame(a, None),
+            frame(a_noisy, Some(104.0)),
+            frame(b, Some(300.0)),
+            frame(b, Some(301.0)),
+            frame(a, Some(100.0)), // back at a, not consecutive: its own group
+            frame(c, Some(100.0)),
+        ];
+        let groups = poses_of(&observed);
+        assert_eq!(groups, vec![0..4, 4..6, 6..8]);
+        let at: Vec<&Observed> = observed[0..4].iter().collect();
+        let s = averaged_sample(&at).expect("a sample");
+        // The three frames that saw the tag, averaged: x 102 px in AprilTag's convention.
+        assert!(
+            (s.corners_px[0].x - (102.0 - 0.5)).abs() < 1e-9,
+            "{:?}",
+            s.corners_px
+        );
+        assert!((s.corners_px[2].y - (30.0 - 0.5)).abs() < 1e-9);
+        assert!(
+            ((s.q[2] / DEG) - (60.0 + 0.04 * 2.0 / 3.0)).abs() < 1e-9,
+            "{:?}",
+            s.q
+        );
+        // The middle frame that saw the tag gives the starting pose.
+        assert!((s.camera_from_tag.translation.vector.x - 102.0).abs() < 1e-9);
+        // None seen: no sample.
+        let unseen = [frame(a, None), frame(a, None)];
+        let at: Vec<&Observed> = unseen.iter().collect();
+        assert!(averaged_sample(&at).is_none());
+        // A group across a turn averages the same angle, not its mean with 2 pi more.
+        let at: Vec<&Observed> = observed[6..8].iter().collect();
+        let s = averaged_sample(&at).expect("a sample");
+        assert!(((s.q[0] / DEG) - 10.0).abs() < 1e-9, "{:?}", s.q);
+    }
+
+    #[test]
+    fn one_frame_a_pose_is_one_group_a_frame() {
+        let observed: Vec<Observed> = (0..5)
+            .map(|i| frame([i as f64 * 3.0, 150.0, 60.0, 200.0, 90.0, 40.0], Some(50.0)))
+            .collect();
+        assert_eq!(poses_of(&observed), vec![0..1, 1..2, 2..3, 3..4, 4..5]);
+        assert!(poses_of(&[]).is_empty());
+    }
 }

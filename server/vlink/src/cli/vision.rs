@@ -156,6 +156,7 @@ struct CoverageOut {
 #[derive(Serialize)]
 struct CalibrateOut {
     samples: usize,
+    frames: usize,
     undetected: usize,
     refused: Vec<String>,
     coverage: CoverageOut,
@@ -202,6 +203,7 @@ pub(crate) fn calibrate(cmd: CalibrateArgs) -> Result<(), Failure> {
     file.write(&handeye_path).map_err(|e| e.to_string())?;
     let out = CalibrateOut {
         samples: used.used,
+        frames: used.frames,
         undetected: used.undetected,
         refused: used.refused.clone(),
         coverage: CoverageOut {
@@ -230,8 +232,9 @@ pub(crate) fn calibrate(cmd: CalibrateArgs) -> Result<(), Failure> {
     output::emit(cmd.json, &out, |w| {
         writeln!(
             w,
-            "{} samples ({} without the tag, {} near-duplicates refused); coverage: poses up to {:.0} deg apart, tag tilted {:.0} deg on average, {:.0} % of the image",
+            "{} samples (one a pose, from {} frames; {} frames without the tag, {} near-duplicates refused); coverage: poses up to {:.0} deg apart, tag tilted {:.0} deg on average, {:.0} % of the image",
             out.samples,
+            out.frames,
             out.undetected,
             out.refused.len(),
             out.coverage.max_pair_rotation_deg,

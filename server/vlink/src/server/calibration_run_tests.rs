@@ -57,11 +57,24 @@ async fn approve_and_execute(s: &Server, run: &Value) -> f64 {
     b["duration_secs"].as_f64().expect("duration")
 }
 
+/// The hold at each pose of the run measured against the truth, s of the simulated world.
+const HOLD_SECS: f64 = 6.0;
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     let s = server().await;
     wait_for(&s, 10.0, "the camera sees the tag", sees_tag).await;
-    let (st, run) = post(&s, "/api/calibration/run", "tech", None).await;
+    // The server runs 10 times faster than the world (`time_scale`): the default hold of 1.5 s
+    // would be 150 ms of frames, 4 or 5 of them (in real time it is 45). A hold of 6 s is 600 ms
+    // here, as many frames as a real-time hold of 0.6 s gives: the run's own 12 a pose, and for
+    // the recording's frames at rest (300 ms after the arm was told to hold) about 6.
+    let (st, run) = post(
+        &s,
+        "/api/calibration/run",
+        "tech",
+        Some(json!({ "hold_secs": HOLD_SECS })),
+    )
+    .await;
     assert_eq!(st, StatusCode::CREATED, "{run}");
     assert_eq!(run["plans"]["kind"], "calibration");
     assert_eq!(run["ok"], true, "{}", run["plans"]["adapted"]["report"]);
@@ -108,11 +121,12 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
         "calibration run: {poses} poses, {:.1} s of motion; camera {camera_mm:.3} mm, {camera_deg:.4} deg from the truth; rms {:.3} px",
         duration, found.rms_px
     );
-    // Issue 12's goal is 1 mm and 0.1 deg: 0.19-0.26 mm and 0.023-0.099 deg over four runs,
-    // too near 0.1 deg to assert it (docs/BENCHMARKS.md).
+    // Issue 12's goal: 1 mm and 0.1 deg. With holds of 600 ms, seven runs gave 0.09-0.33 mm and
+    // 0.025-0.063 deg, one of them on a machine loaded with two busy processes
+    // (docs/BENCHMARKS.md). With the default 150 ms here (3 frames a pose) it was 0.05-0.16 deg.
     assert!(camera_mm < 1.0, "camera {camera_mm:.3} mm from the truth");
     assert!(
-        camera_deg < 0.15,
+        camera_deg < 0.1,
         "camera {camera_deg:.4} deg from the truth"
     );
 
@@ -151,7 +165,7 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
             vlink_vision::pipeline::calibrate_bundle(&robot, &bundle, &det, &[], true)
                 .expect("calibrated from the recording");
         let _ = std::fs::remove_dir_all(&bundle_dir);
-        (stats, (cal, used.used))
+        (stats, (cal, used.used, used.frames))
     })
     .await
     .expect("join");
@@ -159,13 +173,21 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     let off_mm = d.translation.vector.norm() * 1e3;
     let off_deg = d.rotation.angle().to_degrees();
     eprintln!(
-        "calibrated off-line from the run's recording ({} frames at rest, {} used, JPEG): camera {off_mm:.3} mm, {off_deg:.4} deg from the truth; rms {:.3} px",
-        stats.frames, offline.1, offline.0.residuals.rms_px
+        "calibrated off-line from the run's recording ({} frames at rest, {} of them averaged into {} samples for its {poses} poses, JPEG): camera {off_mm:.3} mm, {off_deg:.4} deg from the truth; rms {:.3} px",
+        stats.frames, offline.2, offline.1, offline.0.residuals.rms_px
     );
     assert!(stats.frames >= 10, "{} frames at rest", stats.frames);
-    // The stream's JPEG, not the lossless frames the server calibrated from: looser.
-    assert!(off_mm < 3.0, "camera {off_mm:.3} mm from the truth");
-    assert!(off_deg < 0.3, "camera {off_deg:.4} deg from the truth");
+    // Nearly every pose held is found at rest in the recording (a machine slow enough to lose a
+    // pose's frames may lose a few).
+    assert!(
+        offline.1 * 5 >= poses * 4,
+        "{} samples from the recording of {poses} poses",
+        offline.1
+    );
+    // The stream's JPEG, not the lossless frames the run calibrated from, but each pose's frames
+    // averaged: 0.10-0.43 mm and 0.010-0.068 deg over the same seven runs.
+    assert!(off_mm < 1.0, "camera {off_mm:.3} mm from the truth");
+    assert!(off_deg < 0.15, "camera {off_deg:.4} deg from the truth");
     s.state.cell.shutdown();
 }
 
