@@ -370,146 +370,216 @@ pub fn read_mcap(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError>
     result
 }
 
-fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError> {
-    let bytes = std::fs::read(mcap).map_err(|e| io(mcap, e))?;
-    let mut meta: Option<Meta> = None;
-    let mut execution = false;
-    // Metadata records come before or after the messages; read them first.
-    let summary = mcap::read::LinearReader::new(&bytes).map_err(|e| format(mcap, e.to_string()))?;
-    for record in summary {
-        if let mcap::records::Record::Metadata(m) =
-            record.map_err(|e| format(mcap, e.to_string()))?
-        {
-            if m.name == "vlink" {
-                execution = m.metadata.get("kind").map(String::as_str) == Some("execution");
-                let text = m
-                    .metadata
-                    .get("recording")
-                    .ok_or_else(|| format(mcap, "its vlink metadata has no recording entry"))?;
-                meta = Some(
-                    serde_json::from_str(text)
-                        .map_err(|e| format(mcap, format!("its vlink metadata: {e}")))?,
-                );
-            }
-        }
-    }
-    let meta = meta.ok_or_else(|| {
-        format(
-            mcap,
-            "not a vlink recording: no vlink metadata (the tag and the camera)",
-        )
-    })?;
-    // The frames and the readings in the order written; each frame pairs with the reading of
-    // its own log time (the writer logs them together).
-    let mut images: Vec<(u64, String, Vec<u8>)> = Vec::new();
-    let mut readings: Vec<(u64, JointsMessage)> = Vec::new();
-    for m in mcap::MessageStream::new(&bytes).map_err(|e| format(mcap, e.to_string()))? {
-        let m = m.map_err(|e| format(mcap, e.to_string()))?;
-        match m.channel.topic.as_str() {
-            "/camera/image" => {
-                let img = CompressedImage::decode(m.data.as_ref())
-                    .map_err(|e| format(mcap, format!("/camera/image: {e}")))?;
-                if img.format != "png" && !(execution && img.format == "jpeg") {
-                    return Err(format(
-                        mcap,
-                        format!(
-                            "/camera/image: {} frames; vlink reads png (and an execution's jpeg)",
-                            img.format
-                        ),
-                    ));
-                }
-                images.push((m.log_time, img.format, img.data.to_vec()));
-            }
-            "/joints" => {
-                let j: JointsMessage = serde_json::from_slice(&m.data)
-                    .map_err(|e| format(mcap, format!("/joints: {e}")))?;
-                readings.push((m.log_time, j));
-            }
-            _ => {}
-        }
-    }
-    if execution {
-        return execution_into_bundle(mcap, dir, &meta, &images, &mut readings, bytes.len());
-    }
-    if images.len() != readings.len() {
-        return Err(format(
-            mcap,
-            format!(
-                "{} frames but {} /joints readings: each frame needs its reading",
-                images.len(),
-                readings.len()
-            ),
-        ));
-    }
-    let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
-    let mut frames = 0;
-    for ((t_image, _, png), (t_joints, j)) in images.iter().zip(&readings) {
-        if t_image != t_joints {
-            return Err(format(
-                mcap,
-                format!("the frame at {t_image} ns has no /joints reading at its time"),
-            ));
-        }
-        if !j.t_secs.is_finite() || j.q_measured_deg.iter().any(|v| !v.is_finite()) {
-            return Err(format(mcap, "/joints: a non-finite number"));
-        }
-        w.push_png(png, j.t_secs, j.q_measured_deg)?;
-        frames += 1;
-    }
-    if let Some(he) = &meta.handeye {
-        he.write(&dir.join("handeye.json"))?;
-    }
-    Ok(RecordingStats {
-        frames,
-        bytes: bytes.len() as u64,
-    })
+/// One record of an MCAP file that [`each_record`] hands on.
+enum Item<'a> {
+    /// A metadata record.
+    Metadata(&'a mcap::records::Metadata),
+    /// A message, on its channel's topic.
+    Message {
+        topic: &'a str,
+        log_time: u64,
+        data: &'a [u8],
+    },
 }
 
-/// An execution's recording into a bundle: the frames at rest (see [`frames_at_rest`]), decoded
-/// and kept as PNG, each with the reading nearest it. JPEG frames: the bundle is as good as the
-/// console's stream, not as a recovery's lossless recording.
-fn execution_into_bundle(
-    mcap: &Path,
-    dir: &Path,
-    meta: &Meta,
-    images: &[(u64, String, Vec<u8>)],
-    readings: &mut [(u64, JointsMessage)],
-    file_bytes: usize,
-) -> Result<RecordingStats, VisionError> {
-    readings.sort_by_key(|(t, _)| *t);
-    let times: Vec<u64> = images.iter().map(|(t, _, _)| *t).collect();
-    let pairs = frames_at_rest(&times, readings);
-    if pairs.is_empty() {
+/// Reads the MCAP file `path` from start to end a piece at a time (a 10-minute recording is
+/// hundreds of megabytes: it is never held whole), handing each metadata record and each message
+/// with its channel's topic to `on`.
+fn each_record(
+    path: &Path,
+    mut on: impl FnMut(Item<'_>) -> Result<(), VisionError>,
+) -> Result<(), VisionError> {
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader};
+    use std::io::Read as _;
+    let mut file = std::fs::File::open(path).map_err(|e| io(path, e))?;
+    let mut reader = LinearReader::new();
+    let mut topics: std::collections::HashMap<u16, String> = std::collections::HashMap::new();
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| format(path, e.to_string()))? {
+            LinearReadEvent::ReadRequest(need) => {
+                let n = file.read(reader.insert(need)).map_err(|e| io(path, e))?;
+                reader.notify_read(n);
+            }
+            LinearReadEvent::Record { opcode, data } => {
+                match mcap::parse_record(opcode, data).map_err(|e| format(path, e.to_string()))? {
+                    mcap::records::Record::Channel(c) => {
+                        topics.insert(c.id, c.topic);
+                    }
+                    mcap::records::Record::Metadata(m) => on(Item::Metadata(&m))?,
+                    mcap::records::Record::Message { header, data } => {
+                        let topic = topics.get(&header.channel_id).ok_or_else(|| {
+                            format(
+                                path,
+                                format!(
+                                    "a message on channel {} before the channel's record",
+                                    header.channel_id
+                                ),
+                            )
+                        })?;
+                        on(Item::Message {
+                            topic,
+                            log_time: header.log_time,
+                            data: &data,
+                        })?;
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A `/camera/image` message.
+fn image_of(mcap: &Path, data: &[u8]) -> Result<CompressedImage, VisionError> {
+    CompressedImage::decode(data).map_err(|e| format(mcap, format!("/camera/image: {e}")))
+}
+
+fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError> {
+    let file_bytes = std::fs::metadata(mcap).map_err(|e| io(mcap, e))?.len();
+    // The first pass: the metadata (before or after the messages), the frames' times and
+    // formats, the readings. The images are read again, one at a time, by the second.
+    let mut meta: Option<Result<Meta, String>> = None;
+    let mut execution = false;
+    let mut frames: Vec<(u64, String)> = Vec::new();
+    let mut readings: Vec<(u64, JointsMessage)> = Vec::new();
+    each_record(mcap, |item| {
+        match item {
+            Item::Metadata(m) if m.name == "vlink" => {
+                execution = m.metadata.get("kind").map(String::as_str) == Some("execution");
+                meta = Some(match m.metadata.get("recording") {
+                    None => Err("its vlink metadata has no recording entry".into()),
+                    Some(text) => {
+                        serde_json::from_str(text).map_err(|e| format!("its vlink metadata: {e}"))
+                    }
+                });
+            }
+            Item::Metadata(_) => {}
+            Item::Message {
+                topic: "/camera/image",
+                log_time,
+                data,
+            } => frames.push((log_time, image_of(mcap, data)?.format)),
+            Item::Message {
+                topic: "/joints",
+                log_time,
+                data,
+            } => readings.push((
+                log_time,
+                serde_json::from_slice(data).map_err(|e| format(mcap, format!("/joints: {e}")))?,
+            )),
+            Item::Message { .. } => {}
+        }
+        Ok(())
+    })?;
+    let meta = match meta {
+        Some(m) => m.map_err(|e| format(mcap, e))?,
+        None => {
+            return Err(format(
+                mcap,
+                "not a vlink recording: no vlink metadata (the tag and the camera)",
+            ))
+        }
+    };
+    if let Some((_, f)) = frames
+        .iter()
+        .find(|(_, f)| f != "png" && !(execution && f == "jpeg"))
+    {
         return Err(format(
             mcap,
-            format!(
-                "none of its {} camera frames was taken with the arm at rest (the joint states from {} ms before a frame to {} ms after it all still): nothing to calibrate or recover from",
-                images.len(),
-                AT_REST_BEFORE_NS / 1_000_000,
-                AT_REST_AFTER_NS / 1_000_000
-            ),
+            format!("/camera/image: {f} frames; vlink reads png (and an execution's jpeg)"),
         ));
     }
-    let t0 = times.first().copied().unwrap_or(0);
-    let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
-    for &(i, k) in &pairs {
-        let (t, fmt, data) = &images[i];
-        let t_secs = (t - t0) as f64 / 1e9;
-        let q = readings[k].1.q_measured_deg;
-        if fmt == "png" {
-            w.push_png(data, t_secs, q)?;
-        } else {
-            let image = crate::image::GrayImage::decode(data)
-                .map_err(|e| format(mcap, format!("/camera/image at {t} ns: {e}")))?;
-            w.push(&image, t_secs, q)?;
+    // Which frames go into the bundle, each with its reading (an index into `readings`).
+    let chosen: Vec<(usize, usize)> = if execution {
+        readings.sort_by_key(|(t, _)| *t);
+        let times: Vec<u64> = frames.iter().map(|(t, _)| *t).collect();
+        let pairs = frames_at_rest(&times, &readings);
+        if pairs.is_empty() {
+            return Err(format(
+                mcap,
+                format!(
+                    "none of its {} camera frames was taken with the arm at rest (the joint states from {} ms before a frame to {} ms after it all still): nothing to calibrate or recover from",
+                    frames.len(),
+                    AT_REST_BEFORE_NS / 1_000_000,
+                    AT_REST_AFTER_NS / 1_000_000
+                ),
+            ));
         }
+        pairs
+    } else {
+        // A recovery's: each frame with the reading logged at its time (the writer logs them
+        // together), every frame.
+        if frames.len() != readings.len() {
+            return Err(format(
+                mcap,
+                format!(
+                    "{} frames but {} /joints readings: each frame needs its reading",
+                    frames.len(),
+                    readings.len()
+                ),
+            ));
+        }
+        for ((t_image, _), (t_joints, j)) in frames.iter().zip(&readings) {
+            if t_image != t_joints {
+                return Err(format(
+                    mcap,
+                    format!("the frame at {t_image} ns has no /joints reading at its time"),
+                ));
+            }
+            if !j.t_secs.is_finite() || j.q_measured_deg.iter().any(|v| !v.is_finite()) {
+                return Err(format(mcap, "/joints: a non-finite number"));
+            }
+        }
+        (0..frames.len()).map(|i| (i, i)).collect()
+    };
+    // The second pass: the chosen frames into the bundle, in order.
+    let t0 = frames.first().map(|(t, _)| *t).unwrap_or(0);
+    let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
+    let mut next = chosen.iter().peekable();
+    let mut index = 0usize;
+    each_record(mcap, |item| {
+        let Item::Message {
+            topic: "/camera/image",
+            log_time,
+            data,
+        } = item
+        else {
+            return Ok(());
+        };
+        let i = index;
+        index += 1;
+        let Some(&(_, k)) = next.next_if(|(f, _)| *f == i) else {
+            return Ok(());
+        };
+        let img = image_of(mcap, data)?;
+        if execution {
+            let t_secs = (log_time - t0) as f64 / 1e9;
+            let q = readings[k].1.q_measured_deg;
+            if img.format == "png" {
+                w.push_png(&img.data, t_secs, q)
+            } else {
+                let image = crate::image::GrayImage::decode(&img.data)
+                    .map_err(|e| format(mcap, format!("/camera/image at {log_time} ns: {e}")))?;
+                w.push(&image, t_secs, q)
+            }
+        } else {
+            let j = &readings[k].1;
+            w.push_png(&img.data, j.t_secs, j.q_measured_deg)
+        }
+    })?;
+    if next.peek().is_some() {
+        return Err(format(
+            mcap,
+            "the file changed while it was read (fewer frames the second time)",
+        ));
     }
     if let Some(he) = &meta.handeye {
         he.write(&dir.join("handeye.json"))?;
     }
     Ok(RecordingStats {
-        frames: pairs.len(),
-        bytes: file_bytes as u64,
+        frames: chosen.len(),
+        bytes: file_bytes,
     })
 }
 

@@ -192,6 +192,18 @@ fn what_is_not_a_vlink_recording_is_refused_by_name() {
         .to_string();
     assert!(err.contains("each frame needs its reading"), "{err}");
     assert!(!root.join("b3").exists(), "a half-made bundle was left");
+    // A recording cut short (a disk that filled, a copy interrupted): refused by name, no bundle.
+    let bytes = std::fs::read(&orphan).expect("read");
+    for keep in [bytes.len() / 3, bytes.len() - 9] {
+        let cut = root.join(format!("cut-{keep}.mcap"));
+        std::fs::write(&cut, &bytes[..keep]).expect("write");
+        let out = root.join(format!("b-cut-{keep}"));
+        let err = recording::read_mcap(&cut, &out)
+            .expect_err("a recording cut short")
+            .to_string();
+        assert!(err.contains(&format!("cut-{keep}.mcap")), "{err}");
+        assert!(!out.exists(), "a half-made bundle was left: {err}");
+    }
     let missing = recording::open(&root.join("nowhere"));
     assert!(missing.is_err());
     let _ = std::fs::remove_dir_all(&root);
