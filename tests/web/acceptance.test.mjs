@@ -6,7 +6,8 @@
 // previews it, holds to approve and taps Execute; the camera verifies the run.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { apiAs, fingerHold, openAs, phase, shot, useCell } from './harness.mjs';
+import { readFile } from 'node:fs/promises';
+import { apiAs, fingerHold, layoutProblems, openAs, phase, shot, useCell } from './harness.mjs';
 
 const cell = useCell();
 const A = [0.16, -0.25, 0.02];
@@ -142,6 +143,27 @@ test('the paper\'s acceptance case on a phone: joint 3 locked at 50 deg, A to B,
     assert.match(await page.textContent(`.verified-grip[data-at="${at}"]`), /not seen by the camera/);
   }
   await shot(page, 'acceptance-phone-a-to-b-verified');
+
+  // The Audit tab on the phone: the recordings of the runs (the calibration run and the look
+  // motion at least; the task's ends a second after it stops), each download a finger's size and
+  // on the screen with the E-STOP; a tap on the calibration run's MCAP downloads it.
+  await page.tap('button[data-tab=audit]');
+  await page.waitForFunction(() => document.querySelectorAll('#recording-rows tr[data-recording^="plan-"]').length >= 2, null, { timeout: 15000 });
+  const kinds = await page.locator('#recording-rows tr[data-recording^="plan-"] td:nth-child(2)').allTextContents();
+  assert.ok(kinds.some((k) => k.startsWith('calibration plan-')) && kinds.some((k) => k.startsWith('look plan-')), `the runs' recordings: ${kinds}`);
+  const { problems, controls } = await layoutProblems(page);
+  assert.ok(controls >= 4, `only ${controls} controls seen on the Audit tab`);
+  assert.deepEqual(problems, [], 'the Audit tab with recordings on a phone');
+  const calibration = page.locator('#recording-rows tr[data-recording^="plan-"]', { hasText: 'calibration plan-' }).first();
+  const runId = await calibration.getAttribute('data-recording');
+  const link = calibration.locator('a.download', { hasText: 'MCAP' });
+  await link.scrollIntoViewIfNeeded();
+  const [download] = await Promise.all([page.waitForEvent('download'), link.tap()]);
+  assert.equal(download.suggestedFilename(), `${runId}.mcap`);
+  const file = await download.path();
+  const magic = (await readFile(file)).subarray(0, 8);
+  assert.deepEqual([...magic], [0x89, 0x4d, 0x43, 0x41, 0x50, 0x30, 0x0d, 0x0a], 'the download is not an MCAP file');
+  await shot(page, 'acceptance-phone-recordings');
 
   // The audit: the technician did each step, and the plan that ran is the one approved.
   const entries = (await tech.call('GET', '/api/audit')).body.entries;

@@ -4,50 +4,9 @@
 // not the E-STOP or a neighbour), for the technician and the trainer, before and after a fault.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { PASSWORD, openAs, phase, shot, useCell } from './harness.mjs';
+import { PASSWORD, layoutProblems, openAs, phase, shot, useCell } from './harness.mjs';
 
 const cell = useCell();
-
-/** What is wrong with the page as laid out now: a list of sentences (empty when all is well). */
-async function layoutProblems(page) {
-  return page.evaluate(() => {
-    const problems = [];
-    const W = window.innerWidth;
-    const H = window.innerHeight;
-    if (document.documentElement.scrollWidth > W + 1) {
-      problems.push(`the page is ${document.documentElement.scrollWidth} px wide on a ${W} px screen`);
-    }
-    const estopInside = () => {
-      const r = document.querySelector('#estop').getBoundingClientRect();
-      return r.left >= 0 && r.top >= 0 && r.right <= W && r.bottom <= H;
-    };
-    const visible = (e) => {
-      const r = e.getBoundingClientRect();
-      const s = getComputedStyle(e);
-      return r.width > 0 && r.height > 0 && s.visibility !== 'hidden' && e.closest('[hidden]') === null;
-    };
-    const controls = [...document.querySelectorAll('#console button, #console input, #console select, #console summary')]
-      .filter(visible);
-    for (const c of controls) {
-      const name = c.id || c.textContent.trim().slice(0, 30) || c.getAttribute('aria-label') || c.tagName;
-      c.scrollIntoView({ block: 'center', inline: 'center' });
-      const r = c.getBoundingClientRect();
-      const small = c.type === 'range' ? r.height < 44 : r.height < 44 || r.width < 44;
-      if (small) problems.push(`${name}: ${Math.round(r.width)}x${Math.round(r.height)} px, under 44`);
-      if (r.left < 0 || r.right > W + 1) problems.push(`${name}: outside the screen (x ${Math.round(r.left)}..${Math.round(r.right)})`);
-      const hit = document.elementFromPoint(r.left + r.width / 2, r.top + r.height / 2);
-      if (!hit || !(hit === c || c.contains(hit) || hit.closest('label')?.contains(c))) {
-        problems.push(`${name}: a tap at its centre hits ${hit ? hit.id || hit.className || hit.tagName : 'nothing'}`);
-      }
-      if (!estopInside()) problems.push(`the E-STOP is off the screen with ${name} in view`);
-    }
-    window.scrollTo(0, document.documentElement.scrollHeight);
-    if (!estopInside()) problems.push('the E-STOP is off the screen at the bottom of the page');
-    window.scrollTo(0, 0);
-    if (!estopInside()) problems.push('the E-STOP is off the screen at the top of the page');
-    return { problems, controls: controls.length };
-  });
-}
 
 async function check(page, what) {
   const { problems, controls } = await layoutProblems(page);
