@@ -41,6 +41,7 @@ import urllib.request
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.abspath(os.path.join(HERE, "..", ".."))
 sys.path.insert(0, HERE)
+import jaco2_model as model  # noqa: E402
 import rig as rig_module  # noqa: E402
 import wsclient  # noqa: E402
 
@@ -50,6 +51,11 @@ BIN = os.environ.get("VLINK_BIN", os.path.join(ROOT, "target", "release", "vlink
 PASSWORD = "correct horse"
 ROBOT = "j2n6s300"
 PLACE_B_M = [-0.16, -0.25, 0.02]   # where the pick and place puts its part down
+# The calibration run against the fake's true camera and tag: both within this (mm), the camera's
+# rotation within this (deg), the tag's within the next. Measured: see docs/BENCHMARKS.md.
+CAMERA_MM = 6.0
+CAMERA_DEG = 0.3
+TAG_DEG = 0.6      # the tag's rotation: a 3 cm tag on the hand, seen from 0.6 m
 
 RIG = None
 VLINK = None
@@ -298,6 +304,14 @@ def tearDownModule():
         RIG.down()
 
 
+def pose_error(found_rows, truth):
+    """How far a 4x4 transform (rows, m) is from the truth: (mm, deg)."""
+    import numpy as np
+    d = np.linalg.inv(np.asarray(truth, float)) @ np.asarray(found_rows, float)
+    cos = max(-1.0, min(1.0, (np.trace(d[:3, :3]) - 1.0) / 2.0))
+    return float(np.linalg.norm(d[:3, 3]) * 1e3), math.degrees(math.acos(cos))
+
+
 def approve_and_execute(plan):
     v = VLINK
     s, b = v.tech("POST", "/api/plans/%s/approve" % plan["id"], {"hash": plan["hash"]})
@@ -410,7 +424,25 @@ class VlinkOnARosCell(unittest.TestCase):
         cal = doc["workflow"]["calibration"]
         self.assertIsNotNone(cal)
         self.assertLess(cal["rms_px"], 1.0, cal)
-        print("\n  calibrated after %d run(s): %s; earlier: %s" % (attempt + 1, cal, reasons), file=sys.stderr)
+        # Against the fake's true camera and tag mount, which the test reads from the fake's model
+        # and vlink was never told: an independent renderer with its own lens (its true
+        # intrinsics 0.5-0.8 % off the camera_info's) and its own forward kinematics.
+        camera_mm, camera_deg = pose_error(cal["base_from_camera"],
+                                           model.look_at(model.CAMERA_POSITION_M, model.CAMERA_LOOK_AT_M))
+        # The tag: the fake's tag frame has z out of the face and y up it; vlink's (AprilTag's
+        # and OpenCV's) has z into the face and y up it too, so x and z are turned half a turn
+        # about y.
+        import numpy as np
+        true_tag = model.tool_from_tag_default() @ np.diag([-1.0, 1.0, -1.0, 1.0])
+        tag_mm, tag_deg = pose_error(cal["tool_from_tag"], true_tag)
+        print("\n  calibrated after %d run(s) (%s, %.3f px RMS; earlier: %s): camera %.2f mm, %.3f deg "
+              "and the tag %.2f mm, %.3f deg from the fake's truth"
+              % (attempt + 1, cal["method"], cal["rms_px"], reasons, camera_mm, camera_deg, tag_mm,
+                 tag_deg), file=sys.stderr)
+        self.assertLess(camera_mm, CAMERA_MM, cal)
+        self.assertLess(camera_deg, CAMERA_DEG, cal)
+        self.assertLess(tag_mm, CAMERA_MM, cal)
+        self.assertLess(tag_deg, TAG_DEG, cal)
 
     def test_03_the_papers_fault_is_recovered(self):
         v = VLINK

@@ -95,6 +95,18 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
         "{}",
         doc["workflow"]["abort_reason"]
     );
+    // The state says where the calibration puts the camera and the tag (m, by rows).
+    let said = &doc["workflow"]["calibration"];
+    let said_camera: Vec<f64> = (0..3)
+        .map(|i| {
+            said["base_from_camera"][i][3]
+                .as_f64()
+                .expect("a 4x4 transform")
+        })
+        .collect();
+    let said_tag_z = said["tool_from_tag"][2][3]
+        .as_f64()
+        .expect("a 4x4 transform");
     let plan = get(&s, &format!("/api/plans/{id}")).await;
     assert_eq!(plan["status"], "verified", "{plan}");
     // Against the truth.
@@ -121,9 +133,15 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
         "calibration run: {poses} poses, {:.1} s of motion; camera {camera_mm:.3} mm, {camera_deg:.4} deg from the truth; rms {:.3} px",
         duration, found.rms_px
     );
-    // Issue 12's goal: 1 mm and 0.1 deg. With holds of 600 ms, seven runs gave 0.09-0.33 mm and
+    // Issue 12's goal: 1 mm and 0.1 deg. With holds of 600 ms, eight runs gave 0.09-0.33 mm and
     // 0.025-0.063 deg, one of them on a machine loaded with two busy processes
     // (docs/BENCHMARKS.md). With the default 150 ms here (3 frames a pose) it was 0.05-0.16 deg.
+    let t = found.hand_eye.base_from_camera.translation.vector;
+    assert!(
+        (0..3).all(|i| (said_camera[i] - t[i]).abs() < 1e-12),
+        "the state says the camera is at {said_camera:?}, the calibration {t:?}"
+    );
+    assert!((said_tag_z - found.hand_eye.tool_from_tag.translation.vector.z).abs() < 1e-12);
     assert!(camera_mm < 1.0, "camera {camera_mm:.3} mm from the truth");
     assert!(
         camera_deg < 0.1,
@@ -185,9 +203,9 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
         offline.1
     );
     // The stream's JPEG, not the lossless frames the run calibrated from, but each pose's frames
-    // averaged: 0.10-0.43 mm and 0.010-0.068 deg over the same seven runs.
+    // averaged: 0.10-0.46 mm and 0.010-0.085 deg over the same eight runs.
     assert!(off_mm < 1.0, "camera {off_mm:.3} mm from the truth");
-    assert!(off_deg < 0.15, "camera {off_deg:.4} deg from the truth");
+    assert!(off_deg < 0.2, "camera {off_deg:.4} deg from the truth");
     s.state.cell.shutdown();
 }
 

@@ -181,6 +181,11 @@ pub struct CalibrationView {
     pub method: String,
     /// RMS reprojection error, px (null for a calibration restored from the database).
     pub rms_px: Option<f64>,
+    /// Where the calibration puts the camera: its optical frame (z out of the lens, x right, y
+    /// down the image) in the arm's base frame, a 4x4 transform by rows, m.
+    pub base_from_camera: [[f64; 4]; 4],
+    /// The tag's frame in the tool's, a 4x4 transform by rows, m.
+    pub tool_from_tag: [[f64; 4]; 4],
 }
 
 #[derive(Debug, Serialize)]

@@ -48,6 +48,8 @@ pub fn state_doc(state: &AppState) -> StateDoc {
             calibration: w.calibration().map(|c| CalibrationView {
                 method: c.method.clone(),
                 rms_px: Some(c.rms_px).filter(|r| r.is_finite()),
+                base_from_camera: vlink_vision::bundle::to_rows(&c.hand_eye.base_from_camera),
+                tool_from_tag: vlink_vision::bundle::to_rows(&c.hand_eye.tool_from_tag),
             }),
             recovery: w.recovery().cloned(),
             current_plan: w.current_plan().map(str::to_string),
