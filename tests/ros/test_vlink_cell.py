@@ -429,9 +429,12 @@ class VlinkOnARosCell(unittest.TestCase):
         # intrinsics 0.5-0.8 % off the camera_info's) and its own forward kinematics.
         camera_mm, camera_deg = pose_error(cal["base_from_camera"],
                                            model.look_at(model.CAMERA_POSITION_M, model.CAMERA_LOOK_AT_M))
-        # The tag: the fake's tag frame has z out of the face and y up it; vlink's (AprilTag's
-        # and OpenCV's) has z into the face and y up it too, so x and z are turned half a turn
-        # about y.
+        # The tag: the fake's tag frame has x along the top edge, y up the face, z out of it;
+        # vlink's is AprilTag's (x right, y down, z into the face), half a turn about x from the
+        # fake's. The fake's texture, drawn by OpenCV 4's aruco module, comes out turned half a
+        # turn in its plane (about z), so the two together are half a turn about y: what the
+        # measurement shows (0.12-0.15 deg from it). A fake that draws its tag otherwise changes
+        # this line.
         import numpy as np
         true_tag = model.tool_from_tag_default() @ np.diag([-1.0, 1.0, -1.0, 1.0])
         tag_mm, tag_deg = pose_error(cal["tool_from_tag"], true_tag)

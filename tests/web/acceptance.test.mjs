@@ -153,6 +153,8 @@ test('the paper\'s acceptance case on a phone: joint 3 locked at 50 deg, A to B,
   assert.ok(kinds.some((k) => k.startsWith('calibration plan-')) && kinds.some((k) => k.startsWith('look plan-')), `the runs' recordings: ${kinds}`);
   const { problems, controls } = await layoutProblems(page);
   assert.ok(controls >= 4, `only ${controls} controls seen on the Audit tab`);
+  const links = await page.locator('#recording-rows a.download').count();
+  assert.ok(links >= 3, `only ${links} download links checked`);
   assert.deepEqual(problems, [], 'the Audit tab with recordings on a phone');
   const calibration = page.locator('#recording-rows tr[data-recording^="plan-"]', { hasText: 'calibration plan-' }).first();
   const runId = await calibration.getAttribute('data-recording');

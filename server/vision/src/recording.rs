@@ -382,50 +382,155 @@ enum Item<'a> {
     },
 }
 
+/// The most a chunk of a recording may hold uncompressed (the SDK writes chunks of a few MB).
+const MAX_CHUNK_BYTES: u64 = 256 << 20;
+
 /// Reads the MCAP file `path` from start to end a piece at a time (a 10-minute recording is
 /// hundreds of megabytes: it is never held whole), handing each metadata record and each message
 /// with its channel's topic to `on`.
+///
+/// A damaged file is refused, not read and never a hang: the data and summary sections'
+/// checksums are checked, no more is read than the file holds (a corrupted length is not a
+/// request for that much memory), and the chunks are decompressed
+/// here, bounded by the size their header states and checked against their checksum. (mcap
+/// 0.25's own reader loops forever on a chunk that claims more than it holds: see the test
+/// `a_damaged_recording_is_refused_by_name_never_a_crash`.)
 fn each_record(
     path: &Path,
     mut on: impl FnMut(Item<'_>) -> Result<(), VisionError>,
 ) -> Result<(), VisionError> {
-    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader};
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
     use std::io::Read as _;
-    let mut file = std::fs::File::open(path).map_err(|e| io(path, e))?;
-    let mut reader = LinearReader::new();
+    let file = std::fs::File::open(path).map_err(|e| io(path, e))?;
+    let file_bytes = file.metadata().map_err(|e| io(path, e))?.len();
+    let mut file = std::io::BufReader::with_capacity(1 << 18, file);
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_emit_chunks(true)
+            .with_validate_data_section_crc(true)
+            .with_validate_summary_section_crc(true)
+            .with_record_length_limit(usize::try_from(file_bytes).unwrap_or(usize::MAX)),
+    );
     let mut topics: std::collections::HashMap<u16, String> = std::collections::HashMap::new();
+    let mut read_bytes: u64 = 0;
     while let Some(event) = reader.next_event() {
         match event.map_err(|e| format(path, e.to_string()))? {
             LinearReadEvent::ReadRequest(need) => {
-                let n = file.read(reader.insert(need)).map_err(|e| io(path, e))?;
+                // Never more than the file has left (and one byte more, to see its end).
+                let left = file_bytes.saturating_sub(read_bytes);
+                let want = need.min(
+                    usize::try_from(left)
+                        .unwrap_or(usize::MAX)
+                        .saturating_add(1),
+                );
+                let n = file
+                    .read(reader.insert(want.max(1)))
+                    .map_err(|e| io(path, e))?;
+                read_bytes += n as u64;
                 reader.notify_read(n);
             }
             LinearReadEvent::Record { opcode, data } => {
-                match mcap::parse_record(opcode, data).map_err(|e| format(path, e.to_string()))? {
-                    mcap::records::Record::Channel(c) => {
-                        topics.insert(c.id, c.topic);
-                    }
-                    mcap::records::Record::Metadata(m) => on(Item::Metadata(&m))?,
-                    mcap::records::Record::Message { header, data } => {
-                        let topic = topics.get(&header.channel_id).ok_or_else(|| {
-                            format(
-                                path,
-                                format!(
-                                    "a message on channel {} before the channel's record",
-                                    header.channel_id
-                                ),
-                            )
-                        })?;
-                        on(Item::Message {
-                            topic,
-                            log_time: header.log_time,
-                            data: &data,
-                        })?;
-                    }
-                    _ => {}
+                let record =
+                    mcap::parse_record(opcode, data).map_err(|e| format(path, e.to_string()))?;
+                if let mcap::records::Record::Chunk { header, data } = record {
+                    for_each_in_chunk(path, &header, &data, |r| {
+                        dispatch(path, r, &mut topics, &mut on)
+                    })?;
+                } else {
+                    dispatch(path, record, &mut topics, &mut on)?;
                 }
             }
         }
+    }
+    Ok(())
+}
+
+/// The records of a chunk: decompressed (zstd, or none) to the size its header states, no more,
+/// and checked against its checksum.
+fn for_each_in_chunk(
+    path: &Path,
+    header: &mcap::records::ChunkHeader,
+    data: &[u8],
+    mut each: impl FnMut(mcap::records::Record<'_>) -> Result<(), VisionError>,
+) -> Result<(), VisionError> {
+    let damaged = |detail: String| format(path, format!("a damaged chunk: {detail}"));
+    if header.uncompressed_size > MAX_CHUNK_BYTES {
+        return Err(damaged(format!(
+            "it claims {} bytes uncompressed, more than the {} MB vlink reads",
+            header.uncompressed_size,
+            MAX_CHUNK_BYTES >> 20
+        )));
+    }
+    let size = header.uncompressed_size as usize;
+    let records: std::borrow::Cow<'_, [u8]> = match header.compression.as_str() {
+        "" => std::borrow::Cow::Borrowed(data),
+        "zstd" => std::borrow::Cow::Owned(
+            zstd::bulk::decompress(data, size).map_err(|e| damaged(e.to_string()))?,
+        ),
+        other => {
+            return Err(format(
+                path,
+                format!("a chunk compressed with {other:?}: vlink reads zstd or uncompressed"),
+            ))
+        }
+    };
+    if records.len() != size {
+        return Err(damaged(format!(
+            "it holds {} bytes, its header says {size}",
+            records.len()
+        )));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&records) != header.uncompressed_crc {
+        return Err(damaged("its checksum does not match".into()));
+    }
+    let mut rest: &[u8] = &records;
+    while !rest.is_empty() {
+        let (op, len) = match rest {
+            [op, l0, l1, l2, l3, l4, l5, l6, l7, ..] => (
+                *op,
+                u64::from_le_bytes([*l0, *l1, *l2, *l3, *l4, *l5, *l6, *l7]),
+            ),
+            _ => return Err(damaged("a record cut short".into())),
+        };
+        let body = usize::try_from(len)
+            .ok()
+            .and_then(|len| rest.get(9..9usize.checked_add(len)?))
+            .ok_or_else(|| damaged("a record longer than its chunk".into()))?;
+        rest = &rest[9 + body.len()..];
+        each(mcap::parse_record(op, body).map_err(|e| format(path, e.to_string()))?)?;
+    }
+    Ok(())
+}
+
+/// One record: a channel remembered, metadata and messages handed to `on`.
+fn dispatch(
+    path: &Path,
+    record: mcap::records::Record<'_>,
+    topics: &mut std::collections::HashMap<u16, String>,
+    on: &mut impl FnMut(Item<'_>) -> Result<(), VisionError>,
+) -> Result<(), VisionError> {
+    match record {
+        mcap::records::Record::Channel(c) => {
+            topics.insert(c.id, c.topic);
+        }
+        mcap::records::Record::Metadata(m) => on(Item::Metadata(&m))?,
+        mcap::records::Record::Message { header, data } => {
+            let topic = topics.get(&header.channel_id).ok_or_else(|| {
+                format(
+                    path,
+                    format!(
+                        "a message on channel {} before the channel's record",
+                        header.channel_id
+                    ),
+                )
+            })?;
+            on(Item::Message {
+                topic,
+                log_time: header.log_time,
+                data: &data,
+            })?;
+        }
+        _ => {}
     }
     Ok(())
 }
@@ -481,6 +586,12 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
             ))
         }
     };
+    if frames.is_empty() {
+        return Err(format(
+            mcap,
+            "no /camera/image frames in it: nothing to calibrate or recover from",
+        ));
+    }
     if let Some((_, f)) = frames
         .iter()
         .find(|(_, f)| f != "png" && !(execution && f == "jpeg"))
@@ -534,7 +645,8 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
         (0..frames.len()).map(|i| (i, i)).collect()
     };
     // The second pass: the chosen frames into the bundle, in order.
-    let t0 = frames.first().map(|(t, _)| *t).unwrap_or(0);
+    // Times from the earliest frame (a wall clock stepped back mid-run gives no negative time).
+    let t0 = frames.iter().map(|(t, _)| *t).min().unwrap_or(0);
     let mut w = crate::bundle::BundleWriter::create(dir, &meta.camera, &meta.tag)?;
     let mut next = chosen.iter().peekable();
     let mut index = 0usize;
@@ -554,7 +666,7 @@ fn read_mcap_into(mcap: &Path, dir: &Path) -> Result<RecordingStats, VisionError
         };
         let img = image_of(mcap, data)?;
         if execution {
-            let t_secs = (log_time - t0) as f64 / 1e9;
+            let t_secs = log_time.saturating_sub(t0) as f64 / 1e9;
             let q = readings[k].1.q_measured_deg;
             if img.format == "png" {
                 w.push_png(&img.data, t_secs, q)

@@ -254,3 +254,84 @@ fn an_executions_frames_at_rest_are_the_ones_with_still_readings_around_them() {
     }
     assert!(frames_at_rest(&frames, &creeping).is_empty());
 }
+
+/// A recording damaged anywhere (one byte flipped, at each position in turn) is refused with its
+/// name or read whole, never a crash and never a request for the memory a corrupted length
+/// claims: each chunk's checksum is checked before it is used, and no record may be longer than
+/// the file.
+#[test]
+fn a_damaged_recording_is_refused_by_name_never_a_crash() {
+    let root = scratch("damaged");
+    let good = root.join("good.mcap");
+    {
+        let ctx = foxglove::Context::new();
+        let w = ctx
+            .mcap_writer()
+            .create_new_buffered_file(&good)
+            .expect("create");
+        let meta = r#"{"tag": {"family": "tag36h11", "id": 0, "size_m": 0.03}, "camera": {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, "dist": [0.0, 0.0, 0.0, 0.0, 0.0]}}"#;
+        w.write_metadata(
+            "vlink",
+            std::collections::BTreeMap::from([("recording".to_string(), meta.to_string())]),
+        )
+        .expect("metadata");
+        let image = ctx
+            .channel_builder("/camera/image")
+            .build::<foxglove::messages::CompressedImage>();
+        let joints = recording::joints_channel(&ctx).expect("joints channel");
+        for i in 0..3u64 {
+            image.log_with_time(
+                &foxglove::messages::CompressedImage {
+                    data: b"\x89PNG\r\n\x1a\n and some pixels".to_vec().into(),
+                    format: "png".into(),
+                    ..Default::default()
+                },
+                10 + i,
+            );
+            let j = format!(r#"{{"t_secs": {i}.0, "q_measured_deg": [1, 2, 3, 4, 5, {i}]}}"#);
+            joints.log_with_meta(
+                j.as_bytes(),
+                foxglove::PartialMetadata::with_log_time(10 + i),
+            );
+        }
+        w.close().expect("close");
+    }
+    let stats = recording::read_mcap(&good, &root.join("intact")).expect("the intact recording");
+    assert_eq!(stats.frames, 3);
+    let bytes = std::fs::read(&good).expect("read");
+    let (mut refused, mut read) = (0, 0);
+    for at in 0..bytes.len() {
+        let mut damaged = bytes.clone();
+        damaged[at] ^= 0xff;
+        let path = root.join("damaged.mcap");
+        std::fs::write(&path, &damaged).expect("write");
+        let out = root.join(format!("b-{at}"));
+        match recording::read_mcap(&path, &out) {
+            Ok(s) => {
+                read += 1;
+                assert_eq!(
+                    s.frames, 3,
+                    "byte {at}: a damaged recording read as another"
+                );
+                let _ = std::fs::remove_dir_all(&out);
+            }
+            Err(e) => {
+                refused += 1;
+                assert!(e.to_string().contains("damaged.mcap"), "byte {at}: {e}");
+                assert!(!out.exists(), "byte {at}: a half-made bundle was left");
+            }
+        }
+    }
+    // The file's checksums cover all but its few framing bytes (the magic's, the footer's
+    // offsets): nearly every damaged copy is refused, and the rest read the same.
+    eprintln!(
+        "{refused} of {} damaged copies refused, {read} read the same",
+        bytes.len()
+    );
+    assert!(
+        refused * 100 >= bytes.len() * 95,
+        "{refused} of {} damaged copies refused, {read} read",
+        bytes.len()
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}

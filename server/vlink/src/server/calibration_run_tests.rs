@@ -65,7 +65,7 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     let s = server().await;
     wait_for(&s, 10.0, "the camera sees the tag", sees_tag).await;
     // The server runs 10 times faster than the world (`time_scale`): the default hold of 1.5 s
-    // would be 150 ms of frames, 4 or 5 of them (in real time it is 45). A hold of 6 s is 600 ms
+    // would be 150-450 ms of frames, 2-10 of them after the settling ones (in real time, 45). A hold of 6 s is 600 ms
     // here, as many frames as a real-time hold of 0.6 s gives: the run's own 12 a pose, and for
     // the recording's frames at rest (300 ms after the arm was told to hold) about 6.
     let (st, run) = post(
@@ -135,7 +135,7 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     );
     // Issue 12's goal: 1 mm and 0.1 deg. With holds of 600 ms, eight runs gave 0.09-0.33 mm and
     // 0.025-0.063 deg, one of them on a machine loaded with two busy processes
-    // (docs/BENCHMARKS.md). With the default 150 ms here (3 frames a pose) it was 0.05-0.16 deg.
+    // (docs/BENCHMARKS.md). With the default hold here (2-10 frames a pose) it was 0.05-0.16 deg.
     let t = found.hand_eye.base_from_camera.translation.vector;
     assert!(
         (0..3).all(|i| (said_camera[i] - t[i]).abs() < 1e-12),
@@ -195,10 +195,10 @@ async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
         stats.frames, offline.2, offline.1, offline.0.residuals.rms_px
     );
     assert!(stats.frames >= 10, "{} frames at rest", stats.frames);
-    // Nearly every pose held is found at rest in the recording (a machine slow enough to lose a
-    // pose's frames may lose a few).
+    // Nearly every pose held is found at rest in the recording, besides the start's (a machine
+    // slow enough to lose a pose's frames may lose a few).
     assert!(
-        offline.1 * 5 >= poses * 4,
+        offline.1 * 5 >= (poses + 1) * 4,
         "{} samples from the recording of {poses} poses",
         offline.1
     );

@@ -300,14 +300,17 @@ pub fn samples_at_holds(
         }
         let mut corners = [nalgebra::Vector2::zeros(); 4];
         let mut q = [0.0f64; N_JOINTS];
+        let first = at[0].q_reading;
         for o in &at {
             if let Some(d) = &o.detection {
                 for (sum, p) in corners.iter_mut().zip(d.corners_opencv()) {
                     *sum += p / at.len() as f64;
                 }
             }
-            for (s, r) in q.iter_mut().zip(&o.q_reading) {
-                *s += r / at.len() as f64;
+            // A continuous joint held at 0 may read 359.99 and 0.01 deg: the same angle, not
+            // their mean.
+            for ((s, r), f) in q.iter_mut().zip(&o.q_reading).zip(&first) {
+                *s += nearest_turn(*r, *f) / at.len() as f64;
             }
         }
         let middle = at[at.len() / 2];
