@@ -333,5 +333,47 @@ fn a_damaged_recording_is_refused_by_name_never_a_crash() {
         "{refused} of {} damaged copies refused, {read} read",
         bytes.len()
     );
+    // Last, as its thread spins on: the `mcap` crate's own reader on a chunk that claims more
+    // bytes than it holds never returns (0.25), which is why recording.rs reads the chunks
+    // itself; vlink refuses the file. When this fails, the crate has mended it and its reader
+    // could do the chunks again.
+    let summary = mcap::Summary::read(&bytes)
+        .expect("summary")
+        .expect("a summary");
+    let at = summary.chunk_indexes[0].chunk_start_offset as usize + 1 + 8 + 8 + 8;
+    let mut claims_more = bytes.clone();
+    let size = u64::from_le_bytes(claims_more[at..at + 8].try_into().expect("8 bytes"));
+    claims_more[at..at + 8].copy_from_slice(&(size + 1000).to_le_bytes());
+    let path = root.join("claims-more.mcap");
+    std::fs::write(&path, &claims_more).expect("write");
+    let err = recording::read_mcap(&path, &root.join("b-claims"))
+        .expect_err("a chunk that claims more than it holds")
+        .to_string();
+    assert!(err.contains("damaged chunk"), "{err}");
+    let (done, finished) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader};
+        let mut reader = LinearReader::new();
+        let mut fed = 0;
+        while let Some(event) = reader.next_event() {
+            match event {
+                Ok(LinearReadEvent::ReadRequest(n)) => {
+                    let n = n.min(claims_more.len() - fed);
+                    reader.insert(n).copy_from_slice(&claims_more[fed..fed + n]);
+                    reader.notify_read(n);
+                    fed += n;
+                }
+                Ok(LinearReadEvent::Record { .. }) => {}
+                Err(_) => break,
+            }
+        }
+        let _ = done.send(());
+    });
+    assert!(
+        finished
+            .recv_timeout(std::time::Duration::from_secs(2))
+            .is_err(),
+        "mcap's own reader now returns on a chunk that claims more than it holds"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }
