@@ -285,43 +285,20 @@ pub(super) fn frames_at_holds<'a>(
         .collect()
 }
 
-/// One sample per pose held: the frames at it ([`frames_at_holds`]), their tag corners and
-/// readings averaged, with the middle frame's pose. Poses where the camera did not see the tag
-/// in 2 frames or more give none.
+/// One sample per pose held: the frames at it ([`frames_at_holds`]) averaged as a bundle's
+/// frames of one pose are ([`vlink_vision::pipeline::averaged_sample`]: their tag corners and
+/// readings, with the middle frame's pose). Poses where the camera did not see the tag in 2
+/// frames or more give none.
 pub fn samples_at_holds(
     observed: &[Observed],
     poses: &[Joints],
     holds: &[Hold],
 ) -> Vec<vlink_engine::handeye::Sample> {
-    let mut out = Vec::new();
-    for at in frames_at_holds(observed, poses, holds, None) {
-        if at.len() < 2 {
-            continue;
-        }
-        let mut corners = [nalgebra::Vector2::zeros(); 4];
-        let mut q = [0.0f64; N_JOINTS];
-        let first = at[0].q_reading;
-        for o in &at {
-            if let Some(d) = &o.detection {
-                for (sum, p) in corners.iter_mut().zip(d.corners_opencv()) {
-                    *sum += p / at.len() as f64;
-                }
-            }
-            // A continuous joint held at 0 may read 359.99 and 0.01 deg: the same angle, not
-            // their mean.
-            for ((s, r), f) in q.iter_mut().zip(&o.q_reading).zip(&first) {
-                *s += nearest_turn(*r, *f) / at.len() as f64;
-            }
-        }
-        let middle = at[at.len() / 2];
-        let Some(p) = middle.pose else { continue };
-        out.push(vlink_engine::handeye::Sample {
-            q,
-            corners_px: corners,
-            camera_from_tag: p.camera_from_tag,
-        });
-    }
-    out
+    frames_at_holds(observed, poses, holds, None)
+        .into_iter()
+        .filter(|at| at.len() >= 2)
+        .filter_map(|at| vlink_vision::pipeline::averaged_sample(&at))
+        .collect()
 }
 
 /// The run `id` ended at its start: the calibration from the frames at its holds, stored only
