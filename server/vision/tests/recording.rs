@@ -36,6 +36,44 @@ fn run(root: &Path) -> (Bundle, HandEyeFile) {
     (Bundle::read(&root.join("recovery")).expect("recovery"), he)
 }
 
+/// A small vlink recording at `path`: the tag and camera as metadata, `frames` PNG-headed frames
+/// at log times 10, 11, ... ns, each with its `/joints` reading at its time when `readings`.
+fn tiny_recording(path: &Path, frames: u64, readings: bool) {
+    let ctx = foxglove::Context::new();
+    let w = ctx
+        .mcap_writer()
+        .create_new_buffered_file(path)
+        .expect("create");
+    let meta = r#"{"tag": {"family": "tag36h11", "id": 0, "size_m": 0.03}, "camera": {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, "dist": [0.0, 0.0, 0.0, 0.0, 0.0]}}"#;
+    w.write_metadata(
+        "vlink",
+        std::collections::BTreeMap::from([("recording".to_string(), meta.to_string())]),
+    )
+    .expect("metadata");
+    let image = ctx
+        .channel_builder("/camera/image")
+        .build::<foxglove::messages::CompressedImage>();
+    let joints = recording::joints_channel(&ctx).expect("joints channel");
+    for i in 0..frames {
+        image.log_with_time(
+            &foxglove::messages::CompressedImage {
+                data: b"\x89PNG\r\n\x1a\n and some pixels".to_vec().into(),
+                format: "png".into(),
+                ..Default::default()
+            },
+            10 + i,
+        );
+        if readings {
+            let j = format!(r#"{{"t_secs": {i}.0, "q_measured_deg": [1, 2, 3, 4, 5, {i}]}}"#);
+            joints.log_with_meta(
+                j.as_bytes(),
+                foxglove::PartialMetadata::with_log_time(10 + i),
+            );
+        }
+    }
+    w.close().expect("close");
+}
+
 #[test]
 fn a_bundle_goes_to_mcap_and_back_frame_for_frame_and_recovers_the_same_angle() {
     let root = scratch("roundtrip");
@@ -162,31 +200,7 @@ fn what_is_not_a_vlink_recording_is_refused_by_name() {
     );
     // A vlink recording whose frame has no reading: refused, and no bundle is left.
     let orphan = root.join("orphan.mcap");
-    {
-        let ctx = foxglove::Context::new();
-        let w = ctx
-            .mcap_writer()
-            .create_new_buffered_file(&orphan)
-            .expect("create");
-        let meta = r#"{"tag": {"family": "tag36h11", "id": 0, "size_m": 0.03}, "camera": {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, "dist": [0.0, 0.0, 0.0, 0.0, 0.0]}}"#;
-        w.write_metadata(
-            "vlink",
-            std::collections::BTreeMap::from([("recording".to_string(), meta.to_string())]),
-        )
-        .expect("metadata");
-        let ch = ctx
-            .channel_builder("/camera/image")
-            .build::<foxglove::messages::CompressedImage>();
-        ch.log_with_time(
-            &foxglove::messages::CompressedImage {
-                data: b"\x89PNG\r\n\x1a\n".to_vec().into(),
-                format: "png".into(),
-                ..Default::default()
-            },
-            5u64,
-        );
-        w.close().expect("close");
-    }
+    tiny_recording(&orphan, 1, false);
     let err = recording::read_mcap(&orphan, &root.join("b3"))
         .expect_err("orphan")
         .to_string();
@@ -263,39 +277,7 @@ fn an_executions_frames_at_rest_are_the_ones_with_still_readings_around_them() {
 fn a_damaged_recording_is_refused_by_name_never_a_crash() {
     let root = scratch("damaged");
     let good = root.join("good.mcap");
-    {
-        let ctx = foxglove::Context::new();
-        let w = ctx
-            .mcap_writer()
-            .create_new_buffered_file(&good)
-            .expect("create");
-        let meta = r#"{"tag": {"family": "tag36h11", "id": 0, "size_m": 0.03}, "camera": {"width": 640, "height": 480, "fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, "dist": [0.0, 0.0, 0.0, 0.0, 0.0]}}"#;
-        w.write_metadata(
-            "vlink",
-            std::collections::BTreeMap::from([("recording".to_string(), meta.to_string())]),
-        )
-        .expect("metadata");
-        let image = ctx
-            .channel_builder("/camera/image")
-            .build::<foxglove::messages::CompressedImage>();
-        let joints = recording::joints_channel(&ctx).expect("joints channel");
-        for i in 0..3u64 {
-            image.log_with_time(
-                &foxglove::messages::CompressedImage {
-                    data: b"\x89PNG\r\n\x1a\n and some pixels".to_vec().into(),
-                    format: "png".into(),
-                    ..Default::default()
-                },
-                10 + i,
-            );
-            let j = format!(r#"{{"t_secs": {i}.0, "q_measured_deg": [1, 2, 3, 4, 5, {i}]}}"#);
-            joints.log_with_meta(
-                j.as_bytes(),
-                foxglove::PartialMetadata::with_log_time(10 + i),
-            );
-        }
-        w.close().expect("close");
-    }
+    tiny_recording(&good, 3, true);
     let stats = recording::read_mcap(&good, &root.join("intact")).expect("the intact recording");
     assert_eq!(stats.frames, 3);
     let bytes = std::fs::read(&good).expect("read");
