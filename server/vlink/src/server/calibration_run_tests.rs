@@ -63,6 +63,16 @@ const HOLD_SECS: f64 = 6.0;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     let s = server().await;
+    // `frames_without_tag` is 0 before the camera's first frame too: wait for a frame first
+    // (the run is planned from the latest frames that show the tag).
+    let started = Instant::now();
+    while s.state.cell.camera.observations().len() == 0 {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "no camera frame"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     wait_for(&s, 10.0, "the camera sees the tag", sees_tag).await;
     // The server runs 10 times faster than the world (`time_scale`): the default hold of 1.5 s
     // would be 150-450 ms of frames, 2-10 of them after the settling ones (in real time, 45). A hold of 6 s is 600 ms
