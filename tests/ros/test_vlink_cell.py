@@ -404,7 +404,7 @@ class VlinkOnARosCell(unittest.TestCase):
         too_few_poses = re.compile(r"saw the tag at rest at \d+ of")
         reasons = []
         for attempt in range(4):
-            v.wait(lambda d: d["camera"]["frames_without_tag"] == 0, 20, "the camera sees the tag")
+            v.wait(lambda d: d["camera"]["tag_in_view"], 20, "the camera sees the tag")
             s, run = v.tech("POST", "/api/calibration/run", {"poses": 16, "speed_scale": 0.3, "hold_secs": 1.0})
             self.assertEqual(s, 201, run)
             self.assertTrue(run["ok"], run["plans"]["adapted"]["report"])
@@ -460,7 +460,7 @@ class VlinkOnARosCell(unittest.TestCase):
         s, b = v.tech("POST", "/api/calibration/hand-eye")
         self.assertEqual(s, 200, b)
         self.assertFalse(b["ran"])
-        v.wait(lambda d: d["camera"]["frames_without_tag"] == 0, 10, "the camera sees the tag")
+        v.wait(lambda d: d["camera"]["tag_in_view"], 10, "the camera sees the tag")
         s, r = v.tech("POST", "/api/recovery")
         self.assertEqual(s, 200, r)
         truth = TRUTH.latest()[2]

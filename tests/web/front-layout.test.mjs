@@ -15,7 +15,7 @@ test('front layout: A to B on a tablet, the grip and the release verified by the
   const page = await openAs(cell.browser, url, 'tech', { width: 768, height: 1024 });
   await phase(page, 'normal');
   // This camera sees the tag at home.
-  await page.waitForFunction(() => window.vlink.S.state.camera?.frames_without_tag === 0);
+  await page.waitForFunction(() => window.vlink.S.state.camera?.tag_in_view === true);
   // The healthy arm's calibration (the off-line one: the calibration run's own browser test is
   // acceptance.test.mjs), then the trainer's fault.
   const cal = await tech.call('POST', '/api/calibration/hand-eye', {});
@@ -48,8 +48,10 @@ test('front layout: A to B on a tablet, the grip and the release verified by the
   assert.equal(wf.phase, 'verified', `aborted: ${wf.abort_reason} ${JSON.stringify(wf.verification)}`);
   const v = wf.verification;
   assert.equal(v.grips_seen, 2, JSON.stringify(v.grips));
+  console.log(`  at the grip and the release: ${v.grips.map((g) => `${g.at} ${g.camera_frames} frames, ${g.camera_error_mm.toFixed(2)} mm`).join("; ")}`);
   for (const g of v.grips) {
-    assert.ok(g.camera_frames >= 5 && g.camera_error_mm <= 10, JSON.stringify(g));
+    // A 0.5 s gripper hold: about 15 frames (the simulated world waits for the camera).
+    assert.ok(g.camera_frames >= 10 && g.camera_error_mm <= 10, JSON.stringify(g));
     const line = await page.textContent(`.verified-grip[data-at="${g.at}"]`);
     assert.match(line, new RegExp(`the camera saw the tag in ${g.camera_frames} frames at rest there and puts the tool ${g.camera_error_mm.toFixed(1)} mm from the point`));
   }

@@ -419,8 +419,13 @@ function renderTagWatch(doc) {
   if (!w) return;
   const lost = doc.camera?.frames_without_tag ?? 0;
   const phase = doc.workflow?.phase;
-  const show = lost >= TAG_LOST_FRAMES;
-  const text = !show ? '' : phase === 'executing'
+  // A camera that has given no frame at all (a real one not connected) is said so, not taken
+  // for one that sees the tag.
+  const none = doc.camera?.frames === 0;
+  const show = none || lost >= TAG_LOST_FRAMES;
+  const text = !show ? '' : none
+    ? 'The camera has given no frame yet: check that it is connected and running.'
+    : phase === 'executing'
     ? `The camera has lost the tag (${lost} frames): the run can only be verified if the camera sees it again. If the tool is leaving the camera's view, E-STOP.`
     : `The camera does not see the tag now (${lost} frames).${document.querySelector('#tag-way-back') ? '' : ` ${tagWayBack()}`}`;
   if (w.textContent !== text) w.textContent = text;

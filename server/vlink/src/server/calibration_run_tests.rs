@@ -36,9 +36,9 @@ async fn wait_for(s: &Server, secs: f64, what: &str, done: impl Fn(&Value) -> bo
     }
 }
 
-/// Whether the camera sees the tag now (or has lost it for a while).
+/// Whether the camera's latest frame showed the tag.
 fn sees_tag(doc: &Value) -> bool {
-    doc["camera"]["frames_without_tag"] == 0
+    doc["camera"]["tag_in_view"] == true
 }
 
 /// Approves plan `run` by its hash and executes it; its duration, s.
@@ -58,26 +58,18 @@ async fn approve_and_execute(s: &Server, run: &Value) -> f64 {
 }
 
 /// The hold at each pose of the run measured against the truth, s of the simulated world.
-const HOLD_SECS: f64 = 6.0;
+const HOLD_SECS: f64 = 3.0;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_calibration_run_made_by_the_arm_finds_the_true_camera() {
     let s = server().await;
-    // `frames_without_tag` is 0 before the camera's first frame too: wait for a frame first
-    // (the run is planned from the latest frames that show the tag).
-    let started = Instant::now();
-    while s.state.cell.camera.observations().len() == 0 {
-        assert!(
-            started.elapsed() < Duration::from_secs(10),
-            "no camera frame"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
     wait_for(&s, 10.0, "the camera sees the tag", sees_tag).await;
-    // The server runs 10 times faster than the world (`time_scale`): the default hold of 1.5 s
-    // would be 150-450 ms of frames, 2-10 of them after the settling ones (in real time, 45). A hold of 6 s is 600 ms
-    // here, as many frames as a real-time hold of 0.6 s gives: the run's own 12 a pose, and for
-    // the recording's frames at rest (300 ms after the arm was told to hold) about 6.
+    // The server runs 10 times faster than the world (`time_scale`), and the simulated world
+    // waits for the camera: in a hold it runs at most 0.1 s ahead of its last frame, 10 frames a
+    // simulated second where a real camera gives 30. A hold of 3 s gives about 30 frames, what a
+    // real camera gives in 1 s: the run's own 12 a pose, and in the recording about 10 a pose at
+    // rest (from 300 ms after the arm was told to hold; 249-256 over the run). The default 1.5 s
+    // gave 70 over the run, 3 a pose, and 0.19 deg from the recording.
     let (st, run) = post(
         &s,
         "/api/calibration/run",

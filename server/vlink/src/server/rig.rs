@@ -226,6 +226,9 @@ pub struct Observations {
     /// The latest frames in a row without the tag, kept as they come (the state stream reads
     /// it 25 times a second for every client: no scan, no lock).
     without_tag: Arc<std::sync::atomic::AtomicUsize>,
+    /// Every frame observed since the start (never cleared): 0 says that no frame has come yet,
+    /// when `without_tag`'s 0 would read as "the tag is seen".
+    frames: Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// Observations kept (about 100 s at 30 frames per second).
@@ -237,6 +240,7 @@ impl Observations {
     /// Adds a frame's observation (and the frame, for recordings).
     pub fn push(&self, observed: Observed, frame: RecentFrame) {
         use std::sync::atomic::Ordering;
+        self.frames.fetch_add(1, Ordering::AcqRel);
         if observed.detection.is_some() {
             self.without_tag.store(0, Ordering::Release);
         } else {
@@ -257,13 +261,12 @@ impl Observations {
         }
     }
 
-    /// Forgets what was seen (a recovery or an execution starts afresh).
+    /// Forgets what was seen (a recovery or an execution starts afresh). The camera's own
+    /// counts stay: a tag lost before is still lost after.
     pub fn clear(&self) {
         if let Ok(mut o) = self.observed.lock() {
             o.clear();
         }
-        self.without_tag
-            .store(0, std::sync::atomic::Ordering::Release);
     }
 
     /// How many observations there are.
@@ -274,6 +277,24 @@ impl Observations {
     /// A copy of the observations.
     pub fn snapshot(&self) -> Vec<Observed> {
         self.observed.lock().map(|o| o.clone()).unwrap_or_default()
+    }
+
+    /// A copy of the latest `n` observations, oldest first.
+    pub fn latest(&self, n: usize) -> Vec<Observed> {
+        self.observed
+            .lock()
+            .map(|o| o[o.len().saturating_sub(n)..].to_vec())
+            .unwrap_or_default()
+    }
+
+    /// Every frame observed since the start.
+    pub fn frames(&self) -> u64 {
+        self.frames.load(std::sync::atomic::Ordering::Acquire)
+    }
+
+    /// Whether the latest frame showed the tag (false before the first frame).
+    pub fn tag_in_view(&self) -> bool {
+        self.frames() > 0 && self.frames_without_tag() == 0
     }
 
     /// The latest frames in a row that did not show the tag.
@@ -317,4 +338,69 @@ pub trait Camera: Send + Sync {
     fn cover(&self, covered: bool) -> Result<(), RigError>;
     /// Whether the lens is covered.
     fn covered(&self) -> bool;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vlink_vision::detect::Detection;
+    use vlink_vision::image::GrayImage;
+
+    fn frame(seen: bool, t_secs: f64) -> (Observed, RecentFrame) {
+        let detection = seen.then(|| Detection {
+            id: 0,
+            family: "tag36h11".into(),
+            corners_px: [[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]],
+            hamming: 0,
+            decision_margin: 50.0,
+        });
+        let observed = Observed {
+            q_reading: [0.0; 6],
+            t_secs,
+            detection,
+            others: vec![],
+            pose: None,
+            windowed: false,
+        };
+        (observed, (GrayImage::new(4, 4, 0), [0.0; 6], t_secs))
+    }
+
+    #[test]
+    fn no_frame_yet_is_not_the_tag_in_view_and_a_clear_keeps_a_lost_tag_lost() {
+        let o = Observations::default();
+        // Before any frame: "0 frames without the tag", but not in view.
+        assert_eq!((o.frames(), o.frames_without_tag()), (0, 0));
+        assert!(!o.tag_in_view());
+        let (ob, f) = frame(true, 0.0);
+        o.push(ob, f);
+        assert!(o.tag_in_view());
+        for k in 0..3 {
+            let (ob, f) = frame(false, 1.0 + k as f64);
+            o.push(ob, f);
+        }
+        assert_eq!((o.frames(), o.frames_without_tag()), (4, 3));
+        assert!(!o.tag_in_view());
+        // A recovery's clear forgets the observations, not what the camera sees now.
+        o.clear();
+        assert_eq!(o.len(), 0);
+        assert_eq!((o.frames(), o.frames_without_tag()), (4, 3));
+        assert!(!o.tag_in_view());
+        let (ob, f) = frame(true, 9.0);
+        o.push(ob, f);
+        assert!(o.tag_in_view());
+        assert_eq!(o.frames_without_tag(), 0);
+    }
+
+    #[test]
+    fn latest_gives_the_last_n_oldest_first() {
+        let o = Observations::default();
+        assert!(o.latest(30).is_empty());
+        for k in 0..50 {
+            let (ob, f) = frame(k % 2 == 0, k as f64);
+            o.push(ob, f);
+        }
+        let last: Vec<f64> = o.latest(30).iter().map(|x| x.t_secs).collect();
+        assert_eq!(last, (20..50).map(|k| k as f64).collect::<Vec<_>>());
+        assert_eq!(o.latest(500).len(), 50);
+    }
 }

@@ -190,6 +190,10 @@ pub struct CalibrationView {
 
 #[derive(Debug, Serialize)]
 pub struct CameraView {
+    /// Frames the camera has given since the server started (0: none yet).
+    pub frames: u64,
+    /// Whether its latest frame showed the tag (false before its first frame).
+    pub tag_in_view: bool,
     /// The latest frames in a row without the tag.
     pub frames_without_tag: usize,
     pub lens_covered: bool,

@@ -153,11 +153,10 @@ pub async fn plan_calibration_run(
     };
     let tag = state.cell.camera.tag();
     // The latest view of the tag with its pose, from the last second of frames.
-    let seen = state.cell.camera.observations().snapshot();
+    let seen = state.cell.camera.observations().latest(30);
     let Some(view) = seen
         .iter()
         .rev()
-        .take(30)
         .find(|o| o.detection.is_some() && o.pose.is_some())
     else {
         return Err(AppError::conflict(format!(

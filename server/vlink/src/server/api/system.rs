@@ -67,6 +67,8 @@ pub fn state_doc(state: &AppState) -> StateDoc {
         camera: CameraView {
             // The camera's latest frames: how many in a row have not shown the tag (a run that
             // loses it is warned of before its verification fails).
+            frames: state.cell.camera.observations().frames(),
+            tag_in_view: state.cell.camera.observations().tag_in_view(),
             frames_without_tag: state.cell.camera.observations().frames_without_tag(),
             lens_covered: state.cell.camera.covered(),
         },

@@ -29,7 +29,8 @@ pub const MAX_UNSEEN_SIM_SECS: f64 = 0.25;
 pub const MAX_UNSEEN_SIM_SECS_HOLDING: f64 = 0.1;
 /// The same while the fingers close or open (the arm holds still for the plan's gripper hold):
 /// a real camera's rate, so that the grip and the release get the frames at rest the
-/// verification judges them by (in the server tests 9 of them, where 0.1 s gave 5 to 8).
+/// verification judges them by (at 10 times real time, 12-15 in a 0.5 s gripper hold; before a
+/// tick was cut at the lead, its 0.1 s gave 4-5, and the front layout's browser test failed).
 pub const MAX_UNSEEN_SIM_SECS_GRIPPING: f64 = 1.0 / 30.0;
 
 pub enum Command {
@@ -255,6 +256,10 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                     camera_moved_at = std::time::Instant::now();
                 }
                 let camera_alive = camera_moved_at.elapsed() < Duration::from_secs(1);
+                // The simulated time this tick covers: a tick of a time-scaled world can be
+                // longer than the lead allowed over the camera (0.1 s at 10 times, against a
+                // thirtieth of a second while gripping), so it ends where that lead does.
+                let mut step = dt;
                 if simulated_camera && camera_alive && executing.is_some() && !estopped {
                     let give_up = std::time::Instant::now() + Duration::from_secs(1);
                     let unseen = if gripping {
@@ -270,8 +275,14 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                     {
                         std::thread::sleep(Duration::from_millis(1));
                     }
+                    // What is left of the lead (none when the wait gave up, or a command came);
+                    // at least a millisecond, so that a motion never reads as a hold.
+                    let room = f64::from_bits(arm_camera_t.load(Ordering::Acquire)) + unseen - t;
+                    if room > -1e-9 {
+                        step = dt.min(room.max(1e-3));
+                    }
                 }
-                t += dt;
+                t += step;
                 let mut progress = None;
                 let q_before = q_cmd;
                 let fingers_before = fingers_pct;
@@ -341,7 +352,7 @@ pub fn start(robot: Robot, config: &CellConfig) -> Result<CellHandle, String> {
                     for i in 0..N_JOINTS {
                         let gap = vlink_engine::robot::wrap_pi(q_cmd[i] - measured[i]).abs();
                         mismatch_secs[i] = if gap > 0.5f64.to_radians() {
-                            mismatch_secs[i] + dt
+                            mismatch_secs[i] + step
                         } else {
                             0.0
                         };
@@ -449,5 +460,86 @@ mod tests {
             ..m.clone()
         };
         assert_eq!(fingers_at(&none, 100.0, 2.0), 100.0);
+    }
+
+    /// The simulated world waits for the camera while a plan runs, and a tick of a time-scaled
+    /// world ends where the lead over the camera does: at 10 times real time (a tick is 0.1 s),
+    /// a 0.5 s gripper hold gets about a frame every thirtieth of a second, as a real camera
+    /// gives, and a hold one every tenth (a tick not cut gave 4-5 frames to the grip).
+    #[test]
+    fn a_time_scaled_world_gives_a_grip_the_frames_a_real_camera_would() {
+        let robot = vlink_engine::arms::jaco2();
+        let config = CellConfig {
+            arm: super::super::ArmKind::Sim,
+            camera: "sim".into(),
+            time_scale: 10.0,
+            sim_layout: vlink_vision::sim::Layout::default(),
+            real: super::super::RealCamera {
+                intrinsics: None,
+                tag_id: 0,
+                tag_size_m: 0.04,
+            },
+            ros1: Default::default(),
+        };
+        let cell = start(robot.clone(), &config).expect("the simulated cell");
+        let camera = cell.camera.clone();
+        let waited = std::time::Instant::now();
+        while camera.observations().frames() < 3 {
+            assert!(
+                waited.elapsed() < Duration::from_secs(10),
+                "no camera frame"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // A motion's frames: from its start to its end, the fingers where it leaves them.
+        let frames_of = |motion: Motion| {
+            let epoch = cell.arm.link().borrow().epoch;
+            let before = camera.observations().frames();
+            cell.arm
+                .execute("plan-1", epoch, None, motion)
+                .expect("executes");
+            let waited = std::time::Instant::now();
+            let running = || cell.arm.state().borrow().executing.is_some();
+            while !running() {
+                assert!(
+                    waited.elapsed() < Duration::from_secs(5),
+                    "the motion did not start"
+                );
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            while running() {
+                assert!(
+                    waited.elapsed() < Duration::from_secs(20),
+                    "the motion did not end"
+                );
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            camera.observations().frames() - before
+        };
+        let home = robot.home;
+        // The fingers close over 0.5 s (the plan's gripper time) at home.
+        let gripping = frames_of(Motion {
+            times: vec![0.0, 0.5],
+            qs: vec![home; 2],
+            grips: vec![GripStep {
+                waypoint: 0,
+                close: true,
+                target_m: [0.0; 3],
+            }],
+        });
+        // A hold of 1 s.
+        let holding = frames_of(Motion {
+            times: vec![0.0, 1.0],
+            qs: vec![home; 2],
+            grips: vec![],
+        });
+        cell.shutdown();
+        eprintln!("frames: {gripping} in a 0.5 s grip, {holding} in a 1 s hold");
+        // A frame a thirtieth of a second while gripping: 15; a tenth while holding: 10.
+        assert!(gripping >= 12, "{gripping} frames in a 0.5 s grip");
+        assert!(
+            (7..=14).contains(&holding),
+            "{holding} frames in a 1 s hold"
+        );
     }
 }
