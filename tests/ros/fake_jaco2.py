@@ -379,6 +379,7 @@ class FakeJaco2:
         self.finger_tip_names = ([] if args.indigo_joint_state else
                                  ["%s_joint_finger_tip_%d" % (robot, i + 1) for i in range(model.FINGERS)])
         self.silenced = False
+        self.camera_silenced = False   # the camera stops publishing (a cable out, a hung driver)
         self.reject_next_goal = None
 
         rospy.init_node("%s_driver" % robot, anonymous=False, disable_signals=True)
@@ -836,14 +837,20 @@ class FakeJaco2:
                 raise ValueError("silence takes true or false")
             self.silenced = value
             return None
+        if key == "camera_silence":
+            if not isinstance(value, bool):
+                raise ValueError("camera_silence takes true or false")
+            self.camera_silenced = value
+            return None
         if key == "set_joints_deg":
             self.arm.teleport(value)
             return None
         if key == "status":   # a question, not a change: what a test cannot see on the topics
             return {"stopped": self.arm.stopped, "silenced": self.silenced,
+                    "camera_silenced": self.camera_silenced,
                     "goal_active": self.active_goal is not None}
         raise ValueError("unknown command %r (lock, unlock, reject_next_goal, abort_active, silence, "
-                         "set_joints_deg, status)" % key)
+                         "camera_silence, set_joints_deg, status)" % key)
 
     # -------------------------------------------------------------------- camera
     def start_camera(self, seed_sequence):
@@ -865,6 +872,8 @@ class FakeJaco2:
         info.P = [float(v) for v in np.hstack([nominal_k, np.zeros((3, 1))]).ravel()]
 
         def frame(_tick):
+            if self.camera_silenced:
+                return
             stamp = rospy.Time.now()   # before reading the joints: a frame shows joints at or after its stamp
             angles_deg = self.arm.truth()["angles_deg"]   # the TRUE joints, never the encoders
             pixels = renderer.render(angles_deg)

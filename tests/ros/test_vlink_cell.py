@@ -312,6 +312,39 @@ def pose_error(found_rows, truth):
     return float(np.linalg.norm(d[:3, 3]) * 1e3), math.degrees(math.acos(cos))
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def mcap_message_counts(data):
+    """{topic: messages} from an MCAP file's summary (its Channel and Statistics records), read by
+    the format's specification with no library: the footer gives where the summary starts."""
+    import struct
+    if not (data.startswith(MCAP_MAGIC) and data.endswith(MCAP_MAGIC)):
+        raise ValueError("not a whole MCAP file")
+    opcode, length, summary_start, _offsets_start, _crc = struct.unpack("<BQQQI", data[-37:-8])
+    if (opcode, length) != (0x02, 20) or summary_start == 0:
+        raise ValueError("no footer with a summary")
+    topics, counts, at, end = {}, None, summary_start, len(data) - 37
+
+    def text(content, i):
+        (n,) = struct.unpack_from("<I", content, i)
+        return content[i + 4:i + 4 + n].decode(), i + 4 + n
+
+    while at < end:
+        opcode, length = struct.unpack_from("<BQ", data, at)
+        content = data[at + 9:at + 9 + length]
+        at += 9 + length
+        if opcode == 0x04:   # Channel: id, schema id, topic, ...
+            channel_id, _schema = struct.unpack_from("<HH", content, 0)
+            topics[channel_id], _ = text(content, 4)
+        elif opcode == 0x0B:   # Statistics: ..., then the message count of each channel
+            (n,) = struct.unpack_from("<I", content, 42)
+            counts = dict(struct.unpack_from("<HQ", content, 46 + k * 10) for k in range(n // 10))
+    if counts is None:
+        raise ValueError("no statistics in the summary")
+    return {topics.get(c, "channel %d" % c): m for c, m in counts.items()}
+
+
 def approve_and_execute(plan):
     v = VLINK
     s, b = v.tech("POST", "/api/plans/%s/approve" % plan["id"], {"hash": plan["hash"]})
@@ -809,13 +842,43 @@ class VlinkOnARosCell(unittest.TestCase):
         with urllib.request.urlopen(req, timeout=60) as r:
             self.assertEqual(r.headers.get("Content-Type"), "application/x-mcap")
             data = r.read()
-        self.assertTrue(data.startswith(b"\x89MCAP0\r\n"), data[:8])
-        self.assertTrue(data.endswith(b"\x89MCAP0\r\n"), "not a whole MCAP file")
-        # The camera's channel is in it (its schema in the file's summary), and frames: the
-        # ROS camera's 640x480 JPEG frames over a run of seconds make megabytes.
+        self.assertTrue(data.startswith(MCAP_MAGIC), data[:8])
+        self.assertTrue(data.endswith(MCAP_MAGIC), "not a whole MCAP file")
+        # The camera's channel is in it (its schema in the file's summary), with the frames of
+        # the run: the fake's camera gives 30 a second, fewer on a loaded machine.
         self.assertIn(b"foxglove.CompressedImage", data)
-        self.assertIn(b"/camera/image", data)
-        self.assertGreater(len(data), 1_000_000)
+        counts = mcap_message_counts(data)
+        secs = task["execution"]["ended_unix"] - task["execution"]["started_unix"]
+        frames = counts.get("/camera/image", 0)
+        print("\n  the task's recording: %.2f MB over %.1f s, %d camera frames (%.1f a second), %s"
+              % (len(data) / 1e6, secs, frames, frames / max(secs, 1e-9), counts), flush=True)
+        self.assertGreater(frames, 5 * secs, counts)
+        self.assertGreater(counts.get("/joints", 0), 5 * secs, counts)
+
+    def test_12_a_camera_that_stops_is_said_so_and_not_looked_through(self):
+        """A real camera that goes quiet (its cable out, its driver hung) is not taken for one that
+        still sees the tag: the state says how old its last frame is, the look motion and the
+        recovery are refused with that reason, and all is well again once frames come back."""
+        v = VLINK
+        v.wait(lambda d: d["camera"]["tag_in_view"], 20, "the camera sees the tag")
+        TRUTH.control(camera_silence=True)
+        self.addCleanup(TRUTH.control, camera_silence=False)   # frames again, whatever fails
+        doc = v.wait(lambda d: (d["camera"]["frame_age_secs"] or 0) > 1.0, 10, "the camera's frames stop")
+        self.assertFalse(doc["camera"]["tag_in_view"], doc["camera"])
+        self.assertGreater(doc["camera"]["frames"], 0, doc["camera"])
+        s, b = v.tech("POST", "/api/recovery/look", {})
+        self.assertEqual(s, 409, b)
+        self.assertRegex(b["detail"], r"^the camera \S+ has given no frame for \d+\.\d s: check that it is connected and running$")
+        s, b = v.tech("POST", "/api/recovery", {})
+        self.assertEqual(s, 409, b)
+        self.assertRegex(b["detail"], r"^no estimate: the camera \S+ has given no frame for \d+\.\d s")
+        TRUTH.control(camera_silence=False)
+        doc = v.wait(lambda d: d["camera"]["tag_in_view"] and d["camera"]["frame_age_secs"] < 0.5, 20,
+                     "the camera's frames again")
+        s, b = v.tech("POST", "/api/recovery", {})
+        self.assertEqual(s, 200, b)
+        truth = TRUTH.latest()[2]
+        self.assertLess(abs(b["angle_deg"] - truth), 0.5, (b["angle_deg"], b["ci95_deg"], truth))
 
 
 if __name__ == "__main__":

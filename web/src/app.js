@@ -409,6 +409,8 @@ function onState(doc, force) {
 
 /** Frames without the tag before the page warns (the camera runs at about 30 per second). */
 const TAG_LOST_FRAMES = 15;
+/** A camera whose last frame is older than this has stopped, s (the server's own limit). */
+const CAMERA_STALLED_SECS = 1;
 
 /**
  * While a plan runs, and on the cards that need the camera, a warning as soon as the camera has
@@ -419,12 +421,16 @@ function renderTagWatch(doc) {
   if (!w) return;
   const lost = doc.camera?.frames_without_tag ?? 0;
   const phase = doc.workflow?.phase;
-  // A camera that has given no frame at all (a real one not connected) is said so, not taken
-  // for one that sees the tag.
+  // A camera that has given no frame (a real one not connected), or none for a while (unplugged,
+  // a topic gone quiet), is said so, not taken for one that sees the tag.
   const none = doc.camera?.frames === 0;
-  const show = none || lost >= TAG_LOST_FRAMES;
+  const age = doc.camera?.frame_age_secs;
+  const stalled = !none && typeof age === 'number' && age > CAMERA_STALLED_SECS;
+  const show = none || stalled || lost >= TAG_LOST_FRAMES;
   const text = !show ? '' : none
     ? 'The camera has given no frame yet: check that it is connected and running.'
+    : stalled
+    ? `The camera has given no frame for ${age.toFixed(1)} s: check that it is connected and running.${phase === 'executing' ? ' The run can only be verified if it sees the tag again.' : ''}`
     : phase === 'executing'
     ? `The camera has lost the tag (${lost} frames): the run can only be verified if the camera sees it again. If the tool is leaving the camera's view, E-STOP.`
     : `The camera does not see the tag now (${lost} frames).${document.querySelector('#tag-way-back') ? '' : ` ${tagWayBack()}`}`;
@@ -561,7 +567,7 @@ function renderAction(doc) {
   };
   switch (wf.phase) {
     case 'normal':
-      parts.push(el('h2', {}, 'The arm is healthy'), el('p', {}, `The cell compares commanded and encoder angles. ${calText[0].toUpperCase()}${calText.slice(1)}.`));
+      parts.push(el('h2', {}, 'The arm is healthy'), tagWatch(), el('p', {}, `The cell compares commanded and encoder angles. ${calText[0].toUpperCase()}${calText.slice(1)}.`));
       parts.push(el('p', {}, 'The calibration run: the arm visits about 25 poses near where it is, holding still at each while the camera looks at the tag. You preview the motion and approve it, as any plan.'));
       parts.push(techOnly(calibrationRunButton(cal ? 'Plan the calibration run again' : 'Plan the calibration run', { class: 'primary big' })));
       break;

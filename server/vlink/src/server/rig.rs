@@ -229,6 +229,18 @@ pub struct Observations {
     /// Every frame observed since the start (never cleared): 0 says that no frame has come yet,
     /// when `without_tag`'s 0 would read as "the tag is seen".
     frames: Arc<std::sync::atomic::AtomicU64>,
+    /// When the last frame came: nanoseconds after [`process_epoch`], plus one (0: none yet).
+    last_frame_ns: Arc<std::sync::atomic::AtomicU64>,
+}
+
+/// A camera whose last frame is older than this has stopped (a real camera gives 30 a second;
+/// the simulated one, starved on a loaded machine, more than 10), s.
+pub const CAMERA_STALLED_SECS: f64 = 1.0;
+
+/// The instant the frame ages are counted from (the first use).
+fn process_epoch() -> std::time::Instant {
+    static EPOCH: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+    *EPOCH.get_or_init(std::time::Instant::now)
 }
 
 /// Observations kept (about 100 s at 30 frames per second).
@@ -241,6 +253,8 @@ impl Observations {
     pub fn push(&self, observed: Observed, frame: RecentFrame) {
         use std::sync::atomic::Ordering;
         self.frames.fetch_add(1, Ordering::AcqRel);
+        let since = u64::try_from(process_epoch().elapsed().as_nanos()).unwrap_or(u64::MAX - 1);
+        self.last_frame_ns.store(since + 1, Ordering::Release);
         if observed.detection.is_some() {
             self.without_tag.store(0, Ordering::Release);
         } else {
@@ -292,9 +306,37 @@ impl Observations {
         self.frames.load(std::sync::atomic::Ordering::Acquire)
     }
 
-    /// Whether the latest frame showed the tag (false before the first frame).
+    /// Whether the camera sees the tag now: its latest frame showed it, and is not older than
+    /// [`CAMERA_STALLED_SECS`] (false before the first frame).
     pub fn tag_in_view(&self) -> bool {
-        self.frames() > 0 && self.frames_without_tag() == 0
+        self.frames_without_tag() == 0
+            && self
+                .frame_age_secs()
+                .is_some_and(|age| age <= CAMERA_STALLED_SECS)
+    }
+
+    /// How long ago the last frame came, s (None before the first).
+    pub fn frame_age_secs(&self) -> Option<f64> {
+        let at = self
+            .last_frame_ns
+            .load(std::sync::atomic::Ordering::Acquire)
+            .checked_sub(1)?;
+        let now = process_epoch().elapsed().as_nanos() as f64;
+        Some(((now - at as f64) * 1e-9).max(0.0))
+    }
+
+    /// Why the camera cannot be worked with now, or None: it has given no frame yet, or none for
+    /// [`CAMERA_STALLED_SECS`] (a camera unplugged, a topic that went quiet).
+    pub fn stalled(&self, camera: &str) -> Option<String> {
+        match self.frame_age_secs() {
+            None => Some(format!(
+                "the camera {camera} has given no frame yet: check that it is connected and running"
+            )),
+            Some(age) if age > CAMERA_STALLED_SECS => Some(format!(
+                "the camera {camera} has given no frame for {age:.1} s: check that it is connected and running"
+            )),
+            Some(_) => None,
+        }
     }
 
     /// The latest frames in a row that did not show the tag.
@@ -389,6 +431,37 @@ mod tests {
         o.push(ob, f);
         assert!(o.tag_in_view());
         assert_eq!(o.frames_without_tag(), 0);
+    }
+
+    #[test]
+    fn a_camera_with_no_frame_or_an_old_one_is_said_to_have_stopped() {
+        let o = Observations::default();
+        assert_eq!(o.frame_age_secs(), None);
+        let why = o.stalled("sim").expect("no frame yet");
+        assert!(why.contains("no frame yet"), "{why}");
+        let (ob, f) = frame(true, 0.0);
+        o.push(ob, f);
+        let age = o.frame_age_secs().expect("a frame");
+        assert!((0.0..0.5).contains(&age), "{age}");
+        assert_eq!(o.stalled("sim"), None);
+        std::thread::sleep(std::time::Duration::from_secs_f64(
+            CAMERA_STALLED_SECS + 0.1,
+        ));
+        let age = o.frame_age_secs().expect("a frame");
+        assert!(age > CAMERA_STALLED_SECS, "{age}");
+        // Its last frame showed the tag, but that was before it stopped.
+        assert_eq!(o.frames_without_tag(), 0);
+        assert!(!o.tag_in_view());
+        let why = o.stalled("device:0").expect("stalled");
+        assert!(
+            why.starts_with("the camera device:0 has given no frame for ")
+                && why.ends_with(" s: check that it is connected and running"),
+            "{why}"
+        );
+        // A new frame: working again.
+        let (ob, f) = frame(false, 1.0);
+        o.push(ob, f);
+        assert_eq!(o.stalled("sim"), None);
     }
 
     #[test]

@@ -194,6 +194,8 @@ pub struct CameraView {
     pub frames: u64,
     /// Whether its latest frame showed the tag (false before its first frame).
     pub tag_in_view: bool,
+    /// How long ago its last frame came, s (null before the first): over 1 s, it has stopped.
+    pub frame_age_secs: Option<f64>,
     /// The latest frames in a row without the tag.
     pub frames_without_tag: usize,
     pub lens_covered: bool,

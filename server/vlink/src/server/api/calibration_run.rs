@@ -152,6 +152,14 @@ pub async fn plan_calibration_run(
         )));
     };
     let tag = state.cell.camera.tag();
+    if let Some(why) = state
+        .cell
+        .camera
+        .observations()
+        .stalled(state.cell.camera.name())
+    {
+        return Err(AppError::conflict(why));
+    }
     // The latest view of the tag with its pose, from the last second of frames.
     let seen = state.cell.camera.observations().latest(30);
     let Some(view) = seen

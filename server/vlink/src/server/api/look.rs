@@ -136,6 +136,15 @@ pub async fn plan_look_motion(
         refuse_unless_arm_ready(&state, "a look motion")?;
         got
     };
+    // The look is for the camera's frames: a camera that gives none cannot be looked through.
+    if let Some(why) = state
+        .cell
+        .camera
+        .observations()
+        .stalled(state.cell.camera.name())
+    {
+        return Err(AppError::conflict(why));
+    }
     let joint = inputs.joint;
     let j = joint.index();
     let (center, half) = match estimate {

@@ -114,6 +114,13 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
     let observed = seen.snapshot();
+    if observed.is_empty() {
+        // Not a tag out of view: no frame at all.
+        let why = seen
+            .stalled(state.cell.camera.name())
+            .unwrap_or_else(|| "the camera gave no frame in 5 s".into());
+        return Err(AppError::conflict(format!("no estimate: {why}")));
+    }
     let cell = pipeline_cell(&cal, &state.cell.camera.tag());
     let robot = state.robot.clone();
     // A continuous joint's angle on the turn the controller last commanded.

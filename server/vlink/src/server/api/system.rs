@@ -69,6 +69,7 @@ pub fn state_doc(state: &AppState) -> StateDoc {
             // loses it is warned of before its verification fails).
             frames: state.cell.camera.observations().frames(),
             tag_in_view: state.cell.camera.observations().tag_in_view(),
+            frame_age_secs: state.cell.camera.observations().frame_age_secs(),
             frames_without_tag: state.cell.camera.observations().frames_without_tag(),
             lens_covered: state.cell.camera.covered(),
         },
