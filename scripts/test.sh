@@ -44,10 +44,12 @@ fuzz_f=$(( fuzzstatus == 0 ? 0 : 1 ))
 set -e
 # What failed, and why, just above the closing lines: CI shows the end of the output, and the
 # suites print their failures far above it (each failure's first 40 lines, at most 200 in all).
+# Only the suites that failed (a ROS suite that passed on its retry printed its first failures).
 {
-  awk '/^---- .* stdout ----$/ { n = 40 } n > 0 { print; n-- }' "$log"
-  awk '/failing tests:/ { on = 1 } on' "$weblog"
-  awk '/^(FAIL|ERROR): / { n = 40 } n > 0 { print; n-- }' "$rosl" "$mcapl"
+  [ "$status" -eq 0 ] || awk '/^---- .* stdout ----$/ { n = 40 } n > 0 { print; n-- }' "$log"
+  [ "$webstatus" -eq 0 ] || awk '/failing tests:/ { on = 1 } on' "$weblog"
+  [ "$rosstatus" -eq 0 ] || awk '/^(FAIL|ERROR): / { n = 40 } n > 0 { print; n-- }' "$rosl"
+  [ "$mcapstatus" -eq 0 ] || awk '/^(FAIL|ERROR): / { n = 40 } n > 0 { print; n-- }' "$mcapl"
 } | grep -v -E '^ +at ' | head -n 200 | sed 's/^/[failed] /' >&2 || true
 # One closing line over every suite, in the plain form CI reads.
 awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i } }

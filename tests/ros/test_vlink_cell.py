@@ -52,9 +52,11 @@ PASSWORD = "correct horse"
 ROBOT = "j2n6s300"
 PLACE_B_M = [-0.16, -0.25, 0.02]   # where the pick and place puts its part down
 # The calibration run against the fake's true camera and tag: both within this (mm), the camera's
-# rotation within this (deg), the tag's within the next. Measured: see docs/BENCHMARKS.md.
+# rotation within this (deg), the tag's within the next. Measured: see docs/BENCHMARKS.md (the
+# camera 0.03-0.31 deg over eight runs; the worst with a build loading both cores, when the fake's
+# camera gives each 1 s hold fewer frames).
 CAMERA_MM = 6.0
-CAMERA_DEG = 0.3
+CAMERA_DEG = 0.5
 TAG_DEG = 0.6      # the tag's rotation: a 3 cm tag on the hand, seen from 0.6 m
 
 RIG = None
@@ -857,29 +859,41 @@ class VlinkOnARosCell(unittest.TestCase):
 
     def test_12_a_camera_that_stops_is_said_so_and_not_looked_through(self):
         """A real camera that goes quiet (its cable out, its driver hung) is not taken for one that
-        still sees the tag: the state says how old its last frame is, the look motion and the
-        recovery are refused with that reason, and all is well again once frames come back."""
+        still sees the tag: the state says how old its last frame is; an approved plan's
+        execution, the look motion and the recovery are refused with that reason; and all is
+        well again once frames come back."""
         v = VLINK
         v.wait(lambda d: d["camera"]["tag_in_view"], 20, "the camera sees the tag")
+        plan = self._plan_back()
+        s, b = v.tech("POST", "/api/plans/%s/approve" % plan["id"], {"hash": plan["hash"]})
+        self.assertEqual(s, 200, b)
         TRUTH.control(camera_silence=True)
         self.addCleanup(TRUTH.control, camera_silence=False)   # frames again, whatever fails
         doc = v.wait(lambda d: (d["camera"]["frame_age_secs"] or 0) > 1.0, 10, "the camera's frames stop")
         self.assertFalse(doc["camera"]["tag_in_view"], doc["camera"])
         self.assertGreater(doc["camera"]["frames"], 0, doc["camera"])
+        stopped = r" needs the camera's frames, and the camera \S+ has given no frame for \d+\.\d s: check that it is connected and running$"
+        before = TRUTH.latest()
+        s, b = v.tech("POST", "/api/plans/%s/execute" % plan["id"])
+        self.assertEqual(s, 409, b)
+        self.assertRegex(b["detail"], "^executing" + stopped)
+        time.sleep(0.5)
+        self.assertLess(max(abs(x - y) for x, y in zip(TRUTH.latest(), before)), 0.05, "the arm moved")
+        s, b = v.tech("POST", "/api/plans/%s/withdraw" % plan["id"])
+        self.assertEqual(s, 200, b)
         s, b = v.tech("POST", "/api/recovery/look", {})
         self.assertEqual(s, 409, b)
-        self.assertRegex(b["detail"], r"^the camera \S+ has given no frame for \d+\.\d s: check that it is connected and running$")
+        self.assertRegex(b["detail"], "^a look motion" + stopped)
         s, b = v.tech("POST", "/api/recovery", {})
         self.assertEqual(s, 409, b)
-        self.assertRegex(b["detail"], r"^no estimate: the camera \S+ has given no frame for \d+\.\d s")
+        self.assertRegex(b["detail"], "^recovering the angle" + stopped)
         TRUTH.control(camera_silence=False)
-        doc = v.wait(lambda d: d["camera"]["tag_in_view"] and d["camera"]["frame_age_secs"] < 0.5, 20,
-                     "the camera's frames again")
+        v.wait(lambda d: d["camera"]["tag_in_view"] and d["camera"]["frame_age_secs"] < 0.5, 20,
+               "the camera's frames again")
         s, b = v.tech("POST", "/api/recovery", {})
         self.assertEqual(s, 200, b)
         truth = TRUTH.latest()[2]
         self.assertLess(abs(b["angle_deg"] - truth), 0.5, (b["angle_deg"], b["ci95_deg"], truth))
-
 
 if __name__ == "__main__":
     unittest.main(verbosity=2)

@@ -53,6 +53,11 @@ test('a camera that stops is said so on the card, and the warning goes when fram
   camera.rewrite = { frame_age_secs: 0.8 };
   await page.waitForTimeout(500);
   assert.equal(await page.isVisible('#tag-watch'), false, 'a warning for a frame 0.8 s old');
+  // On the healthy arm's card a tag out of view is the arm's usual work, not a warning.
+  camera.rewrite = { frames_without_tag: 40, tag_in_view: false };
+  await page.waitForFunction(() => window.vlink.S.state.camera.frames_without_tag === 40);
+  await page.waitForTimeout(300);
+  assert.equal(await page.isVisible('#tag-watch'), false, 'a lost-tag warning on the healthy arm\'s card');
   assert.deepEqual(page.errors, [], 'console errors');
   await page.context().close();
 });

@@ -48,7 +48,7 @@ test('front layout: A to B on a tablet, the grip and the release verified by the
   assert.equal(wf.phase, 'verified', `aborted: ${wf.abort_reason} ${JSON.stringify(wf.verification)}`);
   const v = wf.verification;
   assert.equal(v.grips_seen, 2, JSON.stringify(v.grips));
-  console.log(`  at the grip and the release: ${v.grips.map((g) => `${g.at} ${g.camera_frames} frames, ${g.camera_error_mm.toFixed(2)} mm`).join("; ")}`);
+  console.log(`  at the grip and the release: ${v.grips.map((g) => `${g.at} ${g.camera_frames} frames, ${g.camera_error_mm?.toFixed(2)} mm`).join("; ")}`);
   for (const g of v.grips) {
     // A 0.5 s gripper hold: about 15 frames (the simulated world waits for the camera).
     assert.ok(g.camera_frames >= 10 && g.camera_error_mm <= 10, JSON.stringify(g));

@@ -426,7 +426,9 @@ function renderTagWatch(doc) {
   const none = doc.camera?.frames === 0;
   const age = doc.camera?.frame_age_secs;
   const stalled = !none && typeof age === 'number' && age > CAMERA_STALLED_SECS;
-  const show = none || stalled || lost >= TAG_LOST_FRAMES;
+  // The healthy arm's card says only a camera that stopped: a tag out of view there is the arm's
+  // usual work (a calibration run asked from there is refused with the way to bring it back).
+  const show = none || stalled || (lost >= TAG_LOST_FRAMES && phase !== 'normal');
   const text = !show ? '' : none
     ? 'The camera has given no frame yet: check that it is connected and running.'
     : stalled

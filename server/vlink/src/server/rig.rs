@@ -252,14 +252,16 @@ impl Observations {
     /// Adds a frame's observation (and the frame, for recordings).
     pub fn push(&self, observed: Observed, frame: RecentFrame) {
         use std::sync::atomic::Ordering;
-        self.frames.fetch_add(1, Ordering::AcqRel);
-        let since = u64::try_from(process_epoch().elapsed().as_nanos()).unwrap_or(u64::MAX - 1);
-        self.last_frame_ns.store(since + 1, Ordering::Release);
+        // The tag's count first, then the frame's time: a reader never sees a new frame's time
+        // with the last frame's tag.
         if observed.detection.is_some() {
             self.without_tag.store(0, Ordering::Release);
         } else {
             self.without_tag.fetch_add(1, Ordering::AcqRel);
         }
+        self.frames.fetch_add(1, Ordering::AcqRel);
+        let since = u64::try_from(process_epoch().elapsed().as_nanos()).unwrap_or(u64::MAX - 1);
+        self.last_frame_ns.store(since + 1, Ordering::Release);
         if let Ok(mut o) = self.observed.lock() {
             o.push(observed);
             let n = o.len();

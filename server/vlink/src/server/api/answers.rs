@@ -192,7 +192,8 @@ pub struct CalibrationView {
 pub struct CameraView {
     /// Frames the camera has given since the server started (0: none yet).
     pub frames: u64,
-    /// Whether its latest frame showed the tag (false before its first frame).
+    /// Whether it sees the tag now: its latest frame showed it and is at most 1 s old (false
+    /// before its first frame).
     pub tag_in_view: bool,
     /// How long ago its last frame came, s (null before the first): over 1 s, it has stopped.
     pub frame_age_secs: Option<f64>,

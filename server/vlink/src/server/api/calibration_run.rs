@@ -5,7 +5,9 @@
 //! real arm.
 
 use super::answers::PlanAnswer;
-use super::common::{believed_joints, refuse_unless_arm_ready, Previewed, ToStore, S};
+use super::common::{
+    believed_joints, refuse_unless_arm_ready, refuse_unless_camera_live, Previewed, ToStore, S,
+};
 use crate::server::auth::{Auth, Role};
 use crate::server::db::AuditEntry;
 use crate::server::error::AppError;
@@ -145,6 +147,8 @@ pub async fn plan_calibration_run(
         refuse_unless_arm_ready(&state, "a calibration run")?;
         epoch
     };
+    // Before the intrinsics: a ROS camera learns them from its first frame.
+    refuse_unless_camera_live(&state, "a calibration run")?;
     let Some(k) = state.cell.camera.intrinsics() else {
         return Err(AppError::conflict(format!(
             "the camera {} knows no intrinsics: give its camera_info (--camera-info) so that the tag gets a pose",
@@ -152,14 +156,6 @@ pub async fn plan_calibration_run(
         )));
     };
     let tag = state.cell.camera.tag();
-    if let Some(why) = state
-        .cell
-        .camera
-        .observations()
-        .stalled(state.cell.camera.name())
-    {
-        return Err(AppError::conflict(why));
-    }
     // The latest view of the tag with its pose, from the last second of frames.
     let seen = state.cell.camera.observations().latest(30);
     let Some(view) = seen

@@ -62,6 +62,22 @@ pub(super) fn believed_joints(state: &AppState, lock: Option<(JointNo, f64)>) ->
 }
 
 /// Refuses (409) while the arm's driver is lost, or the cell holds after an e-stop.
+/// Refuses `what` (a run or a measurement that needs the camera's frames) while the camera gives
+/// none: before its first frame, or for over [`crate::server::rig::CAMERA_STALLED_SECS`].
+pub(super) fn refuse_unless_camera_live(state: &AppState, what: &str) -> Result<(), AppError> {
+    match state
+        .cell
+        .camera
+        .observations()
+        .stalled(state.cell.camera.name())
+    {
+        Some(why) => Err(AppError::conflict(format!(
+            "{what} needs the camera's frames, and {why}"
+        ))),
+        None => Ok(()),
+    }
+}
+
 pub(super) fn refuse_unless_arm_ready(state: &AppState, what: &str) -> Result<(), AppError> {
     let link = state.cell.arm.link().borrow().clone();
     if !link.connected {

@@ -8,7 +8,9 @@
 
 use super::answers::PlanAnswer;
 use super::calibration_run::{frames_at_holds, HoldOut};
-use super::common::{believed_joints, refuse_unless_arm_ready, Previewed, ToStore, S};
+use super::common::{
+    believed_joints, refuse_unless_arm_ready, refuse_unless_camera_live, Previewed, ToStore, S,
+};
 use super::recovery::{frame_of, pipeline_cell, recover_from};
 use crate::server::auth::{Auth, Role};
 use crate::server::db::AuditEntry;
@@ -137,14 +139,7 @@ pub async fn plan_look_motion(
         got
     };
     // The look is for the camera's frames: a camera that gives none cannot be looked through.
-    if let Some(why) = state
-        .cell
-        .camera
-        .observations()
-        .stalled(state.cell.camera.name())
-    {
-        return Err(AppError::conflict(why));
-    }
+    refuse_unless_camera_live(&state, "a look motion")?;
     let joint = inputs.joint;
     let j = joint.index();
     let (center, half) = match estimate {

@@ -1,7 +1,10 @@
 //! Plans: preview (bounded before any work), read, approve by hash, withdraw, execute.
 
 use super::answers::{PhaseAnswer, PlanAnswer};
-use super::common::{believed_joints, entry, refuse_unless_arm_ready, Previewed, ToStore, S};
+use super::common::{
+    believed_joints, entry, refuse_unless_arm_ready, refuse_unless_camera_live, Previewed, ToStore,
+    S,
+};
 use super::events::stopped_by_the_arm;
 use crate::server::auth::{Auth, Role};
 use crate::server::error::{finite, ApiJson, ApiPath, AppError};
@@ -344,6 +347,9 @@ pub async fn execute(
     let mut w = state.lock_workflow()?;
     let (p, lock) = w.ready_to_execute(&id)?;
     refuse_unless_arm_ready(&state, "executing")?;
+    // Every run is judged by the camera (a task's verification, a calibration run's or a look's
+    // samples): none starts that the camera could not see.
+    refuse_unless_camera_live(&state, "executing")?;
     let link_epoch = state.cell.arm.link().borrow().epoch;
     if p.link_epoch != link_epoch {
         return Err(AppError::conflict(format!(

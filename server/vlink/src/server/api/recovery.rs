@@ -1,7 +1,7 @@
 //! The recovery of the locked joint's angle from the camera, and its acceptance.
 
 use super::answers::PhaseAnswer;
-use super::common::{audit, entry, S};
+use super::common::{audit, entry, refuse_unless_camera_live, S};
 use super::recordings::write_recording;
 use crate::server::auth::{new_token, Auth, Role};
 use crate::server::error::AppError;
@@ -102,6 +102,7 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
         joint,
         calibration: cal,
     } = state.lock_workflow()?.recovery_inputs()?;
+    refuse_unless_camera_live(&state, "recovering the angle")?;
     // 30 fresh frames from the camera.
     let seen = state.cell.camera.observations();
     seen.clear();
@@ -115,11 +116,11 @@ pub async fn run_recovery(State(state): S, who: Auth) -> Result<Json<Value>, App
     }
     let observed = seen.snapshot();
     if observed.is_empty() {
-        // Not a tag out of view: no frame at all.
-        let why = seen
-            .stalled(state.cell.camera.name())
-            .unwrap_or_else(|| "the camera gave no frame in 5 s".into());
-        return Err(AppError::conflict(format!("no estimate: {why}")));
+        // Not a tag out of view: no frame at all (the camera stopped while it was waited for).
+        return Err(AppError::conflict(format!(
+            "no estimate: the camera {} gave no frame in 5 s: check that it is connected and running",
+            state.cell.camera.name()
+        )));
     }
     let cell = pipeline_cell(&cal, &state.cell.camera.tag());
     let robot = state.robot.clone();
