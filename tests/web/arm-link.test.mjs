@@ -12,7 +12,7 @@
 // is the page, not the server's refusals (those are in the server's and the ROS cell's tests).
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { apiAs, fingerHold, openAs, phase, shot, useCell, waitPhase } from './harness.mjs';
+import { apiAs, fingerHold, openAs, phase, rewriteStateStream, shot, useCell, waitPhase } from './harness.mjs';
 
 const cell = useCell();
 const ok = (r, what) => assert.ok(r.status >= 200 && r.status < 300, `${what}: ${r.status} ${JSON.stringify(r.body)}`);
@@ -28,18 +28,9 @@ const REASON = 'no joint state for 0.3 s';
 async function openWithLink(browser, url, viewport) {
   const page = await openAs(browser, url, 'tech', viewport);
   const link = { down: false };
-  await page.routeWebSocket(/\/ws\/state$/, (ws) => {
-    const server = ws.connectToServer();
-    server.onMessage((message) => {
-      if (!link.down) return ws.send(message);
-      const doc = JSON.parse(String(message));
-      doc.link = { connected: false, epoch: doc.link?.epoch ?? 1, reason: REASON };
-      return ws.send(JSON.stringify(doc));
-    });
-  });
-  // The route takes the sockets opened after it: the page is loaded again (its cookie logs it in).
-  await page.reload();
-  await page.waitForSelector('#console:not([hidden])');
+  await rewriteStateStream(page, (doc) => (link.down
+    ? { ...doc, link: { connected: false, epoch: doc.link?.epoch ?? 1, reason: REASON } }
+    : null));
   await page.waitForFunction(() => window.vlink.S.state?.link?.connected === true && window.vlink.scene?.robot);
   page.link = {
     async drop() {

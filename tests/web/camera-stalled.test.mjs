@@ -10,7 +10,7 @@
 // is tested is the page.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { openAs, shot, useCell } from './harness.mjs';
+import { openAs, rewriteStateStream, shot, useCell } from './harness.mjs';
 
 const cell = useCell();
 
@@ -18,17 +18,7 @@ test('a camera that stops is said so on the card, and the warning goes when fram
   const { url } = cell.server;
   const page = await openAs(cell.browser, url, 'tech', { width: 390, height: 844 });
   const camera = { rewrite: null };
-  await page.routeWebSocket(/\/ws\/state$/, (ws) => {
-    const server = ws.connectToServer();
-    server.onMessage((message) => {
-      if (!camera.rewrite) return ws.send(message);
-      const doc = JSON.parse(String(message));
-      doc.camera = { ...doc.camera, ...camera.rewrite };
-      return ws.send(JSON.stringify(doc));
-    });
-  });
-  await page.reload();
-  await page.waitForSelector('#console:not([hidden])');
+  await rewriteStateStream(page, (doc) => (camera.rewrite ? { ...doc, camera: { ...doc.camera, ...camera.rewrite } } : null));
   await page.waitForFunction(() => window.vlink.S.state?.camera?.tag_in_view === true);
   // The healthy arm's card, where the calibration run is offered: no warning while frames come.
   await page.waitForFunction(() => window.vlink.S.state.workflow.phase === 'normal');

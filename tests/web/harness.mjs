@@ -116,6 +116,23 @@ export async function fingerHold(page, selector, ms) {
   await cdp.detach();
 }
 
+/**
+ * Passes the page's /ws/state stream through the test: each of the real server's documents goes
+ * on as `rewrite(doc)` makes it (null: as it came). Takes the sockets opened after it, so the page
+ * is loaded again (its cookie logs it in) and shown before this returns.
+ */
+export async function rewriteStateStream(page, rewrite) {
+  await page.routeWebSocket(/\/ws\/state$/, (ws) => {
+    const server = ws.connectToServer();
+    server.onMessage((message) => {
+      const doc = rewrite(JSON.parse(String(message)));
+      ws.send(doc ? JSON.stringify(doc) : message);
+    });
+  });
+  await page.reload();
+  await page.waitForSelector('#console:not([hidden])');
+}
+
 /** Waits until the page shows the workflow phase `phase` (the server's word, from /ws/state). */
 export async function phase(page, want, timeout = 30000) {
   await page.waitForFunction((p) => window.vlink?.S.state?.workflow?.phase === p, want, { timeout });
