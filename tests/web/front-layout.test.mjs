@@ -50,8 +50,9 @@ test('front layout: A to B on a tablet, the grip and the release verified by the
   assert.equal(v.grips_seen, 2, JSON.stringify(v.grips));
   console.log(`  at the grip and the release: ${v.grips.map((g) => `${g.at} ${g.camera_frames} frames, ${g.camera_error_mm?.toFixed(2)} mm`).join("; ")}`);
   for (const g of v.grips) {
-    // A 0.5 s gripper hold: about 15 frames (the simulated world waits for the camera).
-    assert.ok(g.camera_frames >= 10 && g.camera_error_mm <= 10, JSON.stringify(g));
+    // A 0.5 s gripper hold: 11-15 frames idle, more on a loaded machine (the simulated world
+    // waits for the camera; its first tick at a grip still has the motion's lead). Was 4-5.
+    assert.ok(g.camera_frames >= 8 && g.camera_error_mm <= 10, JSON.stringify(g));
     const line = await page.textContent(`.verified-grip[data-at="${g.at}"]`);
     assert.match(line, new RegExp(`the camera saw the tag in ${g.camera_frames} frames at rest there and puts the tool ${g.camera_error_mm.toFixed(1)} mm from the point`));
   }

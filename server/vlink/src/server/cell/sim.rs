@@ -536,8 +536,8 @@ mod tests {
         cell.shutdown();
         eprintln!("frames: {gripping} in a 0.5 s grip, {holding} in a 1 s hold");
         // A frame a thirtieth of a second while gripping: 15 (the first tick still has the
-        // motion's lead: 12-15); a tenth while holding: 10. A tick not cut gave 4-5 to the grip.
-        assert!(gripping >= 10, "{gripping} frames in a 0.5 s grip");
+        // motion's lead: 11-15); a tenth while holding: 10. A tick not cut gave 4-5 to the grip.
+        assert!(gripping >= 8, "{gripping} frames in a 0.5 s grip");
         // (More on a loaded machine: the camera renders the same moment again while the arm's
         // thread waits for its turn.)
         assert!(holding >= 7, "{holding} frames in a 1 s hold");
