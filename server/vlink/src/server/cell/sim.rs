@@ -29,7 +29,7 @@ pub const MAX_UNSEEN_SIM_SECS: f64 = 0.25;
 pub const MAX_UNSEEN_SIM_SECS_HOLDING: f64 = 0.1;
 /// The same while the fingers close or open (the arm holds still for the plan's gripper hold):
 /// a real camera's rate, so that the grip and the release get the frames at rest the
-/// verification judges them by (at 10 times real time, 12-15 in a 0.5 s gripper hold; before a
+/// verification judges them by (at 10 times real time, 11-15 in a 0.5 s gripper hold; before a
 /// tick was cut at the lead, its 0.1 s gave 4-5, and the front layout's browser test failed).
 pub const MAX_UNSEEN_SIM_SECS_GRIPPING: f64 = 1.0 / 30.0;
 
